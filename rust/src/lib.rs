@@ -10,3 +10,6 @@
 pub mod error;
 
 pub use error::{Error, Result};
+pub mod fields;
+pub mod localize;
+pub mod solver;

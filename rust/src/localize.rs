@@ -1,0 +1,626 @@
+//! Localisation of one magnet from one frame of an array: the pose problem
+//! (a [`Problem`] for the generic LM), deterministic multi-start, warm-started
+//! tracking with fallback, per-frame covariance and parallel batches.
+//!
+//! Parameterisation (no singularities): magnet centre `p` (mm, 3 unknowns)
+//! and the unit axis `u` updated in its tangent plane through the exponential
+//! map (2 unknowns), optionally the strength `k` (uT·mm³) and a uniform
+//! background field `b0` (uT, 3 unknowns). The tangent dimension is therefore
+//! 5, 6, 8 or 9 and is a const generic of the solver.
+
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::fields::{dipole_matrix, Source};
+use crate::solver::{solve, LmOptions, Problem, Termination};
+
+/// A magnet state: pose plus the nuisance parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseState {
+    /// Magnet centre, mm.
+    pub position: Vector3<f64>,
+    /// Unit north-pole axis.
+    pub axis: Vector3<f64>,
+    /// Dipole strength, uT·mm³.
+    pub strength: f64,
+    /// Uniform background field, uT.
+    pub background: Vector3<f64>,
+}
+
+/// An orthonormal basis `(e1, e2)` of the plane orthogonal to the unit `u`
+/// (Duff et al., "Building an orthonormal basis, revisited", 2017): smooth
+/// and defined for every `u`, so the tangent update has no singularity.
+#[inline]
+pub fn tangent_basis(u: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let sign = 1.0f64.copysign(u.z);
+    let a = -1.0 / (sign + u.z);
+    let b = u.x * u.y * a;
+    (
+        Vector3::new(1.0 + sign * u.x * u.x * a, sign * b, -sign * u.x),
+        Vector3::new(b, sign + u.y * u.y * a, -u.y),
+    )
+}
+
+/// Exponential map on the sphere: rotate `u` by the tangent vector `t`.
+#[inline]
+fn exp_map(u: &Vector3<f64>, t: &Vector3<f64>) -> Vector3<f64> {
+    let th = t.norm();
+    if th < 1e-12 {
+        return (u + t).normalize();
+    }
+    (u * th.cos() + t * (th.sin() / th)).normalize()
+}
+
+/// What is estimated besides the pose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Unknowns {
+    /// Estimate the dipole strength (else fixed at its given value).
+    pub strength: bool,
+    /// Estimate a uniform background field (else fixed at its given value).
+    pub background: bool,
+}
+
+impl Unknowns {
+    /// Tangent dimension: 5 pose unknowns plus the optional ones.
+    pub fn dim(self) -> usize {
+        5 + self.strength as usize + 3 * self.background as usize
+    }
+}
+
+/// One frame: sensor positions, readings and a per-component weight (0 for a
+/// missing or saturated component, 1 otherwise).
+pub struct Frame<'a> {
+    /// Sensor centres, mm.
+    pub sensors: &'a [Vector3<f64>],
+    /// Readings, uT (NaN where missing).
+    pub readings: &'a [Vector3<f64>],
+    /// Component weights.
+    pub weights: &'a [Vector3<f64>],
+}
+
+/// `w ∘ (model − measured)`, exactly 0 where the weight is 0 (so a NaN
+/// reading of a missing sensor never leaks into the cost).
+#[inline]
+pub fn weighted_residual(model: &Vector3<f64>, measured: &Vector3<f64>, w: &Vector3<f64>) -> Vector3<f64> {
+    Vector3::from_fn(|a, _| if w[a] != 0.0 { (model[a] - measured[a]) * w[a] } else { 0.0 })
+}
+
+/// The pose problem of one frame for a source model.
+pub struct PoseProblem<'a, S: Source> {
+    source: &'a S,
+    frame: &'a Frame<'a>,
+    unknowns: Unknowns,
+}
+
+impl<'a, S: Source> PoseProblem<'a, S> {
+    /// A new pose problem.
+    pub fn new(source: &'a S, frame: &'a Frame<'a>, unknowns: Unknowns) -> Self {
+        PoseProblem {
+            source,
+            frame,
+            unknowns,
+        }
+    }
+}
+
+impl<S: Source, const P: usize> Problem<P> for PoseProblem<'_, S> {
+    type State = PoseState;
+
+    fn cost(&self, x: &PoseState) -> f64 {
+        let f = self.frame;
+        let mut c = 0.0;
+        for i in 0..f.sensors.len() {
+            let b = self.source.field(&(f.sensors[i] - x.position), &x.axis, x.strength) + x.background;
+            c += weighted_residual(&b, &f.readings[i], &f.weights[i]).norm_squared();
+        }
+        c
+    }
+
+    fn linearize(&self, x: &PoseState, jtj: &mut SMatrix<f64, P, P>, jtr: &mut SVector<f64, P>) -> f64 {
+        debug_assert_eq!(P, self.unknowns.dim());
+        let f = self.frame;
+        let (e1, e2) = tangent_basis(&x.axis);
+        let ik = 5;
+        let ib = 5 + self.unknowns.strength as usize;
+        jtj.fill(0.0);
+        jtr.fill(0.0);
+        let mut c = 0.0;
+        let mut jb = SMatrix::<f64, 3, P>::zeros();
+        for i in 0..f.sensors.len() {
+            let w = &f.weights[i];
+            if w.iter().all(|&v| v == 0.0) {
+                continue;
+            }
+            let e = self.source.eval(&(f.sensors[i] - x.position), &x.axis, x.strength);
+            let r = weighted_residual(&(e.b + x.background), &f.readings[i], w);
+            c += r.norm_squared();
+            let du1 = e.db_du * e1;
+            let du2 = e.db_du * e2;
+            for a in 0..3 {
+                let wa = w[a];
+                for j in 0..3 {
+                    jb[(a, j)] = -e.db_dr[(a, j)] * wa;
+                }
+                jb[(a, 3)] = du1[a] * wa;
+                jb[(a, 4)] = du2[a] * wa;
+                if self.unknowns.strength {
+                    jb[(a, ik)] = e.db_dk[a] * wa;
+                }
+                if self.unknowns.background {
+                    for j in 0..3 {
+                        jb[(a, ib + j)] = if a == j { wa } else { 0.0 };
+                    }
+                }
+            }
+            *jtj += jb.transpose() * jb;
+            *jtr += jb.transpose() * r;
+        }
+        c
+    }
+
+    fn retract(&self, x: &PoseState, d: &SVector<f64, P>) -> PoseState {
+        let (e1, e2) = tangent_basis(&x.axis);
+        let mut y = *x;
+        y.position += Vector3::new(d[0], d[1], d[2]);
+        y.axis = exp_map(&x.axis, &(e1 * d[3] + e2 * d[4]));
+        if self.unknowns.strength {
+            y.strength += d[5];
+        }
+        if self.unknowns.background {
+            let ib = 5 + self.unknowns.strength as usize;
+            y.background += Vector3::new(d[ib], d[ib + 1], d[ib + 2]);
+        }
+        y
+    }
+
+    fn state_norm(&self, x: &PoseState) -> f64 {
+        // Position in mm and the axis (unit) dominate; strength and background
+        // are scaled into comparable magnitudes for the step test only.
+        x.position.norm() + 1.0
+    }
+}
+
+/// Settings of a localisation run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalizeOptions {
+    /// What is estimated besides the pose.
+    pub unknowns: Unknowns,
+    /// Strength to use (fixed, or the starting value when estimated), uT·mm³.
+    pub strength: f64,
+    /// Workspace box (min corner, max corner), mm, for the multi-start grid.
+    pub workspace: [[f64; 3]; 2],
+    /// Multi-start grid size along x, y, z.
+    pub grid: [usize; 3],
+    /// Number of best grid seeds refined by the LM.
+    pub n_starts: usize,
+    /// Solver settings.
+    pub lm: LmOptions,
+    /// Noise standard deviation per component (uT), for the covariance.
+    pub sigma: f64,
+    /// Readings with `|B| >= range` are treated as saturated (dropped); `inf` keeps all.
+    pub range: f64,
+    /// Tracking: a warm-started frame whose RMS residual exceeds
+    /// `max(restart_rms, 3 × previous RMS)` (or which failed) is retried with multi-start.
+    pub restart_rms: f64,
+}
+
+impl Default for LocalizeOptions {
+    fn default() -> Self {
+        LocalizeOptions {
+            unknowns: Unknowns::default(),
+            strength: 2.53e8,
+            workspace: [[-80.0, -80.0, 60.0], [80.0, 80.0, 140.0]],
+            grid: [5, 5, 3],
+            n_starts: 3,
+            lm: LmOptions::default(),
+            sigma: 0.3,
+            range: f64::INFINITY,
+            restart_rms: 3.0,
+        }
+    }
+}
+
+/// Result for one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameResult {
+    /// Estimated state.
+    pub state: PoseState,
+    /// Final cost, `Σ r²` (uT²).
+    pub cost: f64,
+    /// RMS residual over the used components, uT.
+    pub rms: f64,
+    /// LM iterations summed over all starts run for this frame.
+    pub iterations: usize,
+    /// Termination of the chosen start.
+    pub termination: Termination,
+    /// Number of components used.
+    pub n_used: usize,
+    /// Whether multi-start was run for this frame.
+    pub multistart: bool,
+    /// Covariance in the tangent coordinates `[p (3), t (2), k?, b0 (3)?]`,
+    /// padded to 9×9 (unused rows/columns are zero).
+    pub covariance: SMatrix<f64, 9, 9>,
+}
+
+impl FrameResult {
+    /// Whether the solver converged.
+    pub fn converged(&self) -> bool {
+        self.termination.converged()
+    }
+
+    /// Covariance of `(x, y, z, mx, my, mz)`: the tangent covariance of the
+    /// axis mapped through its basis, `C6 = B C5 Bᵀ` (rank 5: no variance
+    /// along the axis itself).
+    pub fn covariance6(&self) -> SMatrix<f64, 6, 6> {
+        let (e1, e2) = tangent_basis(&self.state.axis);
+        let mut b = SMatrix::<f64, 6, 5>::zeros();
+        for i in 0..3 {
+            b[(i, i)] = 1.0;
+            b[(3 + i, 3)] = e1[i];
+            b[(3 + i, 4)] = e2[i];
+        }
+        let c5: SMatrix<f64, 5, 5> = self.covariance.fixed_view::<5, 5>(0, 0).into_owned();
+        b * c5 * b.transpose()
+    }
+}
+
+/// Validate and build the weights of a frame: NaN/inf readings and saturated
+/// components get weight 0.
+pub fn frame_weights(readings: &[Vector3<f64>], range: f64, weights: &mut [Vector3<f64>]) -> usize {
+    let mut used = 0;
+    for (w, b) in weights.iter_mut().zip(readings) {
+        for a in 0..3 {
+            let ok = b[a].is_finite() && b[a].abs() < range;
+            w[a] = if ok { 1.0 } else { 0.0 };
+            used += ok as usize;
+        }
+    }
+    used
+}
+
+fn run_lm<S: Source>(source: &S, frame: &Frame, x0: PoseState, opts: &LocalizeOptions) -> (PoseState, f64, usize, Termination, SMatrix<f64, 9, 9>) {
+    macro_rules! go {
+        ($p:literal) => {{
+            let pb = PoseProblem::new(source, frame, opts.unknowns);
+            let rep = solve::<_, $p>(&pb, x0, &opts.lm);
+            let mut cov = SMatrix::<f64, 9, 9>::zeros();
+            let inv = rep.jtj.try_inverse();
+            if let Some(inv) = inv {
+                cov.fixed_view_mut::<$p, $p>(0, 0).copy_from(&(inv * (opts.sigma * opts.sigma)));
+            } else {
+                cov.fill(f64::NAN);
+            }
+            (rep.x, rep.cost, rep.iterations, rep.termination, cov)
+        }};
+    }
+    match (opts.unknowns.strength, opts.unknowns.background) {
+        (false, false) => go!(5),
+        (true, false) => go!(6),
+        (false, true) => go!(8),
+        (true, true) => go!(9),
+    }
+}
+
+/// Normalise a solved state: a negative estimated strength is the same magnet
+/// with the axis flipped.
+fn canonical(mut s: PoseState) -> PoseState {
+    if s.strength < 0.0 {
+        s.strength = -s.strength;
+        s.axis = -s.axis;
+    }
+    s
+}
+
+/// Seeds for multi-start: at each grid point over the workspace, the moment
+/// vector (and background, if estimated) that best explains the frame is
+/// linear and solved in closed form; the `n` grid points with the lowest
+/// linear residual become seeds.
+pub fn grid_seeds(frame: &Frame, opts: &LocalizeOptions, out: &mut Vec<(f64, PoseState)>) {
+    out.clear();
+    let [lo, hi] = opts.workspace;
+    let lin = |i: usize, n: usize, a: f64, b: f64| if n <= 1 { 0.5 * (a + b) } else { a + (b - a) * i as f64 / (n - 1) as f64 };
+    for ix in 0..opts.grid[0] {
+        for iy in 0..opts.grid[1] {
+            for iz in 0..opts.grid[2] {
+                let c = Vector3::new(
+                    lin(ix, opts.grid[0], lo[0], hi[0]),
+                    lin(iy, opts.grid[1], lo[1], hi[1]),
+                    lin(iz, opts.grid[2], lo[2], hi[2]),
+                );
+                if let Some(seed) = linear_seed(frame, &c, opts) {
+                    out.push(seed);
+                }
+            }
+        }
+    }
+    out.sort_by(|a, b| a.0.total_cmp(&b.0));
+    out.truncate(opts.n_starts.max(1));
+}
+
+/// Linear least squares for the moment `m` (and background `b0`) at a fixed
+/// position `c`: minimise `Σ ‖W (G(sᵢ − c) m + b0 − Bᵢ)‖²`.
+fn linear_seed(frame: &Frame, c: &Vector3<f64>, opts: &LocalizeOptions) -> Option<(f64, PoseState)> {
+    let mut ata = SMatrix::<f64, 6, 6>::zeros();
+    let mut atb = SVector::<f64, 6>::zeros();
+    let fit_bg = opts.unknowns.background;
+    let mut rows: SMatrix<f64, 3, 6> = SMatrix::zeros();
+    let mut btb = 0.0;
+    for i in 0..frame.sensors.len() {
+        let w = frame.weights[i];
+        if w.iter().all(|&v| v == 0.0) {
+            continue;
+        }
+        let g: Matrix3<f64> = dipole_matrix(&(frame.sensors[i] - c));
+        let bb = -weighted_residual(&Vector3::zeros(), &frame.readings[i], &w);
+        for a in 0..3 {
+            for j in 0..3 {
+                rows[(a, j)] = g[(a, j)] * w[a];
+                rows[(a, 3 + j)] = if fit_bg && a == j { w[a] } else { 0.0 };
+            }
+        }
+        ata += rows.transpose() * rows;
+        atb += rows.transpose() * bb;
+        btb += bb.norm_squared();
+    }
+    let sol = if fit_bg {
+        ata.cholesky()?.solve(&atb)
+    } else {
+        let a3: Matrix3<f64> = ata.fixed_view::<3, 3>(0, 0).into_owned();
+        let b3: Vector3<f64> = atb.fixed_view::<3, 1>(0, 0).into_owned();
+        let m = a3.cholesky()?.solve(&b3);
+        SVector::<f64, 6>::new(m[0], m[1], m[2], 0.0, 0.0, 0.0)
+    };
+    // residual = bᵀb − 2 xᵀAᵀb + xᵀAᵀA x = bᵀb − xᵀAᵀb at the optimum
+    let res = btb - sol.dot(&atb);
+    let m = Vector3::new(sol[0], sol[1], sol[2]);
+    let mn = m.norm();
+    if !(mn.is_finite() && mn > 0.0) {
+        return None;
+    }
+    let strength = if opts.unknowns.strength { mn } else { opts.strength };
+    Some((
+        res,
+        PoseState {
+            position: *c,
+            axis: m / mn,
+            strength,
+            background: if fit_bg { Vector3::new(sol[3], sol[4], sol[5]) } else { Vector3::zeros() },
+        },
+    ))
+}
+
+fn finish(frame_used: usize, state: PoseState, cost: f64, iterations: usize, termination: Termination, cov: SMatrix<f64, 9, 9>, multistart: bool) -> FrameResult {
+    FrameResult {
+        state: canonical(state),
+        cost,
+        rms: (cost / frame_used.max(1) as f64).sqrt(),
+        iterations,
+        termination,
+        n_used: frame_used,
+        multistart,
+        covariance: cov,
+    }
+}
+
+/// Solve one frame from a given start (warm start).
+pub fn localize_from<S: Source>(source: &S, frame: &Frame, x0: PoseState, opts: &LocalizeOptions, used: usize) -> FrameResult {
+    let (x, cost, it, term, cov) = run_lm(source, frame, x0, opts);
+    finish(used, x, cost, it, term, cov, false)
+}
+
+/// Solve one frame with no prior: deterministic multi-start.
+pub fn localize_cold<S: Source>(source: &S, frame: &Frame, opts: &LocalizeOptions, used: usize, seeds: &mut Vec<(f64, PoseState)>) -> FrameResult {
+    grid_seeds(frame, opts, seeds);
+    let mut best: Option<FrameResult> = None;
+    let mut total_it = 0;
+    for &(_, s0) in seeds.iter() {
+        let r = localize_from(source, frame, s0, opts, used);
+        total_it += r.iterations;
+        let better = match &best {
+            None => true,
+            Some(b) => rank(&r) < rank(b),
+        };
+        if better {
+            best = Some(r);
+        }
+    }
+    let mut out = best.unwrap_or_else(|| nan_result(used));
+    out.iterations = total_it;
+    out.multistart = true;
+    out
+}
+
+/// Order candidates: converged and finite first, then by cost.
+fn rank(r: &FrameResult) -> (u8, f64) {
+    let c = if r.cost.is_finite() { r.cost } else { f64::INFINITY };
+    ((!r.cost.is_finite()) as u8, c)
+}
+
+fn nan_result(used: usize) -> FrameResult {
+    let nan3 = Vector3::repeat(f64::NAN);
+    FrameResult {
+        state: PoseState {
+            position: nan3,
+            axis: nan3,
+            strength: f64::NAN,
+            background: nan3,
+        },
+        cost: f64::NAN,
+        rms: f64::NAN,
+        iterations: 0,
+        termination: Termination::NonFiniteStart,
+        n_used: used,
+        multistart: true,
+        covariance: SMatrix::repeat(f64::NAN),
+    }
+}
+
+/// Inputs of a batch: `n` sensors, `t` frames.
+pub struct Batch<'a> {
+    /// Sensor centres, mm, length `n`.
+    pub sensors: &'a [Vector3<f64>],
+    /// Readings, uT, frame-major, length `t·n`.
+    pub readings: &'a [Vector3<f64>],
+}
+
+impl Batch<'_> {
+    /// Number of frames.
+    pub fn n_frames(&self) -> usize {
+        self.readings.len() / self.sensors.len().max(1)
+    }
+}
+
+/// Check a batch before solving: finite positions, enough finite readings.
+pub fn validate(batch: &Batch, opts: &LocalizeOptions) -> Result<()> {
+    let n = batch.sensors.len();
+    if n == 0 {
+        return Err(Error::Empty { arg: "sensor_positions" });
+    }
+    if batch.readings.is_empty() {
+        return Err(Error::Empty { arg: "readings" });
+    }
+    if batch.readings.len() % n != 0 {
+        return Err(Error::Shape {
+            arg: "readings",
+            expected: format!("(T, {n}, 3)"),
+            got: format!("{} vectors", batch.readings.len()),
+        });
+    }
+    for (i, s) in batch.sensors.iter().enumerate() {
+        if s.iter().any(|v| !v.is_finite()) {
+            return Err(Error::NonFinite {
+                arg: "sensor_positions",
+                what: "sensor positions",
+                index: i,
+            });
+        }
+    }
+    if !(opts.strength.is_finite() && opts.strength > 0.0) {
+        return Err(Error::Invalid {
+            arg: "strength",
+            message: format!("must be finite and > 0, got {}", opts.strength),
+        });
+    }
+    if !(opts.sigma.is_finite() && opts.sigma > 0.0) {
+        return Err(Error::Invalid {
+            arg: "sigma_uT",
+            message: format!("must be finite and > 0, got {}", opts.sigma),
+        });
+    }
+    let [lo, hi] = opts.workspace;
+    if (0..3).any(|a| !(lo[a].is_finite() && hi[a].is_finite() && lo[a] <= hi[a])) {
+        return Err(Error::Invalid {
+            arg: "workspace",
+            message: "needs finite min <= max on every axis".into(),
+        });
+    }
+    if opts.grid.iter().any(|&g| g == 0) {
+        return Err(Error::Invalid {
+            arg: "grid",
+            message: "every grid size must be >= 1".into(),
+        });
+    }
+    let unknowns = opts.unknowns.dim();
+    for (t, fr) in batch.readings.chunks(n).enumerate() {
+        let finite = fr
+            .iter()
+            .map(|b| b.iter().filter(|v| v.is_finite() && v.abs() < opts.range).count())
+            .sum::<usize>();
+        if finite < unknowns {
+            return Err(Error::TooFewReadings { frame: t, finite, unknowns });
+        }
+    }
+    Ok(())
+}
+
+/// Localise a batch of frames.
+///
+/// * `init`: a start for the first frame (tracking) or for every frame
+///   (`init.len() == t`, independent warm starts); `None`: multi-start.
+/// * `track`: warm-start each frame from the previous solution, falling back
+///   to multi-start when the residual is abnormal. Long tracked batches are
+///   split into as many contiguous chunks as there are threads; each chunk
+///   head after the first starts with multi-start.
+pub fn localize_batch<S: Source>(source: &S, batch: &Batch, init: Option<&[PoseState]>, track: bool, opts: &LocalizeOptions) -> Result<Vec<FrameResult>> {
+    validate(batch, opts)?;
+    let n = batch.sensors.len();
+    let t = batch.n_frames();
+    if let Some(i) = init {
+        if !(i.len() == 1 || i.len() == t) {
+            return Err(Error::Shape {
+                arg: "init",
+                expected: format!("(6,) or ({t}, 6)"),
+                got: format!("{} poses", i.len()),
+            });
+        }
+    }
+    let solve_frame = |k: usize, prev: Option<(PoseState, f64)>, seeds: &mut Vec<(f64, PoseState)>, weights: &mut Vec<Vector3<f64>>| -> FrameResult {
+        let readings = &batch.readings[k * n..(k + 1) * n];
+        weights.resize(n, Vector3::zeros());
+        let used = frame_weights(readings, opts.range, weights);
+        let frame = Frame {
+            sensors: batch.sensors,
+            readings,
+            weights,
+        };
+        let start = match (init, prev) {
+            (Some(i), _) if i.len() == t => Some((i[k], None)),
+            (_, Some((p, rms))) => Some((p, Some(rms))),
+            (Some(i), None) if k == 0 => Some((i[0], None)),
+            _ => None,
+        };
+        match start {
+            None => localize_cold(source, &frame, opts, used, seeds),
+            Some((x0, prev_rms)) => {
+                let mut x0 = x0;
+                if !opts.unknowns.strength {
+                    x0.strength = opts.strength;
+                }
+                let warm = localize_from(source, &frame, x0, opts, used);
+                let limit = opts.restart_rms.max(3.0 * prev_rms.unwrap_or(0.0));
+                if warm.converged() && warm.rms <= limit {
+                    warm
+                } else {
+                    let mut cold = localize_cold(source, &frame, opts, used, seeds);
+                    cold.iterations += warm.iterations;
+                    if rank(&warm) < rank(&cold) {
+                        let mut w = warm;
+                        w.iterations = cold.iterations;
+                        w.multistart = true;
+                        w
+                    } else {
+                        cold
+                    }
+                }
+            }
+        }
+    };
+    let run_chunk = |range: std::ops::Range<usize>| -> Vec<FrameResult> {
+        let mut seeds = Vec::with_capacity(64);
+        let mut weights = Vec::with_capacity(n);
+        let mut out = Vec::with_capacity(range.len());
+        let mut prev: Option<(PoseState, f64)> = None;
+        for k in range {
+            let r = solve_frame(k, if track { prev } else { None }, &mut seeds, &mut weights);
+            prev = if r.cost.is_finite() { Some((r.state, r.rms)) } else { None };
+            out.push(r);
+        }
+        out
+    };
+    if track && init.map(|i| i.len() != t).unwrap_or(true) {
+        let threads = rayon::current_num_threads().max(1);
+        let chunk = t.div_ceil(threads).max(256);
+        let chunks: Vec<_> = (0..t).step_by(chunk).map(|s| s..(s + chunk).min(t)).collect();
+        let parts: Vec<Vec<FrameResult>> = chunks.into_par_iter().map(run_chunk).collect();
+        Ok(parts.into_iter().flatten().collect())
+    } else {
+        Ok((0..t)
+            .into_par_iter()
+            .map_init(
+                || (Vec::with_capacity(64), Vec::with_capacity(n)),
+                |(seeds, weights), k| solve_frame(k, None, seeds, weights),
+            )
+            .collect())
+    }
+}
