@@ -13,3 +13,6 @@ pub use error::{Error, Result};
 pub mod fields;
 pub mod localize;
 pub mod solver;
+
+#[cfg(feature = "python")]
+mod bindings;

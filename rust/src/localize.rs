@@ -200,7 +200,8 @@ pub struct LocalizeOptions {
     pub sigma: f64,
     /// Readings with `|B| >= range` are treated as saturated (dropped); `inf` keeps all.
     pub range: f64,
-    /// Tracking: a warm-started frame whose RMS residual exceeds
+    /// Multi-start stops at the first converged start with an RMS residual
+    /// at most this (uT). Tracking: a warm-started frame whose RMS residual exceeds
     /// `max(restart_rms, 3 × previous RMS)` (or which failed) is retried with multi-start.
     pub restart_rms: f64,
 }
@@ -423,6 +424,11 @@ pub fn localize_cold<S: Source>(source: &S, frame: &Frame, opts: &LocalizeOption
         };
         if better {
             best = Some(r);
+        }
+        // A converged start that explains the frame to the expected residual
+        // level ends the search (deterministic: seeds are tried in order).
+        if r.converged() && r.rms <= opts.restart_rms {
+            break;
         }
     }
     let mut out = best.unwrap_or_else(|| nan_result(used));

@@ -1,0 +1,53 @@
+"""magrs: track a permanent magnet with a magnetometer array.
+
+A Rust core (``magrs._core``: dipole field, hand-written Levenberg–Marquardt,
+multi-start and tracking, batches in parallel) behind a typed Python API::
+
+    import magrs
+    rig = magrs.Rig.default()                      # the seed paper's 5x5 rig
+    B = magrs.simulate(rig, poses, noise=True)     # (T, 25, 3) uT
+    res = magrs.localize(B, rig, track=True)       # res.pose (T, 6), res.covariance ...
+
+Units: mm, uT, s. Poses are (T, 6): centre x, y, z in mm and the unit axis of
+the north pole. Every bad-input error is a :class:`MagrsError` (a ``ValueError``).
+"""
+
+from __future__ import annotations
+
+from ._core import __version__
+from .errors import FormatError, MagrsError
+from .io import (
+    PoseEstimates,
+    Recording,
+    RecordingWriter,
+    read_poses,
+    read_recording,
+    write_poses,
+    write_recording,
+)
+from .localization import TERMINATIONS, Localization, localize, pose_errors
+from .rig import Magnet, Rig, SensorModel, Workspace
+from .simulation import MODELS, simulate
+
+__all__ = [
+    "MODELS",
+    "TERMINATIONS",
+    "FormatError",
+    "Localization",
+    "MagrsError",
+    "Magnet",
+    "PoseEstimates",
+    "Recording",
+    "RecordingWriter",
+    "Rig",
+    "SensorModel",
+    "Workspace",
+    "__version__",
+    "localize",
+    "pose_errors",
+    "read_poses",
+    "read_recording",
+    "simulate",
+    "write_poses",
+    "write_recording",
+]

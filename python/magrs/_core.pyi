@@ -1,0 +1,45 @@
+# Hand-written stubs of the compiled core; checked against the module by
+# `python -m mypy.stubtest magrs._core` in CI.
+from typing import Optional
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+class MagrsError(ValueError): ...
+
+def dipole_field_batch(
+    sensor_positions: npt.NDArray[np.float64],
+    poses: npt.NDArray[np.float64],
+    *,
+    strength: float,
+) -> npt.NDArray[np.float64]:
+    """Point-dipole field (T, N, 3) uT at sensors (N, 3) mm for poses (T, 6); strength in uT·mm³."""
+
+def localize(
+    sensor_positions: npt.NDArray[np.float64],
+    readings: npt.NDArray[np.float64],
+    *,
+    strength: float,
+    model: str = "dipole",
+    init: Optional[npt.NDArray[np.float64]] = None,
+    track: bool = False,
+    fit_strength: bool = False,
+    fit_background: bool = False,
+    sigma_uT: float = 0.3,
+    range_uT: float = ...,
+    workspace: Optional[npt.NDArray[np.float64]] = None,
+    grid: tuple[int, int, int] = (5, 5, 3),
+    n_starts: int = 3,
+    max_iterations: int = 100,
+    ftol: float = 1e-12,
+    xtol: float = 1e-10,
+    gtol: float = 1e-10,
+    restart_rms_uT: float = 3.0,
+    threads: Optional[int] = None,
+) -> dict[str, npt.NDArray[np.generic]]:
+    """Localise frames (T, N, 3); returns a dict of per-frame arrays."""
+
+def termination_names() -> list[str]: ...
+def num_threads() -> int: ...

@@ -1,0 +1,478 @@
+"""Files: the recording (FORMAT.md section 1) and pose estimates (section 4).
+
+Both are HDF5. Readers validate everything the format asks for and raise a
+:class:`~magrs.errors.FormatError` (a ``ValueError``) naming the missing or
+malformed item. :class:`RecordingWriter` appends frames to chunked,
+compressed, resizable datasets and flushes as it goes, so a recording stays
+valid (holding every frame appended) when the writer is interrupted.
+
+Extensions beyond v1 (optional, ignored by v1 readers): ``/array`` attrs
+``noise_uT`` and ``grid_shape``; ``/workspace`` attrs ``min_mm``, ``max_mm``;
+``/magnet`` attr ``moment_Am2`` (a point-dipole magnet's moment).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional, Union
+
+import h5py
+import numpy as np
+
+from .errors import FormatError
+from .rig import Magnet, Rig, SensorModel, Workspace
+
+PathLike = Union[str, Path]
+
+RECORDING_FORMAT = "magrs-recording"
+POSES_FORMAT = "magrs-poses"
+VERSION = 1
+
+
+@dataclass
+class Recording:
+    """A recording in memory (T frames, N sensors).
+
+    Attributes
+    ----------
+    rig : Rig
+    t : ndarray, shape (T,)
+        Frame times, s.
+    B : ndarray, shape (T, N, 3)
+        Readings, uT, NaN where missing.
+    pose : ndarray, shape (T, 6), optional
+        Reference poses (NaN rows where unknown).
+    config : ndarray of int64, shape (T,), optional
+        Static configuration id of each frame.
+    background : ndarray, shape (K, N, 3), optional
+        Readings with the magnet removed.
+    source : str
+        ``"simulated"`` or ``"measured"``.
+    description : str
+    """
+
+    rig: Rig
+    t: np.ndarray
+    B: np.ndarray
+    pose: Optional[np.ndarray] = None
+    config: Optional[np.ndarray] = None
+    background: Optional[np.ndarray] = None
+    source: str = "simulated"
+    description: str = ""
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.B.shape[0])
+
+    @property
+    def saturated(self) -> np.ndarray:
+        """(T, N, 3) bool: readings at or beyond ±range_uT."""
+        return np.abs(np.nan_to_num(self.B, nan=0.0)) >= self.rig.sensor.range_uT
+
+    def __post_init__(self) -> None:
+        _check_frames(self.rig.n_sensors, self.t, self.B, self.pose, self.config, self.background, "recording")
+        if self.source not in ("simulated", "measured"):
+            raise FormatError(f"source: must be 'simulated' or 'measured', got {self.source!r}")
+
+
+def _check_frames(
+    n: int,
+    t: np.ndarray,
+    b: np.ndarray,
+    pose: Optional[np.ndarray],
+    config: Optional[np.ndarray],
+    background: Optional[np.ndarray],
+    where: str,
+) -> None:
+    if b.ndim != 3 or b.shape[1:] != (n, 3):
+        raise FormatError(f"{where}: /frames/B has shape {b.shape}, expected (T, {n}, 3) for {n} sensors")
+    nt = b.shape[0]
+    if t.shape != (nt,):
+        raise FormatError(f"{where}: /frames/t has shape {t.shape}, expected ({nt},) like /frames/B")
+    if not np.all(np.isfinite(t)):
+        raise FormatError(f"{where}: /frames/t holds non-finite times")
+    if np.any(np.isinf(b)):
+        raise FormatError(f"{where}: /frames/B holds infinite readings (NaN means no reading)")
+    if pose is not None:
+        if pose.shape != (nt, 6):
+            raise FormatError(f"{where}: /frames/pose has shape {pose.shape}, expected ({nt}, 6)")
+        known = ~np.any(np.isnan(pose), axis=1)
+        if np.any(np.isinf(pose)):
+            raise FormatError(f"{where}: /frames/pose holds infinite values")
+        norms = np.linalg.norm(pose[known, 3:], axis=1)
+        if norms.size and np.any(np.abs(norms - 1.0) > 1e-3):
+            i = int(np.flatnonzero(known)[np.argmax(np.abs(norms - 1.0))])
+            raise FormatError(f"{where}: /frames/pose row {i} has an axis of norm {norms.max():.4g}, expected a unit vector")
+    if config is not None and config.shape != (nt,):
+        raise FormatError(f"{where}: /frames/config has shape {config.shape}, expected ({nt},)")
+    if background is not None and (background.ndim != 3 or background.shape[1:] != (n, 3)):
+        raise FormatError(f"{where}: /background/B has shape {background.shape}, expected (K, {n}, 3)")
+
+
+# --------------------------------------------------------------------- rig I/O
+def _write_rig(f: h5py.File, rig: Rig) -> None:
+    arr = f.require_group("array")
+    if "positions" not in arr:
+        arr.create_dataset("positions", data=rig.sensor_positions)
+    arr.attrs["sensor_model"] = rig.sensor.name
+    arr.attrs["range_uT"] = float(rig.sensor.range_uT)
+    arr.attrs["lsb_uT"] = float(rig.sensor.lsb_uT)
+    arr.attrs["noise_uT"] = float(rig.sensor.noise_uT)
+    if rig.grid_shape is not None:
+        arr.attrs["grid_shape"] = np.asarray(rig.grid_shape, dtype=np.int64)
+    mag = f.require_group("magnet")
+    m = rig.magnet
+    mag.attrs["shape"] = m.shape
+    mag.attrs["inner_radius_mm"] = float(m.inner_radius_mm if m.shape == "ring" else 0.0)
+    mag.attrs["outer_radius_mm"] = float(m.outer_radius_mm)
+    mag.attrs["length_mm"] = float(m.length_mm)
+    mag.attrs["remanence_T"] = float(m.remanence_T)
+    if m.moment_Am2 is not None:
+        mag.attrs["moment_Am2"] = float(m.moment_Am2)
+    ws = f.require_group("workspace")
+    ws.attrs["min_mm"] = np.asarray(rig.workspace.min_mm, dtype=np.float64)
+    ws.attrs["max_mm"] = np.asarray(rig.workspace.max_mm, dtype=np.float64)
+
+
+def _attr(node: Any, key: str, where: str, kind: type = float) -> Any:
+    if key not in node.attrs:
+        raise FormatError(f"{where}: missing attribute {node.name} attrs {key!r}")
+    v = node.attrs[key]
+    if isinstance(v, bytes):
+        v = v.decode()
+    try:
+        if kind is float:
+            out = float(v)
+            if not math.isfinite(out):
+                raise ValueError("not finite")
+            return out
+        if kind is str:
+            if not isinstance(v, str):
+                raise ValueError(f"not a string ({type(v).__name__})")
+            return v
+        return kind(v)
+    except (TypeError, ValueError) as e:
+        raise FormatError(f"{where}: attribute {node.name} attrs {key!r} is malformed ({e})") from None
+
+
+def _read_rig(f: h5py.File, where: str) -> Rig:
+    if "array" not in f or "positions" not in f["array"]:
+        raise FormatError(f"{where}: missing dataset /array/positions")
+    pos = f["array/positions"]
+    if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] == 0:
+        raise FormatError(f"{where}: /array/positions has shape {pos.shape}, expected (N, 3)")
+    positions = np.asarray(pos[...], dtype=np.float64)
+    if not np.all(np.isfinite(positions)):
+        i = int(np.flatnonzero(~np.all(np.isfinite(positions), axis=1))[0])
+        raise FormatError(f"{where}: /array/positions holds a non-finite position (sensor {i})")
+    arr = f["array"]
+    sensor = SensorModel(
+        name=_attr(arr, "sensor_model", where, str),
+        range_uT=_attr(arr, "range_uT", where),
+        lsb_uT=_attr(arr, "lsb_uT", where),
+        noise_uT=float(arr.attrs.get("noise_uT", 0.3)),
+    )
+    if "magnet" not in f:
+        raise FormatError(f"{where}: missing group /magnet")
+    mg = f["magnet"]
+    shape = _attr(mg, "shape", where, str)
+    if shape not in ("dipole", "sphere", "cylinder", "ring"):
+        raise FormatError(f"{where}: /magnet attrs 'shape' is {shape!r}, expected dipole, sphere, cylinder or ring")
+    magnet = Magnet(
+        shape=shape,
+        inner_radius_mm=_attr(mg, "inner_radius_mm", where),
+        outer_radius_mm=_attr(mg, "outer_radius_mm", where),
+        length_mm=_attr(mg, "length_mm", where),
+        remanence_T=_attr(mg, "remanence_T", where),
+        moment_Am2=float(mg.attrs["moment_Am2"]) if "moment_Am2" in mg.attrs else None,
+    )
+    ws = Workspace()
+    if "workspace" in f:
+        w = f["workspace"].attrs
+        ws = Workspace(
+            min_mm=tuple(float(v) for v in w.get("min_mm", ws.min_mm)),  # type: ignore[arg-type]
+            max_mm=tuple(float(v) for v in w.get("max_mm", ws.max_mm)),  # type: ignore[arg-type]
+        )
+    grid = arr.attrs.get("grid_shape")
+    try:
+        return Rig(
+            sensor_positions=positions,
+            sensor=sensor,
+            magnet=magnet,
+            workspace=ws,
+            grid_shape=None if grid is None else (int(grid[0]), int(grid[1])),
+            name=str(f.attrs.get("rig_name", "from-file")),
+        )
+    except FormatError:
+        raise
+    except ValueError as e:
+        raise FormatError(f"{where}: invalid rig ({e})") from None
+
+
+def _check_header(f: h5py.File, fmt: str, where: str) -> None:
+    got = f.attrs.get("format")
+    if isinstance(got, bytes):
+        got = got.decode()
+    if got is None:
+        raise FormatError(f"{where}: missing root attribute 'format' (expected {fmt!r})")
+    if got != fmt:
+        raise FormatError(f"{where}: root attribute 'format' is {got!r}, expected {fmt!r}")
+    ver = f.attrs.get("version")
+    if ver is None:
+        raise FormatError(f"{where}: missing root attribute 'version'")
+    try:
+        v = int(ver)
+    except (TypeError, ValueError):
+        raise FormatError(f"{where}: root attribute 'version' is {ver!r}, expected an integer") from None
+    if v != VERSION:
+        raise FormatError(f"{where}: unsupported version {v} (this magrs reads version {VERSION})")
+
+
+def _open(path: PathLike, mode: str, where: str) -> h5py.File:
+    try:
+        return h5py.File(path, mode)
+    except FileNotFoundError:
+        raise FormatError(f"{where}: no such file") from None
+    except OSError as e:
+        raise FormatError(f"{where}: not a readable HDF5 file ({e})") from None
+
+
+# ----------------------------------------------------------------- recordings
+def read_recording(path: PathLike) -> Recording:
+    """Read and validate a recording (FORMAT.md section 1)."""
+    where = str(path)
+    with _open(path, "r", where) as f:
+        _check_header(f, RECORDING_FORMAT, where)
+        source = f.attrs.get("source")
+        if isinstance(source, bytes):
+            source = source.decode()
+        if source not in ("simulated", "measured"):
+            raise FormatError(f"{where}: root attribute 'source' is {source!r}, expected 'simulated' or 'measured'")
+        rig = _read_rig(f, where)
+        for name in ("frames/t", "frames/B"):
+            if name not in f:
+                raise FormatError(f"{where}: missing dataset /{name}")
+        t = np.asarray(f["frames/t"][...], dtype=np.float64)
+        b = np.asarray(f["frames/B"][...], dtype=np.float64)
+        pose = np.asarray(f["frames/pose"][...], dtype=np.float64) if "frames/pose" in f else None
+        config = np.asarray(f["frames/config"][...], dtype=np.int64) if "frames/config" in f else None
+        bg = np.asarray(f["background/B"][...], dtype=np.float64) if "background/B" in f else None
+        desc = f.attrs.get("description", "")
+        if isinstance(desc, bytes):
+            desc = desc.decode()
+        _check_frames(rig.n_sensors, t, b, pose, config, bg, where)
+        return Recording(rig=rig, t=t, B=b, pose=pose, config=config, background=bg, source=source, description=str(desc))
+
+
+def write_recording(path: PathLike, rec: Recording) -> None:
+    """Write a whole recording (FORMAT.md section 1)."""
+    with RecordingWriter(
+        path,
+        rec.rig,
+        source=rec.source,
+        description=rec.description,
+        with_pose=rec.pose is not None,
+        with_config=rec.config is not None,
+    ) as w:
+        w.append(rec.t, rec.B, pose=rec.pose, config=rec.config)
+        if rec.background is not None:
+            w.write_background(rec.background)
+
+
+class RecordingWriter:
+    """Append frames to a recording file as they arrive.
+
+    Datasets are chunked, gzip-compressed and resizable along T; the file is
+    flushed after every :meth:`append` (or every ``flush_every`` frames), so
+    an interrupted writer leaves a valid file holding every frame appended.
+
+    Examples
+    --------
+    >>> with RecordingWriter("rec.h5", Rig.default(), source="measured") as w:  # doctest: +SKIP
+    ...     w.append(t, B)  # t: (k,), B: (k, N, 3)
+    """
+
+    def __init__(
+        self,
+        path: PathLike,
+        rig: Rig,
+        *,
+        source: str = "measured",
+        description: str = "",
+        with_pose: bool = False,
+        with_config: bool = False,
+        chunk_frames: int = 256,
+        flush_every: int = 1,
+    ) -> None:
+        if source not in ("simulated", "measured"):
+            raise FormatError(f"source: must be 'simulated' or 'measured', got {source!r}")
+        self.rig = rig
+        self.n = rig.n_sensors
+        self.count = 0
+        self._since_flush = 0
+        self._flush_every = max(1, int(flush_every))
+        self.path = Path(path)
+        self._f: Optional[h5py.File] = h5py.File(self.path, "w")
+        f = self._f
+        f.attrs["format"] = RECORDING_FORMAT
+        f.attrs["version"] = VERSION
+        f.attrs["source"] = source
+        f.attrs["description"] = description
+        f.attrs["rig_name"] = rig.name
+        _write_rig(f, rig)
+        fr = f.create_group("frames")
+        c = max(1, int(chunk_frames))
+        kw: dict[str, Any] = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+        self._t = fr.create_dataset("t", shape=(0,), maxshape=(None,), chunks=(c,), dtype="f8", **kw)
+        self._b = fr.create_dataset("B", shape=(0, self.n, 3), maxshape=(None, self.n, 3), chunks=(c, self.n, 3), dtype="f8", **kw)
+        self._pose = (
+            fr.create_dataset("pose", shape=(0, 6), maxshape=(None, 6), chunks=(c, 6), dtype="f8", **kw) if with_pose else None
+        )
+        self._config = (
+            fr.create_dataset("config", shape=(0,), maxshape=(None,), chunks=(c,), dtype="i8", **kw) if with_config else None
+        )
+        f.flush()
+
+    def append(self, t: Any, B: Any, *, pose: Any = None, config: Any = None) -> None:
+        """Append k frames: ``t`` (k,) s, ``B`` (k, N, 3) uT (or one frame: scalar t, (N, 3) B)."""
+        if self._f is None:
+            raise FormatError(f"{self.path}: writer is closed")
+        tt = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        bb = np.asarray(B, dtype=np.float64)
+        if bb.ndim == 2:
+            bb = bb[None]
+        k = tt.shape[0]
+        if bb.shape != (k, self.n, 3):
+            raise FormatError(f"B: expected shape ({k}, {self.n}, 3), got {bb.shape}")
+        if not np.all(np.isfinite(tt)):
+            raise FormatError("t: frame times must be finite")
+        if np.any(np.isinf(bb)):
+            raise FormatError("B: infinite readings (use NaN for no reading)")
+        n0 = self.count
+        if self._pose is not None:
+            pp = np.full((k, 6), np.nan) if pose is None else np.asarray(pose, dtype=np.float64).reshape(k, 6)
+            self._pose.resize(n0 + k, axis=0)
+            self._pose[n0:] = pp
+        elif pose is not None:
+            raise FormatError("pose: this writer was opened without reference poses (with_pose=False)")
+        if self._config is not None:
+            cc = np.full(k, -1, dtype=np.int64) if config is None else np.asarray(config, dtype=np.int64).reshape(k)
+            self._config.resize(n0 + k, axis=0)
+            self._config[n0:] = cc
+        elif config is not None:
+            raise FormatError("config: this writer was opened without configuration ids (with_config=False)")
+        self._b.resize(n0 + k, axis=0)
+        self._b[n0:] = bb
+        # t last: a reader sizes the recording by the datasets, which agree once t is written
+        self._t.resize(n0 + k, axis=0)
+        self._t[n0:] = tt
+        self.count = n0 + k
+        self._since_flush += k
+        if self._since_flush >= self._flush_every:
+            self.flush()
+
+    def write_background(self, background: Any) -> None:
+        """Write ``/background/B`` (K, N, 3): readings with the magnet removed."""
+        if self._f is None:
+            raise FormatError(f"{self.path}: writer is closed")
+        bg = np.asarray(background, dtype=np.float64)
+        if bg.ndim != 3 or bg.shape[1:] != (self.n, 3):
+            raise FormatError(f"background: expected shape (K, {self.n}, 3), got {bg.shape}")
+        g = self._f.require_group("background")
+        if "B" in g:
+            del g["B"]
+        g.create_dataset("B", data=bg, compression="gzip")
+        self.flush()
+
+    def flush(self) -> None:
+        if self._f is not None:
+            self._f.flush()
+            self._since_flush = 0
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.flush()
+            self._f.close()
+            self._f = None
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------- poses
+@dataclass
+class PoseEstimates:
+    """Pose estimates in memory (FORMAT.md section 4)."""
+
+    pose: np.ndarray
+    residual_uT: np.ndarray
+    converged: np.ndarray
+    covariance: Optional[np.ndarray] = None
+    model: str = ""
+
+
+def write_poses(
+    path: PathLike,
+    pose: Any,
+    residual_uT: Any,
+    converged: Any,
+    *,
+    covariance: Any = None,
+    model: str = "dipole",
+) -> None:
+    """Write pose estimates (FORMAT.md section 4); NaN rows where no solution."""
+    p = np.asarray(pose, dtype=np.float64)
+    t = p.shape[0] if p.ndim == 2 else -1
+    if p.ndim != 2 or p.shape[1] != 6:
+        raise FormatError(f"pose: expected shape (T, 6), got {p.shape}")
+    r = np.asarray(residual_uT, dtype=np.float64)
+    c = np.asarray(converged, dtype=bool)
+    if r.shape != (t,) or c.shape != (t,):
+        raise FormatError(f"residual_uT and converged: expected shape ({t},), got {r.shape} and {c.shape}")
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = POSES_FORMAT
+        f.attrs["version"] = VERSION
+        f.attrs["model"] = model
+        g = f.create_group("estimates")
+        g.create_dataset("pose", data=p)
+        g.create_dataset("residual_uT", data=r)
+        g.create_dataset("converged", data=c)
+        if covariance is not None:
+            cov = np.asarray(covariance, dtype=np.float64)
+            if cov.shape != (t, 6, 6):
+                raise FormatError(f"covariance: expected shape ({t}, 6, 6), got {cov.shape}")
+            g.create_dataset("covariance", data=cov)
+
+
+def read_poses(path: PathLike) -> PoseEstimates:
+    """Read and validate pose estimates (FORMAT.md section 4)."""
+    where = str(path)
+    with _open(path, "r", where) as f:
+        _check_header(f, POSES_FORMAT, where)
+        for name in ("estimates/pose", "estimates/residual_uT", "estimates/converged"):
+            if name not in f:
+                raise FormatError(f"{where}: missing dataset /{name}")
+        p = np.asarray(f["estimates/pose"][...], dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 6:
+            raise FormatError(f"{where}: /estimates/pose has shape {p.shape}, expected (T, 6)")
+        t = p.shape[0]
+        r = np.asarray(f["estimates/residual_uT"][...], dtype=np.float64)
+        c = np.asarray(f["estimates/converged"][...], dtype=bool)
+        if r.shape != (t,):
+            raise FormatError(f"{where}: /estimates/residual_uT has shape {r.shape}, expected ({t},)")
+        if c.shape != (t,):
+            raise FormatError(f"{where}: /estimates/converged has shape {c.shape}, expected ({t},)")
+        cov = None
+        if "estimates/covariance" in f:
+            cov = np.asarray(f["estimates/covariance"][...], dtype=np.float64)
+            if cov.shape != (t, 6, 6):
+                raise FormatError(f"{where}: /estimates/covariance has shape {cov.shape}, expected ({t}, 6, 6)")
+        model = f.attrs.get("model", "")
+        if isinstance(model, bytes):
+            model = model.decode()
+        return PoseEstimates(pose=p, residual_uT=r, converged=c, covariance=cov, model=str(model))

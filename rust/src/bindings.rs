@@ -1,0 +1,286 @@
+//! Python bindings (`magrs._core`), compiled only with the `python` feature.
+//!
+//! Thin wrappers: arrays in as `PyReadonlyArray` views (any strides), checked
+//! for shape, handed to the pure kernels with the GIL released, results back
+//! as new NumPy arrays. Every core error becomes `magrs.MagrsError` (a
+//! `ValueError`); a panic inside the core is caught and reported the same
+//! way, never as `PanicException`.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+
+use nalgebra::Vector3;
+use numpy::ndarray::{Array1, Array2, Array3, ArrayView2, ArrayView3};
+use numpy::{IntoPyArray, PyReadonlyArray2, PyReadonlyArray3};
+use pyo3::create_exception;
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::error::Error;
+use crate::fields::{dipole_field, Dipole};
+use crate::localize::{localize_batch, Batch, LocalizeOptions, PoseState, Unknowns};
+use crate::solver::{LmOptions, Termination};
+
+create_exception!(
+    _core,
+    MagrsError,
+    PyValueError,
+    "Invalid input or a failure of the magrs core (a ValueError)."
+);
+
+impl From<Error> for PyErr {
+    fn from(e: Error) -> PyErr {
+        MagrsError::new_err(e.to_string())
+    }
+}
+
+/// Run `f`, turning a panic into a `MagrsError`.
+fn guarded<T>(what: &str, f: impl FnOnce() -> Result<T, Error>) -> PyResult<T> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(r) => r.map_err(PyErr::from),
+        Err(_) => Err(MagrsError::new_err(format!("internal error in {what} (please report)"))),
+    }
+}
+
+fn vectors2(arg: &'static str, a: &ArrayView2<f64>) -> Result<Vec<Vector3<f64>>, Error> {
+    if a.ncols() != 3 {
+        return Err(Error::Shape {
+            arg,
+            expected: "(N, 3)".into(),
+            got: format!("{:?}", a.shape()),
+        });
+    }
+    Ok(a.rows().into_iter().map(|r| Vector3::new(r[0], r[1], r[2])).collect())
+}
+
+fn vectors3(arg: &'static str, a: &ArrayView3<f64>, n: usize) -> Result<Vec<Vector3<f64>>, Error> {
+    let sh = a.shape();
+    if sh[1] != n || sh[2] != 3 {
+        return Err(Error::Shape {
+            arg,
+            expected: format!("(T, {n}, 3)"),
+            got: format!("{sh:?}"),
+        });
+    }
+    let mut out = Vec::with_capacity(sh[0] * n);
+    for t in 0..sh[0] {
+        for i in 0..n {
+            out.push(Vector3::new(a[[t, i, 0]], a[[t, i, 1]], a[[t, i, 2]]));
+        }
+    }
+    Ok(out)
+}
+
+fn poses(arg: &'static str, a: &ArrayView2<f64>, strength: f64) -> Result<Vec<PoseState>, Error> {
+    if a.ncols() != 6 {
+        return Err(Error::Shape {
+            arg,
+            expected: "(T, 6)".into(),
+            got: format!("{:?}", a.shape()),
+        });
+    }
+    a.rows()
+        .into_iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let axis = Vector3::new(r[3], r[4], r[5]);
+            let n = axis.norm();
+            if r.iter().any(|v| !v.is_finite()) || n == 0.0 {
+                return Err(Error::NonFinite {
+                    arg,
+                    what: "poses (with a non-zero axis)",
+                    index: i,
+                });
+            }
+            Ok(PoseState {
+                position: Vector3::new(r[0], r[1], r[2]),
+                axis: axis / n,
+                strength,
+                background: Vector3::zeros(),
+            })
+        })
+        .collect()
+}
+
+/// Point-dipole field at every sensor for every pose.
+#[pyfunction]
+#[pyo3(signature = (sensor_positions, poses, *, strength))]
+fn dipole_field_batch<'py>(
+    py: Python<'py>,
+    sensor_positions: PyReadonlyArray2<'py, f64>,
+    poses: PyReadonlyArray2<'py, f64>,
+    strength: f64,
+) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
+    let s = vectors2("sensor_positions", &sensor_positions.as_array())?;
+    let p = self::poses("poses", &poses.as_array(), strength)?;
+    let n = s.len();
+    let t = p.len();
+    let out = py.allow_threads(|| {
+        guarded("dipole_field", || {
+            use rayon::prelude::*;
+            let mut out = vec![0.0; t * n * 3];
+            out.par_chunks_mut(n * 3).zip(p.par_iter()).for_each(|(o, ps)| {
+                for (i, sp) in s.iter().enumerate() {
+                    let b = dipole_field(&(sp - ps.position), &ps.axis, ps.strength);
+                    o[3 * i..3 * i + 3].copy_from_slice(b.as_slice());
+                }
+            });
+            Ok(out)
+        })
+    })?;
+    let arr = Array3::from_shape_vec((t, n, 3), out).map_err(|e| MagrsError::new_err(e.to_string()))?;
+    Ok(arr.into_pyarray(py))
+}
+
+/// Names of the solver's termination reasons, indexed by their codes.
+#[pyfunction]
+fn termination_names() -> Vec<&'static str> {
+    Termination::ALL.iter().map(|t| t.as_str()).collect()
+}
+
+/// Localise a batch of frames (see `magrs.localize` for the documentation).
+#[pyfunction]
+#[pyo3(signature = (
+    sensor_positions, readings, *, strength, model = "dipole", init = None, track = false,
+    fit_strength = false, fit_background = false, sigma_uT = 0.3, range_uT = f64::INFINITY,
+    workspace = None, grid = (5, 5, 3), n_starts = 3, max_iterations = 100,
+    ftol = 1e-12, xtol = 1e-10, gtol = 1e-10, restart_rms_uT = 3.0, threads = None
+))]
+fn localize<'py>(
+    py: Python<'py>,
+    sensor_positions: PyReadonlyArray2<'py, f64>,
+    readings: PyReadonlyArray3<'py, f64>,
+    strength: f64,
+    model: &str,
+    init: Option<PyReadonlyArray2<'py, f64>>,
+    track: bool,
+    fit_strength: bool,
+    fit_background: bool,
+    sigma_uT: f64,
+    range_uT: f64,
+    workspace: Option<PyReadonlyArray2<'py, f64>>,
+    grid: (usize, usize, usize),
+    n_starts: usize,
+    max_iterations: usize,
+    ftol: f64,
+    xtol: f64,
+    gtol: f64,
+    restart_rms_uT: f64,
+    threads: Option<usize>,
+) -> PyResult<Bound<'py, PyDict>> {
+    if model != "dipole" {
+        return Err(MagrsError::new_err(format!(
+            "model: unknown model {model:?} (available: \"dipole\")"
+        )));
+    }
+    let s = vectors2("sensor_positions", &sensor_positions.as_array())?;
+    let r = vectors3("readings", &readings.as_array(), s.len())?;
+    let init = init.map(|a| poses("init", &a.as_array(), strength)).transpose()?;
+    let mut opts = LocalizeOptions {
+        unknowns: Unknowns {
+            strength: fit_strength,
+            background: fit_background,
+        },
+        strength,
+        grid: [grid.0, grid.1, grid.2],
+        n_starts,
+        lm: LmOptions {
+            max_iterations,
+            ftol,
+            xtol,
+            gtol,
+            ..LmOptions::default()
+        },
+        sigma: sigma_uT,
+        range: range_uT,
+        restart_rms: restart_rms_uT,
+        ..LocalizeOptions::default()
+    };
+    if let Some(w) = workspace {
+        let w = w.as_array();
+        if w.shape() != [2, 3] {
+            return Err(Error::Shape {
+                arg: "workspace",
+                expected: "(2, 3)".into(),
+                got: format!("{:?}", w.shape()),
+            }
+            .into());
+        }
+        opts.workspace = [[w[[0, 0]], w[[0, 1]], w[[0, 2]]], [w[[1, 0]], w[[1, 1]], w[[1, 2]]]];
+    }
+    let res = py.allow_threads(|| {
+        guarded("localize", || {
+            let run = || localize_batch(&Dipole, &Batch { sensors: &s, readings: &r }, init.as_deref(), track, &opts);
+            match threads {
+                None => run(),
+                Some(0) => Err(Error::Invalid {
+                    arg: "threads",
+                    message: "must be >= 1 (or None for all cores)".into(),
+                }),
+                Some(k) => rayon::ThreadPoolBuilder::new()
+                    .num_threads(k)
+                    .build()
+                    .map_err(|e| Error::Invalid {
+                        arg: "threads",
+                        message: e.to_string(),
+                    })?
+                    .install(run),
+            }
+        })
+    })?;
+    let t = res.len();
+    let mut pose = Array2::<f64>::zeros((t, 6));
+    let mut bg = Array2::<f64>::zeros((t, 3));
+    let mut cov = Array3::<f64>::zeros((t, 6, 6));
+    let mut cov_full = Array3::<f64>::zeros((t, 9, 9));
+    for (k, fr) in res.iter().enumerate() {
+        for a in 0..3 {
+            pose[[k, a]] = fr.state.position[a];
+            pose[[k, 3 + a]] = fr.state.axis[a];
+            bg[[k, a]] = fr.state.background[a];
+        }
+        let c6 = fr.covariance6();
+        for i in 0..6 {
+            for j in 0..6 {
+                cov[[k, i, j]] = c6[(i, j)];
+            }
+        }
+        for i in 0..9 {
+            for j in 0..9 {
+                cov_full[[k, i, j]] = fr.covariance[(i, j)];
+            }
+        }
+    }
+    let d = PyDict::new(py);
+    d.set_item("pose", pose.into_pyarray(py))?;
+    d.set_item("strength", Array1::from_iter(res.iter().map(|f| f.state.strength)).into_pyarray(py))?;
+    d.set_item("background_uT", bg.into_pyarray(py))?;
+    d.set_item("residual_uT", Array1::from_iter(res.iter().map(|f| f.rms)).into_pyarray(py))?;
+    d.set_item("cost", Array1::from_iter(res.iter().map(|f| f.cost)).into_pyarray(py))?;
+    d.set_item("converged", Array1::from_iter(res.iter().map(|f| f.converged())).into_pyarray(py))?;
+    d.set_item("iterations", Array1::from_iter(res.iter().map(|f| f.iterations as i64)).into_pyarray(py))?;
+    d.set_item("termination", Array1::from_iter(res.iter().map(|f| f.termination.code())).into_pyarray(py))?;
+    d.set_item("multistart", Array1::from_iter(res.iter().map(|f| f.multistart)).into_pyarray(py))?;
+    d.set_item("n_used", Array1::from_iter(res.iter().map(|f| f.n_used as i64)).into_pyarray(py))?;
+    d.set_item("covariance", cov.into_pyarray(py))?;
+    d.set_item("covariance_tangent", cov_full.into_pyarray(py))?;
+    Ok(d)
+}
+
+/// Number of worker threads of the batch functions.
+#[pyfunction]
+fn num_threads() -> usize {
+    rayon::current_num_threads()
+}
+
+/// The compiled core of magrs.
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("MagrsError", m.py().get_type::<MagrsError>())?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_function(wrap_pyfunction!(dipole_field_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(localize, m)?)?;
+    m.add_function(wrap_pyfunction!(termination_names, m)?)?;
+    m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    Ok(())
+}
