@@ -6,7 +6,9 @@
 //! `ValueError`); a panic inside the core is caught and reported the same
 //! way, never as `PanicException`.
 
+use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::{Arc, Mutex, OnceLock};
 
 use nalgebra::Vector3;
 use numpy::ndarray::{Array1, Array2, Array3, ArrayView2, ArrayView3};
@@ -100,6 +102,30 @@ fn poses(arg: &'static str, a: &ArrayView2<f64>, strength: f64) -> Result<Vec<Po
             })
         })
         .collect()
+}
+
+/// A thread pool of `k` workers, built once per size and kept (building one
+/// costs about a millisecond, far more than a warm-started frame).
+fn pool(k: usize) -> Result<Arc<rayon::ThreadPool>, Error> {
+    static POOLS: OnceLock<Mutex<HashMap<usize, Arc<rayon::ThreadPool>>>> = OnceLock::new();
+    let mut pools = POOLS
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some(p) = pools.get(&k) {
+        return Ok(p.clone());
+    }
+    let p = Arc::new(
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(k)
+            .build()
+            .map_err(|e| Error::Invalid {
+                arg: "threads",
+                message: e.to_string(),
+            })?,
+    );
+    pools.insert(k, p.clone());
+    Ok(p)
 }
 
 /// Point-dipole field at every sensor for every pose.
@@ -210,21 +236,17 @@ fn localize<'py>(
     }
     let res = py.allow_threads(|| {
         guarded("localize", || {
-            let run = || localize_batch(&Dipole, &Batch { sensors: &s, readings: &r }, init.as_deref(), track, &opts);
+            let batch = Batch { sensors: &s, readings: &r };
+            let run = |parallel| localize_batch(&Dipole, &batch, init.as_deref(), track, parallel, &opts);
             match threads {
-                None => run(),
                 Some(0) => Err(Error::Invalid {
                     arg: "threads",
                     message: "must be >= 1 (or None for all cores)".into(),
                 }),
-                Some(k) => rayon::ThreadPoolBuilder::new()
-                    .num_threads(k)
-                    .build()
-                    .map_err(|e| Error::Invalid {
-                        arg: "threads",
-                        message: e.to_string(),
-                    })?
-                    .install(run),
+                _ if batch.n_frames() == 1 => run(false),
+                Some(1) => run(false),
+                None => run(true),
+                Some(k) => pool(k)?.install(|| run(true)),
             }
         })
     })?;

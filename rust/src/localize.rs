@@ -548,7 +548,17 @@ pub fn validate(batch: &Batch, opts: &LocalizeOptions) -> Result<()> {
 ///   to multi-start when the residual is abnormal. Long tracked batches are
 ///   split into as many contiguous chunks as there are threads; each chunk
 ///   head after the first starts with multi-start.
-pub fn localize_batch<S: Source>(source: &S, batch: &Batch, init: Option<&[PoseState]>, track: bool, opts: &LocalizeOptions) -> Result<Vec<FrameResult>> {
+///
+/// `parallel = false` solves every frame on the calling thread (no pool
+/// hand-off: the lowest latency for one frame per call).
+pub fn localize_batch<S: Source>(
+    source: &S,
+    batch: &Batch,
+    init: Option<&[PoseState]>,
+    track: bool,
+    parallel: bool,
+    opts: &LocalizeOptions,
+) -> Result<Vec<FrameResult>> {
     validate(batch, opts)?;
     let n = batch.sensors.len();
     let t = batch.n_frames();
@@ -614,6 +624,14 @@ pub fn localize_batch<S: Source>(source: &S, batch: &Batch, init: Option<&[PoseS
         }
         out
     };
+    if !parallel {
+        if track {
+            return Ok(run_chunk(0..t));
+        }
+        let mut seeds = Vec::with_capacity(64);
+        let mut weights = Vec::with_capacity(n);
+        return Ok((0..t).map(|k| solve_frame(k, None, &mut seeds, &mut weights)).collect());
+    }
     if track && init.map(|i| i.len() != t).unwrap_or(true) {
         let threads = rayon::current_num_threads().max(1);
         let chunk = t.div_ceil(threads).max(256);

@@ -55,7 +55,7 @@ fn cold_multistart_recovers_random_poses_over_the_workspace() {
     let truth: Vec<_> = (0..300).map(|_| random_pose(&mut rng, opts.strength)).collect();
     let readings = simulate(&s, &truth);
     let batch = Batch { sensors: &s, readings: &readings };
-    let res = localize_batch(&Dipole, &batch, None, false, &opts).unwrap();
+    let res = localize_batch(&Dipole, &batch, None, false, true, &opts).unwrap();
     let mut worst_pos: f64 = 0.0;
     let mut worst_ang: f64 = 0.0;
     for (r, t) in res.iter().zip(&truth) {
@@ -82,7 +82,7 @@ fn strength_and_background_are_estimated() {
         })
         .collect();
     let readings = simulate(&s, &truth);
-    let res = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, &opts).unwrap();
+    let res = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, true, &opts).unwrap();
     for (r, t) in res.iter().zip(&truth) {
         assert!(r.converged());
         assert!((r.state.position - t.position).norm() < 1e-5, "{:?} vs {:?}", r.state, t);
@@ -110,7 +110,7 @@ fn tracking_warm_start_follows_a_circle_and_restarts_after_a_jump() {
     truth[100].position = Vector3::new(-70.0, -70.0, 65.0);
     truth[100].axis = Vector3::new(0.0, 0.0, -1.0);
     let readings = simulate(&s, &truth);
-    let res = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, Some(&[truth[0]]), true, &opts).unwrap();
+    let res = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, Some(&[truth[0]]), true, true, &opts).unwrap();
     for (i, (r, t)) in res.iter().zip(&truth).enumerate() {
         assert!((r.state.position - t.position).norm() < 1e-6, "frame {i}");
     }
@@ -140,7 +140,7 @@ fn missing_and_saturated_readings_are_solved_around() {
     }
     readings[3] = Vector3::repeat(f64::NAN);
     readings[17].x = f64::NAN;
-    let res = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, &opts).unwrap();
+    let res = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, true, &opts).unwrap();
     assert!((res[0].state.position - truth.position).norm() < 1e-6, "{:?} clipped {clipped}", res[0]);
     assert_eq!(res[0].n_used, 75 - 4 - clipped);
 }
@@ -156,7 +156,7 @@ fn covariance_is_the_cramer_rao_bound_and_has_rank_five() {
         background: Vector3::zeros(),
     };
     let readings = simulate(&s, &[truth]);
-    let res = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, &opts).unwrap();
+    let res = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, true, &opts).unwrap();
     let c6 = res[0].covariance6();
     // symmetric, positive on the diagonal, no variance along the axis itself
     assert!((c6 - c6.transpose()).norm() < 1e-12 * c6.norm());
@@ -170,7 +170,7 @@ fn covariance_is_the_cramer_rao_bound_and_has_rank_five() {
     // sigma scales the covariance quadratically
     let mut o2 = opts;
     o2.sigma = 0.6;
-    let res2 = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, &o2).unwrap();
+    let res2 = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, true, &o2).unwrap();
     assert!((res2[0].covariance6()[(2, 2)] / c6[(2, 2)] - 4.0).abs() < 1e-9);
 }
 
@@ -179,14 +179,14 @@ fn bad_input_is_an_error_naming_the_argument() {
     let s = sensors();
     let opts = LocalizeOptions::default();
     let readings = vec![Vector3::repeat(f64::NAN); 25];
-    let err = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, &opts).unwrap_err();
+    let err = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, true, &opts).unwrap_err();
     assert!(matches!(err, Error::TooFewReadings { frame: 0, finite: 0, unknowns: 5 }));
     let mut bad = s.clone();
     bad[4].y = f64::INFINITY;
     let readings = vec![Vector3::repeat(1.0); 25];
-    let err = localize_batch(&Dipole, &Batch { sensors: &bad, readings: &readings }, None, false, &opts).unwrap_err();
+    let err = localize_batch(&Dipole, &Batch { sensors: &bad, readings: &readings }, None, false, true, &opts).unwrap_err();
     assert!(err.to_string().contains("sensor_positions"), "{err}");
-    let err = localize_batch(&Dipole, &Batch { sensors: &s, readings: &[] }, None, false, &opts).unwrap_err();
+    let err = localize_batch(&Dipole, &Batch { sensors: &s, readings: &[] }, None, false, true, &opts).unwrap_err();
     assert_eq!(err, Error::Empty { arg: "readings" });
 }
 
@@ -197,9 +197,27 @@ fn a_frame_of_nan_strength_never_reports_convergence() {
     opts.lm.max_iterations = 50;
     // readings that no dipole can produce: huge alternating values
     let readings: Vec<_> = (0..25).map(|i| Vector3::repeat(if i % 2 == 0 { 1e300 } else { -1e300 })).collect();
-    let res = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, &opts).unwrap();
+    let res = localize_batch(&Dipole, &Batch { sensors: &s, readings: &readings }, None, false, true, &opts).unwrap();
     if !res[0].cost.is_finite() {
         assert!(!res[0].converged());
         assert_ne!(res[0].termination, Termination::CostTolerance);
+    }
+}
+
+#[test]
+fn sequential_and_parallel_batches_agree() {
+    let s = sensors();
+    let opts = LocalizeOptions::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let truth: Vec<_> = (0..40).map(|_| random_pose(&mut rng, opts.strength)).collect();
+    let readings = simulate(&s, &truth);
+    let batch = Batch { sensors: &s, readings: &readings };
+    for track in [false, true] {
+        let a = localize_batch(&Dipole, &batch, Some(&[truth[0]]), track, true, &opts).unwrap();
+        let b = localize_batch(&Dipole, &batch, Some(&[truth[0]]), track, false, &opts).unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(x.state, y.state);
+            assert_eq!(x.iterations, y.iterations);
+        }
     }
 }
