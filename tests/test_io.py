@@ -90,10 +90,25 @@ def _corrupt(path, fn):
         (lambda f: f["array"].attrs.__delitem__("range_uT"), "range_uT"),
         (lambda f: f["magnet"].attrs.__setitem__("shape", "cube"), "'shape' is 'cube'"),
         (lambda f: f["array/positions"].__setitem__((2, 0), np.nan), "non-finite position \\(sensor 2\\)"),
-        (lambda f: (f.__delitem__("frames/t"), f.create_dataset("frames/t", data=np.zeros(7))), "frames/t has shape \\(7,\\)"),
-        (lambda f: (f.__delitem__("frames/pose"), f.create_dataset("frames/pose", data=np.zeros((30, 5)))), "frames/pose has shape"),
-        (lambda f: (f.__delitem__("frames/B"), f.create_dataset("frames/B", data=np.zeros((30, 24, 3)))), "expected \\(T, 25, 3\\)"),
-        (lambda f: (f.__delitem__("frames/config"), f.create_dataset("frames/config", data=np.zeros(3, dtype=np.int64))), "frames/config"),
+        (
+            lambda f: (f.__delitem__("frames/t"), f.create_dataset("frames/t", data=np.zeros(7))),
+            "frames/t has shape \\(7,\\)",
+        ),
+        (
+            lambda f: (f.__delitem__("frames/pose"), f.create_dataset("frames/pose", data=np.zeros((30, 5)))),
+            "frames/pose has shape",
+        ),
+        (
+            lambda f: (f.__delitem__("frames/B"), f.create_dataset("frames/B", data=np.zeros((30, 24, 3)))),
+            "expected \\(T, 25, 3\\)",
+        ),
+        (
+            lambda f: (
+                f.__delitem__("frames/config"),
+                f.create_dataset("frames/config", data=np.zeros(3, dtype=np.int64)),
+            ),
+            "frames/config",
+        ),
     ],
 )
 def test_malformed_recordings_are_refused_with_a_clear_message(tmp_path, rig, mutate, match):

@@ -61,7 +61,7 @@ def test_noise_has_the_rigs_sigma_and_is_seeded(rig):
 def test_bad_input(rig):
     with pytest.raises(magrs.MagrsError, match="poses"):
         magrs.simulate(rig, np.zeros((3, 5)))
-    with pytest.raises(magrs.MagrsError, match="poses.*finite"):
+    with pytest.raises(magrs.MagrsError, match=r"poses.*finite"):
         magrs.simulate(rig, [np.nan, 0, 100, 0, 0, 1])
     with pytest.raises(magrs.MagrsError, match="axis"):
         magrs.simulate(rig, [0, 0, 100, 0, 0, 0])

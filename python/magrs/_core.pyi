@@ -5,6 +5,14 @@ from typing import Optional
 import numpy as np
 import numpy.typing as npt
 
+__all__ = [
+    "MagrsError",
+    "__version__",
+    "dipole_field_batch",
+    "localize",
+    "num_threads",
+    "termination_names",
+]
 __version__: str
 
 class MagrsError(ValueError): ...
@@ -30,7 +38,7 @@ def localize(
     sigma_uT: float = 0.3,
     range_uT: float = ...,
     workspace: Optional[npt.NDArray[np.float64]] = None,
-    grid: tuple[int, int, int] = (5, 5, 3),
+    grid: tuple[int, int, int] = ...,
     n_starts: int = 3,
     max_iterations: int = 100,
     ftol: float = 1e-12,

@@ -107,8 +107,10 @@ def run(
     b = simulate(rig, truth, noise=True, seed=seed + 1)
     ncpu = _core.num_threads()
     say = echo or (lambda s: None)
-    say(f"magrs bench: {n_frames} noisy frames (sigma {rig.sensor.noise_uT} uT) on the paper's rig, "
-        f"{ncpu} worker threads, {os.cpu_count()} CPUs")
+    say(
+        f"magrs bench: {n_frames} noisy frames (sigma {rig.sensor.noise_uT} uT) on the paper's rig, "
+        f"{ncpu} worker threads, {os.cpu_count()} CPUs"
+    )
 
     t_cold1, cold = _timeit(lambda: localize(b, rig, threads=1))
     t_warm1, warm = _timeit(lambda: localize(b, rig, track=True, init=truth[0], threads=1))
@@ -130,7 +132,7 @@ def run(
     ns = min(scipy_frames, n_frames)
     t_scipy, sp = _timeit(lambda: scipy_localize(b[:ns], rig, truth[0]), repeat=1)
 
-    pe_cold, oe_cold = pose_errors(cold.pose, truth)
+    pe_cold, _ = pose_errors(cold.pose, truth)
     pe_warm, oe_warm = pose_errors(warm.pose, truth)
     diff_pos, diff_ori = pose_errors(sp, warm.pose[:ns])
     us = 1e6
@@ -171,11 +173,18 @@ def run(
     for name, v, target in rows:
         say(f"| {name:<52} | {v:9.1f} | {1e6 / v:9.0f} | {target} |")
     say("")
-    say(f"warm start vs scipy: {fig['speedup_warm_vs_scipy']:.0f}x faster (target >= 100x); "
-        f"cold multi-start vs scipy warm: {fig['speedup_cold_vs_scipy']:.1f}x")
+    say(
+        f"warm start vs scipy: {fig['speedup_warm_vs_scipy']:.0f}x faster (target >= 100x); "
+        f"cold multi-start vs scipy warm: {fig['speedup_cold_vs_scipy']:.1f}x"
+    )
     say(f"mean iterations: warm {fig['mean_iterations_warm']:.1f}, cold (all starts) {fig['mean_iterations_cold']:.1f}")
-    say(f"accuracy: mean position error {fig['pos_err_mm_mean']:.3f} mm (Cramer-Rao bound {fig['crb_pos_mm_mean']:.3f} mm), "
-        f"orientation {fig['ori_err_deg_mean']:.3f} deg; cold {fig['cold_pos_err_mm_mean']:.3f} mm")
-    say(f"scipy vs magrs on the same frames: max {fig['scipy_vs_magrs_pos_mm_max']:.2e} mm, "
-        f"{fig['scipy_vs_magrs_ori_deg_max']:.2e} deg")
+    say(
+        f"accuracy: mean position error {fig['pos_err_mm_mean']:.3f} mm "
+        f"(Cramer-Rao bound {fig['crb_pos_mm_mean']:.3f} mm), "
+        f"orientation {fig['ori_err_deg_mean']:.3f} deg; cold {fig['cold_pos_err_mm_mean']:.3f} mm"
+    )
+    say(
+        f"scipy vs magrs on the same frames: max {fig['scipy_vs_magrs_pos_mm_max']:.2e} mm, "
+        f"{fig['scipy_vs_magrs_ori_deg_max']:.2e} deg"
+    )
     return fig

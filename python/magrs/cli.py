@@ -1,8 +1,8 @@
 """The ``magrs`` command line.
 
-    magrs localize REC.h5 --out POSES.h5 [--track] [--fit-background] ...
-    magrs bench [--frames N] [--scipy-frames M] [--json FILE]
-    magrs rig [--out RIG.toml]          # write the paper's default rig as TOML
+magrs localize REC.h5 --out POSES.h5 [--track] [--fit-background] ...
+magrs bench [--frames N] [--scipy-frames M] [--json FILE]
+magrs rig [--out RIG.toml]          # write the paper's default rig as TOML
 """
 
 from __future__ import annotations
@@ -47,7 +47,10 @@ def cmd_localize(args: argparse.Namespace) -> int:
             e = min(t_total, s + chunk)
             b = rec.B[s:e]
             # frames with too few readings get NaN rows, never abort the file
-            enough = np.sum(np.isfinite(b) & (np.abs(np.nan_to_num(b)) < rig.sensor.range_uT), axis=(1, 2)) >= 5 + 3 * args.fit_background + args.fit_strength
+            enough = (
+                np.sum(np.isfinite(b) & (np.abs(np.nan_to_num(b)) < rig.sensor.range_uT), axis=(1, 2))
+                >= 5 + 3 * args.fit_background + args.fit_strength
+            )
             idx = np.flatnonzero(enough)
             skipped += int((~enough).sum())
             if idx.size:
@@ -70,14 +73,18 @@ def cmd_localize(args: argparse.Namespace) -> int:
     model = "dipole" + (" +background" if args.fit_background else "") + (" +strength" if args.fit_strength else "")
     write_poses(args.out, poses, resid, conv, covariance=cov, model=model)
     print(f"{args.recording}: {t_total} frames, {conv.sum()} converged, {skipped} without enough readings")
-    print(f"  median residual {np.nanmedian(resid):.3f} uT, {dt / max(t_total, 1) * 1e6:.1f} us/frame "
-          f"({'tracking' if args.track else 'multi-start'})")
+    print(
+        f"  median residual {np.nanmedian(resid):.3f} uT, {dt / max(t_total, 1) * 1e6:.1f} us/frame "
+        f"({'tracking' if args.track else 'multi-start'})"
+    )
     if rec.pose is not None:
         known = ~np.any(np.isnan(rec.pose), axis=1) & ~np.any(np.isnan(poses), axis=1)
         if known.any():
             pe, oe = pose_errors(poses[known], rec.pose[known])
-            print(f"  against the reference poses: mean position error {pe.mean():.3f} mm, "
-                  f"mean orientation error {oe.mean():.3f} deg ({known.sum()} frames)")
+            print(
+                f"  against the reference poses: mean position error {pe.mean():.3f} mm, "
+                f"mean orientation error {oe.mean():.3f} deg ({known.sum()} frames)"
+            )
     print(f"  wrote {args.out}")
     return 0
 

@@ -104,7 +104,9 @@ def _check_frames(
         norms = np.linalg.norm(pose[known, 3:], axis=1)
         if norms.size and np.any(np.abs(norms - 1.0) > 1e-3):
             i = int(np.flatnonzero(known)[np.argmax(np.abs(norms - 1.0))])
-            raise FormatError(f"{where}: /frames/pose row {i} has an axis of norm {norms.max():.4g}, expected a unit vector")
+            raise FormatError(
+                f"{where}: /frames/pose row {i} has an axis of norm {norms.max():.4g}, expected a unit vector"
+            )
     if config is not None and config.shape != (nt,):
         raise FormatError(f"{where}: /frames/config has shape {config.shape}, expected ({nt},)")
     if background is not None and (background.ndim != 3 or background.shape[1:] != (n, 3)):
@@ -263,7 +265,9 @@ def read_recording(path: PathLike) -> Recording:
         if isinstance(desc, bytes):
             desc = desc.decode()
         _check_frames(rig.n_sensors, t, b, pose, config, bg, where)
-        return Recording(rig=rig, t=t, B=b, pose=pose, config=config, background=bg, source=source, description=str(desc))
+        return Recording(
+            rig=rig, t=t, B=b, pose=pose, config=config, background=bg, source=source, description=str(desc)
+        )
 
 
 def write_recording(path: PathLike, rec: Recording) -> None:
@@ -326,12 +330,18 @@ class RecordingWriter:
         c = max(1, int(chunk_frames))
         kw: dict[str, Any] = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
         self._t = fr.create_dataset("t", shape=(0,), maxshape=(None,), chunks=(c,), dtype="f8", **kw)
-        self._b = fr.create_dataset("B", shape=(0, self.n, 3), maxshape=(None, self.n, 3), chunks=(c, self.n, 3), dtype="f8", **kw)
+        self._b = fr.create_dataset(
+            "B", shape=(0, self.n, 3), maxshape=(None, self.n, 3), chunks=(c, self.n, 3), dtype="f8", **kw
+        )
         self._pose = (
-            fr.create_dataset("pose", shape=(0, 6), maxshape=(None, 6), chunks=(c, 6), dtype="f8", **kw) if with_pose else None
+            fr.create_dataset("pose", shape=(0, 6), maxshape=(None, 6), chunks=(c, 6), dtype="f8", **kw)
+            if with_pose
+            else None
         )
         self._config = (
-            fr.create_dataset("config", shape=(0,), maxshape=(None,), chunks=(c,), dtype="i8", **kw) if with_config else None
+            fr.create_dataset("config", shape=(0,), maxshape=(None,), chunks=(c,), dtype="i8", **kw)
+            if with_config
+            else None
         )
         f.flush()
 

@@ -148,7 +148,9 @@ def localize(
     sigma = rig.sensor.noise_uT if sigma_uT is None else float(sigma_uT)
     init_arr = None if init is None else poses_array("init", init)
     if init_arr is not None and init_arr.shape[0] not in (1, b.shape[0]):
-        raise MagrsError(f"init: expected shape (6,), (1, 6) or ({b.shape[0]}, 6), got {np.shape(init)}")
+        raise MagrsError(f"init: expected shape (6,), (1, 6) or ({b.shape[0]}, 6), got {init_arr.shape}")
+    if len(grid) != 3 or min(grid) < 1:
+        raise MagrsError(f"grid: expected three sizes >= 1, got {grid!r}")
     if n_starts < 1:
         raise MagrsError(f"n_starts: must be >= 1, got {n_starts}")
     if max_iterations < 1:
@@ -165,7 +167,7 @@ def localize(
         sigma_uT=sigma,
         range_uT=rig.sensor.range_uT if drop_saturated else float("inf"),
         workspace=rig.workspace.as_array(),
-        grid=tuple(int(g) for g in grid),
+        grid=(int(grid[0]), int(grid[1]), int(grid[2])),
         n_starts=int(n_starts),
         max_iterations=int(max_iterations),
         restart_rms_uT=10.0 * sigma if restart_rms_uT is None else float(restart_rms_uT),

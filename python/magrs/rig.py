@@ -92,9 +92,7 @@ class Magnet:
             if self.moment_Am2 is None or not (math.isfinite(self.moment_Am2) and self.moment_Am2 > 0):
                 raise MagrsError("magnet.moment_Am2: a dipole magnet needs a finite moment > 0")
             return
-        for key in ("outer_radius_mm", "remanence_T") + (
-            ("length_mm",) if self.shape != "sphere" else ()
-        ):
+        for key in ("outer_radius_mm", "remanence_T") + (("length_mm",) if self.shape != "sphere" else ()):
             v = getattr(self, key)
             if not (math.isfinite(v) and v > 0):
                 raise MagrsError(f"magnet.{key}: must be finite and > 0, got {v!r}")
@@ -190,9 +188,7 @@ class Rig:
         if self.grid_shape is not None:
             self.grid_shape = (int(self.grid_shape[0]), int(self.grid_shape[1]))
             if self.grid_shape[0] * self.grid_shape[1] != pos.shape[0]:
-                raise MagrsError(
-                    f"grid_shape: {self.grid_shape} does not match {pos.shape[0]} sensors"
-                )
+                raise MagrsError(f"grid_shape: {self.grid_shape} does not match {pos.shape[0]} sensors")
         self.sensor.validate()
         self.magnet.validate()
         self.workspace.validate()

@@ -40,7 +40,9 @@ impl From<Error> for PyErr {
 fn guarded<T>(what: &str, f: impl FnOnce() -> Result<T, Error>) -> PyResult<T> {
     match catch_unwind(AssertUnwindSafe(f)) {
         Ok(r) => r.map_err(PyErr::from),
-        Err(_) => Err(MagrsError::new_err(format!("internal error in {what} (please report)"))),
+        Err(_) => Err(MagrsError::new_err(format!(
+            "internal error in {what} (please report)"
+        ))),
     }
 }
 
@@ -52,7 +54,10 @@ fn vectors2(arg: &'static str, a: &ArrayView2<f64>) -> Result<Vec<Vector3<f64>>,
             got: format!("{:?}", a.shape()),
         });
     }
-    Ok(a.rows().into_iter().map(|r| Vector3::new(r[0], r[1], r[2])).collect())
+    Ok(a.rows()
+        .into_iter()
+        .map(|r| Vector3::new(r[0], r[1], r[2]))
+        .collect())
 }
 
 fn vectors3(arg: &'static str, a: &ArrayView3<f64>, n: usize) -> Result<Vec<Vector3<f64>>, Error> {
@@ -145,16 +150,19 @@ fn dipole_field_batch<'py>(
         guarded("dipole_field", || {
             use rayon::prelude::*;
             let mut out = vec![0.0; t * n * 3];
-            out.par_chunks_mut(n * 3).zip(p.par_iter()).for_each(|(o, ps)| {
-                for (i, sp) in s.iter().enumerate() {
-                    let b = dipole_field(&(sp - ps.position), &ps.axis, ps.strength);
-                    o[3 * i..3 * i + 3].copy_from_slice(b.as_slice());
-                }
-            });
+            out.par_chunks_mut(n * 3)
+                .zip(p.par_iter())
+                .for_each(|(o, ps)| {
+                    for (i, sp) in s.iter().enumerate() {
+                        let b = dipole_field(&(sp - ps.position), &ps.axis, ps.strength);
+                        o[3 * i..3 * i + 3].copy_from_slice(b.as_slice());
+                    }
+                });
             Ok(out)
         })
     })?;
-    let arr = Array3::from_shape_vec((t, n, 3), out).map_err(|e| MagrsError::new_err(e.to_string()))?;
+    let arr =
+        Array3::from_shape_vec((t, n, 3), out).map_err(|e| MagrsError::new_err(e.to_string()))?;
     Ok(arr.into_pyarray(py))
 }
 
@@ -201,7 +209,9 @@ fn localize<'py>(
     }
     let s = vectors2("sensor_positions", &sensor_positions.as_array())?;
     let r = vectors3("readings", &readings.as_array(), s.len())?;
-    let init = init.map(|a| poses("init", &a.as_array(), strength)).transpose()?;
+    let init = init
+        .map(|a| poses("init", &a.as_array(), strength))
+        .transpose()?;
     let mut opts = LocalizeOptions {
         unknowns: Unknowns {
             strength: fit_strength,
@@ -232,12 +242,19 @@ fn localize<'py>(
             }
             .into());
         }
-        opts.workspace = [[w[[0, 0]], w[[0, 1]], w[[0, 2]]], [w[[1, 0]], w[[1, 1]], w[[1, 2]]]];
+        opts.workspace = [
+            [w[[0, 0]], w[[0, 1]], w[[0, 2]]],
+            [w[[1, 0]], w[[1, 1]], w[[1, 2]]],
+        ];
     }
     let res = py.allow_threads(|| {
         guarded("localize", || {
-            let batch = Batch { sensors: &s, readings: &r };
-            let run = |parallel| localize_batch(&Dipole, &batch, init.as_deref(), track, parallel, &opts);
+            let batch = Batch {
+                sensors: &s,
+                readings: &r,
+            };
+            let run =
+                |parallel| localize_batch(&Dipole, &batch, init.as_deref(), track, parallel, &opts);
             match threads {
                 Some(0) => Err(Error::Invalid {
                     arg: "threads",
@@ -275,15 +292,39 @@ fn localize<'py>(
     }
     let d = PyDict::new(py);
     d.set_item("pose", pose.into_pyarray(py))?;
-    d.set_item("strength", Array1::from_iter(res.iter().map(|f| f.state.strength)).into_pyarray(py))?;
+    d.set_item(
+        "strength",
+        Array1::from_iter(res.iter().map(|f| f.state.strength)).into_pyarray(py),
+    )?;
     d.set_item("background_uT", bg.into_pyarray(py))?;
-    d.set_item("residual_uT", Array1::from_iter(res.iter().map(|f| f.rms)).into_pyarray(py))?;
-    d.set_item("cost", Array1::from_iter(res.iter().map(|f| f.cost)).into_pyarray(py))?;
-    d.set_item("converged", Array1::from_iter(res.iter().map(|f| f.converged())).into_pyarray(py))?;
-    d.set_item("iterations", Array1::from_iter(res.iter().map(|f| f.iterations as i64)).into_pyarray(py))?;
-    d.set_item("termination", Array1::from_iter(res.iter().map(|f| f.termination.code())).into_pyarray(py))?;
-    d.set_item("multistart", Array1::from_iter(res.iter().map(|f| f.multistart)).into_pyarray(py))?;
-    d.set_item("n_used", Array1::from_iter(res.iter().map(|f| f.n_used as i64)).into_pyarray(py))?;
+    d.set_item(
+        "residual_uT",
+        Array1::from_iter(res.iter().map(|f| f.rms)).into_pyarray(py),
+    )?;
+    d.set_item(
+        "cost",
+        Array1::from_iter(res.iter().map(|f| f.cost)).into_pyarray(py),
+    )?;
+    d.set_item(
+        "converged",
+        Array1::from_iter(res.iter().map(|f| f.converged())).into_pyarray(py),
+    )?;
+    d.set_item(
+        "iterations",
+        Array1::from_iter(res.iter().map(|f| f.iterations as i64)).into_pyarray(py),
+    )?;
+    d.set_item(
+        "termination",
+        Array1::from_iter(res.iter().map(|f| f.termination.code())).into_pyarray(py),
+    )?;
+    d.set_item(
+        "multistart",
+        Array1::from_iter(res.iter().map(|f| f.multistart)).into_pyarray(py),
+    )?;
+    d.set_item(
+        "n_used",
+        Array1::from_iter(res.iter().map(|f| f.n_used as i64)).into_pyarray(py),
+    )?;
     d.set_item("covariance", cov.into_pyarray(py))?;
     d.set_item("covariance_tangent", cov_full.into_pyarray(py))?;
     Ok(d)

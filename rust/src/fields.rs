@@ -88,7 +88,11 @@ impl Source for Dipole {
 mod tests {
     use super::*;
 
-    fn central_diff<F: Fn(&Vector3<f64>) -> Vector3<f64>>(f: F, x: &Vector3<f64>, h: f64) -> Matrix3<f64> {
+    fn central_diff<F: Fn(&Vector3<f64>) -> Vector3<f64>>(
+        f: F,
+        x: &Vector3<f64>,
+        h: f64,
+    ) -> Matrix3<f64> {
         let mut m = Matrix3::zeros();
         for j in 0..3 {
             let mut xp = *x;

@@ -8,6 +8,7 @@
 //! The crate is Python-free; the `python` feature adds the pyo3 bindings.
 
 pub mod error;
+pub mod exact;
 
 pub use error::{Error, Result};
 pub mod fields;

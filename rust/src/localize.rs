@@ -82,8 +82,18 @@ pub struct Frame<'a> {
 /// `w ∘ (model − measured)`, exactly 0 where the weight is 0 (so a NaN
 /// reading of a missing sensor never leaks into the cost).
 #[inline]
-pub fn weighted_residual(model: &Vector3<f64>, measured: &Vector3<f64>, w: &Vector3<f64>) -> Vector3<f64> {
-    Vector3::from_fn(|a, _| if w[a] != 0.0 { (model[a] - measured[a]) * w[a] } else { 0.0 })
+pub fn weighted_residual(
+    model: &Vector3<f64>,
+    measured: &Vector3<f64>,
+    w: &Vector3<f64>,
+) -> Vector3<f64> {
+    Vector3::from_fn(|a, _| {
+        if w[a] != 0.0 {
+            (model[a] - measured[a]) * w[a]
+        } else {
+            0.0
+        }
+    })
 }
 
 /// The pose problem of one frame for a source model.
@@ -111,13 +121,21 @@ impl<S: Source, const P: usize> Problem<P> for PoseProblem<'_, S> {
         let f = self.frame;
         let mut c = 0.0;
         for i in 0..f.sensors.len() {
-            let b = self.source.field(&(f.sensors[i] - x.position), &x.axis, x.strength) + x.background;
+            let b = self
+                .source
+                .field(&(f.sensors[i] - x.position), &x.axis, x.strength)
+                + x.background;
             c += weighted_residual(&b, &f.readings[i], &f.weights[i]).norm_squared();
         }
         c
     }
 
-    fn linearize(&self, x: &PoseState, jtj: &mut SMatrix<f64, P, P>, jtr: &mut SVector<f64, P>) -> f64 {
+    fn linearize(
+        &self,
+        x: &PoseState,
+        jtj: &mut SMatrix<f64, P, P>,
+        jtr: &mut SVector<f64, P>,
+    ) -> f64 {
         debug_assert_eq!(P, self.unknowns.dim());
         let f = self.frame;
         let (e1, e2) = tangent_basis(&x.axis);
@@ -132,7 +150,9 @@ impl<S: Source, const P: usize> Problem<P> for PoseProblem<'_, S> {
             if w.iter().all(|&v| v == 0.0) {
                 continue;
             }
-            let e = self.source.eval(&(f.sensors[i] - x.position), &x.axis, x.strength);
+            let e = self
+                .source
+                .eval(&(f.sensors[i] - x.position), &x.axis, x.strength);
             let r = weighted_residual(&(e.b + x.background), &f.readings[i], w);
             c += r.norm_squared();
             let du1 = e.db_du * e1;
@@ -280,7 +300,12 @@ pub fn frame_weights(readings: &[Vector3<f64>], range: f64, weights: &mut [Vecto
     used
 }
 
-fn run_lm<S: Source>(source: &S, frame: &Frame, x0: PoseState, opts: &LocalizeOptions) -> (PoseState, f64, usize, Termination, SMatrix<f64, 9, 9>) {
+fn run_lm<S: Source>(
+    source: &S,
+    frame: &Frame,
+    x0: PoseState,
+    opts: &LocalizeOptions,
+) -> (PoseState, f64, usize, Termination, SMatrix<f64, 9, 9>) {
     macro_rules! go {
         ($p:literal) => {{
             let pb = PoseProblem::new(source, frame, opts.unknowns);
@@ -288,7 +313,8 @@ fn run_lm<S: Source>(source: &S, frame: &Frame, x0: PoseState, opts: &LocalizeOp
             let mut cov = SMatrix::<f64, 9, 9>::zeros();
             let inv = rep.jtj.try_inverse();
             if let Some(inv) = inv {
-                cov.fixed_view_mut::<$p, $p>(0, 0).copy_from(&(inv * (opts.sigma * opts.sigma)));
+                cov.fixed_view_mut::<$p, $p>(0, 0)
+                    .copy_from(&(inv * (opts.sigma * opts.sigma)));
             } else {
                 cov.fill(f64::NAN);
             }
@@ -320,7 +346,13 @@ fn canonical(mut s: PoseState) -> PoseState {
 pub fn grid_seeds(frame: &Frame, opts: &LocalizeOptions, out: &mut Vec<(f64, PoseState)>) {
     out.clear();
     let [lo, hi] = opts.workspace;
-    let lin = |i: usize, n: usize, a: f64, b: f64| if n <= 1 { 0.5 * (a + b) } else { a + (b - a) * i as f64 / (n - 1) as f64 };
+    let lin = |i: usize, n: usize, a: f64, b: f64| {
+        if n <= 1 {
+            0.5 * (a + b)
+        } else {
+            a + (b - a) * i as f64 / (n - 1) as f64
+        }
+    };
     for ix in 0..opts.grid[0] {
         for iy in 0..opts.grid[1] {
             for iz in 0..opts.grid[2] {
@@ -341,36 +373,56 @@ pub fn grid_seeds(frame: &Frame, opts: &LocalizeOptions, out: &mut Vec<(f64, Pos
 
 /// Linear least squares for the moment `m` (and background `b0`) at a fixed
 /// position `c`: minimise `Σ ‖W (G(sᵢ − c) m + b0 − Bᵢ)‖²`.
-fn linear_seed(frame: &Frame, c: &Vector3<f64>, opts: &LocalizeOptions) -> Option<(f64, PoseState)> {
-    let mut ata = SMatrix::<f64, 6, 6>::zeros();
-    let mut atb = SVector::<f64, 6>::zeros();
+fn linear_seed(
+    frame: &Frame,
+    c: &Vector3<f64>,
+    opts: &LocalizeOptions,
+) -> Option<(f64, PoseState)> {
     let fit_bg = opts.unknowns.background;
-    let mut rows: SMatrix<f64, 3, 6> = SMatrix::zeros();
     let mut btb = 0.0;
-    for i in 0..frame.sensors.len() {
-        let w = frame.weights[i];
-        if w.iter().all(|&v| v == 0.0) {
-            continue;
-        }
-        let g: Matrix3<f64> = dipole_matrix(&(frame.sensors[i] - c));
-        let bb = -weighted_residual(&Vector3::zeros(), &frame.readings[i], &w);
-        for a in 0..3 {
-            for j in 0..3 {
-                rows[(a, j)] = g[(a, j)] * w[a];
-                rows[(a, 3 + j)] = if fit_bg && a == j { w[a] } else { 0.0 };
+    let (sol, atb) = if fit_bg {
+        let mut ata = SMatrix::<f64, 6, 6>::zeros();
+        let mut atb = SVector::<f64, 6>::zeros();
+        let mut rows: SMatrix<f64, 3, 6> = SMatrix::zeros();
+        for i in 0..frame.sensors.len() {
+            let w = frame.weights[i];
+            if w.iter().all(|&v| v == 0.0) {
+                continue;
             }
+            let g: Matrix3<f64> = dipole_matrix(&(frame.sensors[i] - c));
+            let bb = -weighted_residual(&Vector3::zeros(), &frame.readings[i], &w);
+            for a in 0..3 {
+                for j in 0..3 {
+                    rows[(a, j)] = g[(a, j)] * w[a];
+                    rows[(a, 3 + j)] = if a == j { w[a] } else { 0.0 };
+                }
+            }
+            ata += rows.transpose() * rows;
+            atb += rows.transpose() * bb;
+            btb += bb.norm_squared();
         }
-        ata += rows.transpose() * rows;
-        atb += rows.transpose() * bb;
-        btb += bb.norm_squared();
-    }
-    let sol = if fit_bg {
-        ata.cholesky()?.solve(&atb)
+        (ata.cholesky()?.solve(&atb), atb)
     } else {
-        let a3: Matrix3<f64> = ata.fixed_view::<3, 3>(0, 0).into_owned();
-        let b3: Vector3<f64> = atb.fixed_view::<3, 1>(0, 0).into_owned();
-        let m = a3.cholesky()?.solve(&b3);
-        SVector::<f64, 6>::new(m[0], m[1], m[2], 0.0, 0.0, 0.0)
+        // 3 unknowns: accumulate Gᵀ W G directly (G is symmetric).
+        let mut ata = Matrix3::<f64>::zeros();
+        let mut atb = Vector3::<f64>::zeros();
+        for i in 0..frame.sensors.len() {
+            let w = frame.weights[i];
+            if w.iter().all(|&v| v == 0.0) {
+                continue;
+            }
+            let g: Matrix3<f64> = dipole_matrix(&(frame.sensors[i] - c));
+            let bb = -weighted_residual(&Vector3::zeros(), &frame.readings[i], &w);
+            let wg = Matrix3::from_fn(|a, j| g[(a, j)] * w[a]);
+            ata += wg.transpose() * wg;
+            atb += wg.transpose() * bb;
+            btb += bb.norm_squared();
+        }
+        let m = ata.cholesky()?.solve(&atb);
+        (
+            SVector::<f64, 6>::new(m[0], m[1], m[2], 0.0, 0.0, 0.0),
+            SVector::<f64, 6>::new(atb[0], atb[1], atb[2], 0.0, 0.0, 0.0),
+        )
     };
     // residual = bᵀb − 2 xᵀAᵀb + xᵀAᵀA x = bᵀb − xᵀAᵀb at the optimum
     let res = btb - sol.dot(&atb);
@@ -379,19 +431,35 @@ fn linear_seed(frame: &Frame, c: &Vector3<f64>, opts: &LocalizeOptions) -> Optio
     if !(mn.is_finite() && mn > 0.0) {
         return None;
     }
-    let strength = if opts.unknowns.strength { mn } else { opts.strength };
+    let strength = if opts.unknowns.strength {
+        mn
+    } else {
+        opts.strength
+    };
     Some((
         res,
         PoseState {
             position: *c,
             axis: m / mn,
             strength,
-            background: if fit_bg { Vector3::new(sol[3], sol[4], sol[5]) } else { Vector3::zeros() },
+            background: if fit_bg {
+                Vector3::new(sol[3], sol[4], sol[5])
+            } else {
+                Vector3::zeros()
+            },
         },
     ))
 }
 
-fn finish(frame_used: usize, state: PoseState, cost: f64, iterations: usize, termination: Termination, cov: SMatrix<f64, 9, 9>, multistart: bool) -> FrameResult {
+fn finish(
+    frame_used: usize,
+    state: PoseState,
+    cost: f64,
+    iterations: usize,
+    termination: Termination,
+    cov: SMatrix<f64, 9, 9>,
+    multistart: bool,
+) -> FrameResult {
     FrameResult {
         state: canonical(state),
         cost,
@@ -405,13 +473,25 @@ fn finish(frame_used: usize, state: PoseState, cost: f64, iterations: usize, ter
 }
 
 /// Solve one frame from a given start (warm start).
-pub fn localize_from<S: Source>(source: &S, frame: &Frame, x0: PoseState, opts: &LocalizeOptions, used: usize) -> FrameResult {
+pub fn localize_from<S: Source>(
+    source: &S,
+    frame: &Frame,
+    x0: PoseState,
+    opts: &LocalizeOptions,
+    used: usize,
+) -> FrameResult {
     let (x, cost, it, term, cov) = run_lm(source, frame, x0, opts);
     finish(used, x, cost, it, term, cov, false)
 }
 
 /// Solve one frame with no prior: deterministic multi-start.
-pub fn localize_cold<S: Source>(source: &S, frame: &Frame, opts: &LocalizeOptions, used: usize, seeds: &mut Vec<(f64, PoseState)>) -> FrameResult {
+pub fn localize_cold<S: Source>(
+    source: &S,
+    frame: &Frame,
+    opts: &LocalizeOptions,
+    used: usize,
+    seeds: &mut Vec<(f64, PoseState)>,
+) -> FrameResult {
     grid_seeds(frame, opts, seeds);
     let mut best: Option<FrameResult> = None;
     let mut total_it = 0;
@@ -439,7 +519,11 @@ pub fn localize_cold<S: Source>(source: &S, frame: &Frame, opts: &LocalizeOption
 
 /// Order candidates: converged and finite first, then by cost.
 fn rank(r: &FrameResult) -> (u8, f64) {
-    let c = if r.cost.is_finite() { r.cost } else { f64::INFINITY };
+    let c = if r.cost.is_finite() {
+        r.cost
+    } else {
+        f64::INFINITY
+    };
     ((!r.cost.is_finite()) as u8, c)
 }
 
@@ -481,7 +565,9 @@ impl Batch<'_> {
 pub fn validate(batch: &Batch, opts: &LocalizeOptions) -> Result<()> {
     let n = batch.sensors.len();
     if n == 0 {
-        return Err(Error::Empty { arg: "sensor_positions" });
+        return Err(Error::Empty {
+            arg: "sensor_positions",
+        });
     }
     if batch.readings.is_empty() {
         return Err(Error::Empty { arg: "readings" });
@@ -521,7 +607,7 @@ pub fn validate(batch: &Batch, opts: &LocalizeOptions) -> Result<()> {
             message: "needs finite min <= max on every axis".into(),
         });
     }
-    if opts.grid.iter().any(|&g| g == 0) {
+    if opts.grid.contains(&0) {
         return Err(Error::Invalid {
             arg: "grid",
             message: "every grid size must be >= 1".into(),
@@ -531,10 +617,18 @@ pub fn validate(batch: &Batch, opts: &LocalizeOptions) -> Result<()> {
     for (t, fr) in batch.readings.chunks(n).enumerate() {
         let finite = fr
             .iter()
-            .map(|b| b.iter().filter(|v| v.is_finite() && v.abs() < opts.range).count())
+            .map(|b| {
+                b.iter()
+                    .filter(|v| v.is_finite() && v.abs() < opts.range)
+                    .count()
+            })
             .sum::<usize>();
         if finite < unknowns {
-            return Err(Error::TooFewReadings { frame: t, finite, unknowns });
+            return Err(Error::TooFewReadings {
+                frame: t,
+                finite,
+                unknowns,
+            });
         }
     }
     Ok(())
@@ -571,7 +665,11 @@ pub fn localize_batch<S: Source>(
             });
         }
     }
-    let solve_frame = |k: usize, prev: Option<(PoseState, f64)>, seeds: &mut Vec<(f64, PoseState)>, weights: &mut Vec<Vector3<f64>>| -> FrameResult {
+    let solve_frame = |k: usize,
+                       prev: Option<(PoseState, f64)>,
+                       seeds: &mut Vec<(f64, PoseState)>,
+                       weights: &mut Vec<Vector3<f64>>|
+     -> FrameResult {
         let readings = &batch.readings[k * n..(k + 1) * n];
         weights.resize(n, Vector3::zeros());
         let used = frame_weights(readings, opts.range, weights);
@@ -619,7 +717,11 @@ pub fn localize_batch<S: Source>(
         let mut prev: Option<(PoseState, f64)> = None;
         for k in range {
             let r = solve_frame(k, if track { prev } else { None }, &mut seeds, &mut weights);
-            prev = if r.cost.is_finite() { Some((r.state, r.rms)) } else { None };
+            prev = if r.cost.is_finite() {
+                Some((r.state, r.rms))
+            } else {
+                None
+            };
             out.push(r);
         }
         out
@@ -630,12 +732,17 @@ pub fn localize_batch<S: Source>(
         }
         let mut seeds = Vec::with_capacity(64);
         let mut weights = Vec::with_capacity(n);
-        return Ok((0..t).map(|k| solve_frame(k, None, &mut seeds, &mut weights)).collect());
+        return Ok((0..t)
+            .map(|k| solve_frame(k, None, &mut seeds, &mut weights))
+            .collect());
     }
     if track && init.map(|i| i.len() != t).unwrap_or(true) {
         let threads = rayon::current_num_threads().max(1);
         let chunk = t.div_ceil(threads).max(256);
-        let chunks: Vec<_> = (0..t).step_by(chunk).map(|s| s..(s + chunk).min(t)).collect();
+        let chunks: Vec<_> = (0..t)
+            .step_by(chunk)
+            .map(|s| s..(s + chunk).min(t))
+            .collect();
         let parts: Vec<Vec<FrameResult>> = chunks.into_par_iter().map(run_chunk).collect();
         Ok(parts.into_iter().flatten().collect())
     } else {

@@ -68,7 +68,9 @@ impl Termination {
     pub fn converged(self) -> bool {
         matches!(
             self,
-            Termination::CostTolerance | Termination::StepTolerance | Termination::GradientTolerance
+            Termination::CostTolerance
+                | Termination::StepTolerance
+                | Termination::GradientTolerance
         )
     }
 
@@ -96,7 +98,10 @@ impl Termination {
 
     /// Numeric code (index into [`Termination::ALL`]).
     pub fn code(self) -> u8 {
-        Termination::ALL.iter().position(|&t| t == self).unwrap_or(0) as u8
+        Termination::ALL
+            .iter()
+            .position(|&t| t == self)
+            .unwrap_or(0) as u8
     }
 }
 
@@ -170,7 +175,8 @@ pub fn solve<Pr: Problem<P>, const P: usize>(
         termination,
         jtj,
     };
-    if !cost.is_finite() || jtj.iter().any(|v| !v.is_finite()) || jtr.iter().any(|v| !v.is_finite()) {
+    if !cost.is_finite() || jtj.iter().any(|v| !v.is_finite()) || jtr.iter().any(|v| !v.is_finite())
+    {
         return report(x, cost, 0, evaluations, Termination::NonFiniteStart, jtj);
     }
     let mut scale = SVector::<f64, P>::zeros();
@@ -180,10 +186,24 @@ pub fn solve<Pr: Problem<P>, const P: usize>(
     let mut iterations = 0;
     loop {
         if gradient_small(&jtj, &jtr, cost, opts.gtol) {
-            return report(x, cost, iterations, evaluations, Termination::GradientTolerance, jtj);
+            return report(
+                x,
+                cost,
+                iterations,
+                evaluations,
+                Termination::GradientTolerance,
+                jtj,
+            );
         }
         if iterations >= opts.max_iterations {
-            return report(x, cost, iterations, evaluations, Termination::MaxIterations, jtj);
+            return report(
+                x,
+                cost,
+                iterations,
+                evaluations,
+                Termination::MaxIterations,
+                jtj,
+            );
         }
         if mu > 1e32 {
             return report(x, cost, iterations, evaluations, Termination::Stalled, jtj);
@@ -232,16 +252,37 @@ pub fn solve<Pr: Problem<P>, const P: usize>(
             mu *= (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
             nu = 2.0;
             if small_cost {
-                return report(x, cost, iterations, evaluations, Termination::CostTolerance, jtj);
+                return report(
+                    x,
+                    cost,
+                    iterations,
+                    evaluations,
+                    Termination::CostTolerance,
+                    jtj,
+                );
             }
             if small_step {
-                return report(x, cost, iterations, evaluations, Termination::StepTolerance, jtj);
+                return report(
+                    x,
+                    cost,
+                    iterations,
+                    evaluations,
+                    Termination::StepTolerance,
+                    jtj,
+                );
             }
         } else {
             // A rejected step: if even a tiny step cannot reduce a finite cost,
             // we are at the minimum to working precision.
             if finite && step <= opts.xtol * (problem.state_norm(&x) + opts.xtol) {
-                return report(x, cost, iterations, evaluations, Termination::StepTolerance, jtj);
+                return report(
+                    x,
+                    cost,
+                    iterations,
+                    evaluations,
+                    Termination::StepTolerance,
+                    jtj,
+                );
             }
             mu *= nu;
             nu *= 2.0;
@@ -296,7 +337,12 @@ mod tests {
             let r1 = 1.0 - x[0];
             r0 * r0 + r1 * r1
         }
-        fn linearize(&self, x: &Self::State, jtj: &mut SMatrix<f64, 2, 2>, jtr: &mut SVector<f64, 2>) -> f64 {
+        fn linearize(
+            &self,
+            x: &Self::State,
+            jtj: &mut SMatrix<f64, 2, 2>,
+            jtr: &mut SVector<f64, 2>,
+        ) -> f64 {
             let r = SVector::<f64, 2>::new(10.0 * (x[1] - x[0] * x[0]), 1.0 - x[0]);
             let j = SMatrix::<f64, 2, 2>::new(-20.0 * x[0], 10.0, -1.0, 0.0);
             *jtj = j.transpose() * j;
@@ -313,7 +359,11 @@ mod tests {
 
     #[test]
     fn rosenbrock_converges_to_minimum() {
-        let rep = solve(&Rosenbrock, SVector::<f64, 2>::new(-1.2, 1.0), &LmOptions::default());
+        let rep = solve(
+            &Rosenbrock,
+            SVector::<f64, 2>::new(-1.2, 1.0),
+            &LmOptions::default(),
+        );
         assert!(rep.converged(), "{:?}", rep.termination);
         assert!((rep.x[0] - 1.0).abs() < 1e-8 && (rep.x[1] - 1.0).abs() < 1e-8);
         assert!(rep.iterations > 3 && rep.iterations < 100);
@@ -343,7 +393,12 @@ mod tests {
                 (x - 3.0) * (x - 3.0)
             }
         }
-        fn linearize(&self, x: &f64, jtj: &mut SMatrix<f64, 1, 1>, jtr: &mut SVector<f64, 1>) -> f64 {
+        fn linearize(
+            &self,
+            x: &f64,
+            jtj: &mut SMatrix<f64, 1, 1>,
+            jtr: &mut SVector<f64, 1>,
+        ) -> f64 {
             jtj[(0, 0)] = 1.0;
             jtr[0] = if *x > 1.0 { f64::NAN } else { x - 3.0 };
             self.cost(x)
@@ -372,9 +427,18 @@ mod tests {
     impl Problem<1> for AllNan {
         type State = f64;
         fn cost(&self, x: &f64) -> f64 {
-            if *x == 0.0 { 1.0 } else { f64::NAN }
+            if *x == 0.0 {
+                1.0
+            } else {
+                f64::NAN
+            }
         }
-        fn linearize(&self, x: &f64, jtj: &mut SMatrix<f64, 1, 1>, jtr: &mut SVector<f64, 1>) -> f64 {
+        fn linearize(
+            &self,
+            x: &f64,
+            jtj: &mut SMatrix<f64, 1, 1>,
+            jtr: &mut SVector<f64, 1>,
+        ) -> f64 {
             jtj[(0, 0)] = 1.0;
             jtr[0] = -1.0;
             self.cost(x)
@@ -397,7 +461,11 @@ mod tests {
 
     #[test]
     fn zero_residual_is_gradient_convergence() {
-        let rep = solve(&Rosenbrock, SVector::<f64, 2>::new(1.0, 1.0), &LmOptions::default());
+        let rep = solve(
+            &Rosenbrock,
+            SVector::<f64, 2>::new(1.0, 1.0),
+            &LmOptions::default(),
+        );
         assert_eq!(rep.termination, Termination::GradientTolerance);
         assert_eq!(rep.iterations, 0);
     }

@@ -1,0 +1,1448 @@
+//! Exact fields of uniformly polarised cylinders, rings (hollow cylinders)
+//! and spheres, plus the dipole + octupole model of an axial ring.
+//!
+//! # Units and frame
+//! Lengths in mm, fields in µT. The magnetisation enters as the polarisation
+//! `J = µ0 M` in µT (remanence 1.35 T → `1.35e6`). Every function works in the
+//! magnet's **body frame**: cylinder axis = z, centre at the origin, the body
+//! spans `z ∈ [-L/2, L/2]`, `ρ ∈ [a1, a2]` (`a1 = 0` for a solid cylinder).
+//! A point inside or on the surface of the material gives
+//! [`Error::InsideMagnet`] (relative tolerance [`SURFACE_RTOL`] on each
+//! dimension); points in the bore of a ring are fine.
+//!
+//! # Formulation
+//! For uniform polarisation `J`, outside the body (and, as `µ0 H`, inside)
+//!
+//! `B = (1/4π) ∇∇Φ · J`,  `Φ(r) = ∫_V dV'/|r − r'|`
+//!
+//! (the Newtonian potential of the body with unit density; for a dipole
+//! `Φ ≈ V/r` gives `B = k (3 (u·r̂) r̂ − u)/r³`, `k = J V / 4π`). For an
+//! axisymmetric body the Hessian `∇∇Φ/4π` is fixed by three functions of
+//! `(ρ, z)` (per unit `J`):
+//!
+//! * `A = Φ_zz/4π`  = µ0 H_z of axial polarisation (Derby & Olbert's `B_z`
+//!   minus `J` inside),
+//! * `Bρ = Φ_ρz/4π` = radial field of axial polarisation,
+//! * `C = Φ_ρ/(4π ρ)` (regular on the axis),
+//!
+//! and `T = (Φ_ρρ − Φ_ρ/ρ)/4π = −[inside] − A − 2C` (Poisson). With the unit
+//! radial vector `ρ̂` the tensor is `N_zz = A`, `N_iz = N_zi = ρ̂_i Bρ`,
+//! `N_ij = δ_ij C + ρ̂_i ρ̂_j T` (i, j ∈ {x, y}) and `B = N J`. A ring is
+//! `N(a2) − N(a1)`.
+//!
+//! With `ζ± = z ± L/2`, `A± = √(ζ±² + (a+ρ)²)`,
+//! `kc±² = (ζ±² + (a−ρ)²)/A±²`, `γ = (a−ρ)/(a+ρ)` and Bulirsch's
+//! `cel(kc, p, c, s) = ∫_0^{π/2} (c cos²φ + s sin²φ) / ((cos²φ + p sin²φ)
+//! √(cos²φ + kc² sin²φ)) dφ`:
+//!
+//! * `Bρ = (a/π) Σ± ± cel(kc±, 1, 1, −1)/A±`  (Derby & Olbert 2010, eq. 16)
+//! * `B_z = (a/(π (a+ρ))) Σ± ± ζ± cel(kc±, γ², 1, γ)/A±` (eq. 17)
+//! * `C = −(a/(π ρ)) Σ± ± (ζ±/A±) [cel(kc±, 1, 0, 1) − cel(kc±, γ², 0, γ²)]`.
+//!
+//! The last one is the diametral (transverse) part, equivalent to Caciagli et
+//! al. (2018): it follows from `∂_x Φ = −∮ n_x'/|r − r'| dA'` over the mantle,
+//! the z' integral done in closed form and one integration by parts in φ'.
+//! Note the transverse polarisation needs no new function for `B_z`
+//! (`N_zx = N_xz`, the Hessian is symmetric) and only `C` for the rest.
+//! All four `cel` values share one modulus; they are computed in one fused
+//! Bulirsch iteration (stopping tolerance [`CEL_TOL`], quadratic convergence,
+//! i.e. ~1e−16 relative), with `kc − 1 = −k²/(1+kc)` fed in exactly so that
+//! `cel(kc, 1, 1, −1) = O(k²)` keeps its relative accuracy near the axis.
+//!
+//! Numerically delicate regions:
+//! * **Near the axis** (`ρ < 0.1 a`) the transverse difference has a
+//!   `1/ρ` cancellation; there the axis expansion of the harmonic function is
+//!   used, `Φ = Σ (−1)ⁿ (ρ/2)^{2n}/(n!)² f^{(2n)}(z)` (plus `−πρ²` inside), with
+//!   `f'' = 2π Σ± ± g(ζ±) − 4π[inside]`, `g(ζ) = ζ/√(ζ² + a²)` and
+//!   `g^{(j)} = (−1)^{j−1}(j−1)! a² P_j'(c)/(ζ² + a²)^{(j+2)/2}`,
+//!   `c = ζ/√(ζ² + a²)`, through `ρ^18` (truncation ≲ 1e−17).
+//! * **Far away** (`r > 6 √(a2² + (L/2)²)`) the ± differences cancel; there
+//!   the exact multipole series of `Φ` is used, `Φ = Σ_{l even} I_l P_l(cos θ)
+//!   / r^{l+1}`, `I_l = ∫_V r'^l P_l(cos θ') dV'` (closed form for a ring),
+//!   through `l = 24` (truncation ≲ 1e−16), with the Hessian of the irregular
+//!   solid harmonics `F_l = P_l(c)/r^{l+1}`:
+//!   `∂_zz F_l = (l+1)(l+2) P_{l+2}/r^{l+3}`,
+//!   `∂_iz F_l = x_i (l+1) P'_{l+2}/r^{l+4}`,
+//!   `∂_ij F_l = −δ_ij P'_{l+1}/r^{l+3} + x_i x_j P''_{l+2}/r^{l+5}`.
+//!
+//! # Octupole model ([`octupole_field`])
+//! Keeping `l = 0, 2` of the series for axial `J`:
+//! `I_0 = V`, `I_2 = V q/3` with `q = [L² − 3(a1² + a2²)]/4`, and
+//!
+//! `B = k (3 (u·r̂) r̂ − u)/r³ − k q ∇[P_3(cos θ)/r⁴]`,  `k = J V/4π`, `u = ẑ`,
+//!
+//! i.e. the l = 3 zonal term is `B_oct = k q (x P_4'(c)/r⁶, y P_4'(c)/r⁶,
+//! 4 P_4(c)/r⁵)`, `c = z/r`. On the axis `B_z = 2k/|z|³ + 4 k q/|z|⁵ + O(z⁻⁷)`,
+//! matching the expansion of the exact on-axis field
+//! `J/2 [g(z + L/2) − g(z − L/2)]`. `q = 0` for a solid cylinder with
+//! `L/D = √3/2 ≈ 0.866`.
+//!
+//! # Gradient
+//! [`ring_field_and_gradient`] uses the fourth-order central difference
+//! `[8(B(x+h) − B(x−h)) − (B(x+2h) − B(x−2h))]/(12h)` with
+//! `h = GRAD_STEP · d`, `d` the distance to the ring's cross-section (the
+//! length scale of the field's variation), `GRAD_STEP = 1e−3`: truncation
+//! `~(h/d)⁴ ≈ 1e−12`, round-off `~1e−14 · d/h ≈ 1e−11`, both relative to `|∇B|`.
+//! The result is projected onto symmetric traceless matrices (the exact
+//! gradient is, `∇·B = 0`, `∇×B = 0`), which can only reduce the error.
+//!
+//! # References
+//! * N. Derby, S. Olbert, "Cylindrical magnets and ideal solenoids",
+//!   Am. J. Phys. 78, 229 (2010) — `cel` algorithm and axial field.
+//! * A. Caciagli et al., "Exact expression for the magnetic field of a finite
+//!   cylinder with arbitrary uniform magnetization", JMMM 456, 423 (2018).
+//! * R. Bulirsch, "Numerical calculation of elliptic integrals and elliptic
+//!   functions III", Numer. Math. 13, 305 (1969).
+
+use crate::{Error, Result};
+use nalgebra::{Matrix3, Vector3};
+use std::f64::consts::{FRAC_PI_2, PI};
+
+/// Stopping tolerance of the Bulirsch iteration. Convergence is quadratic,
+/// so the relative error of `cel` after stopping is about `CEL_TOL²`.
+pub const CEL_TOL: f64 = 1e-8;
+/// Relative tolerance of the inside/on-surface test (per dimension).
+pub const SURFACE_RTOL: f64 = 1e-12;
+/// Below `ρ < AXIS_SERIES * a` the axis expansion replaces the closed form.
+const AXIS_SERIES: f64 = 0.1;
+/// Beyond `r > FAR_RATIO * √(a2² + (L/2)²)` the multipole series is used.
+const FAR_RATIO: f64 = 6.0;
+/// Highest (even) multipole order of the Newtonian potential kept far away.
+const LMAX: usize = 24;
+/// Relative step of the finite-difference gradient (see module docs).
+pub const GRAD_STEP: f64 = 1e-3;
+
+/// Bulirsch's generalised complete elliptic integral
+/// `cel(kc, p, c, s) = ∫_0^{π/2} (c cos²φ + s sin²φ) / ((cos²φ + p sin²φ)
+/// √(cos²φ + kc² sin²φ)) dφ` (Cauchy principal value for `p < 0`).
+///
+/// Algorithm of Derby & Olbert (2010) with stopping tolerance [`CEL_TOL`]
+/// (relative error ~1e−16). `K(k) = cel(kc, 1, 1, 1)`, `E(k) = cel(kc, 1, 1,
+/// kc²)`, `Π(n, k) = cel(kc, 1 − n, 1, 1)`, `kc = √(1 − k²)`. Returns NaN for
+/// `kc = 0` (logarithmically divergent in general).
+pub fn cel(kc: f64, p: f64, c: f64, s: f64) -> f64 {
+    if kc == 0.0 {
+        return f64::NAN;
+    }
+    let mut k = kc.abs();
+    let mut pp;
+    let mut cc = c;
+    let mut ss;
+    let mut em = 1.0;
+    if p > 0.0 {
+        pp = p.sqrt();
+        ss = s / pp;
+    } else {
+        let mut f = kc * kc;
+        let mut q = 1.0 - f;
+        let g = 1.0 - p;
+        f -= p;
+        q *= s - c * p;
+        pp = (f / g).sqrt();
+        cc = (c - s) / g;
+        ss = -q / (g * g * pp) + cc * pp;
+    }
+    let mut f = cc;
+    cc += ss / pp;
+    let mut g = k / pp;
+    ss = 2.0 * (ss + f * g);
+    pp += g;
+    g = em;
+    em += k;
+    let mut kk = k;
+    let mut iter = 0;
+    while (g - k).abs() > g * CEL_TOL && iter < 64 {
+        k = 2.0 * kk.sqrt();
+        kk = k * em;
+        f = cc;
+        cc += ss / pp;
+        g = kk / pp;
+        ss = 2.0 * (ss + f * g);
+        pp += g;
+        g = em;
+        em += k;
+        iter += 1;
+    }
+    FRAC_PI_2 * (ss + cc * em) / (em * (em + pp))
+}
+
+/// The four `cel` values of one modulus used by the cylinder field, in one
+/// fused Bulirsch iteration: `[cel(kc,1,1,−1), cel(kc,1,0,1),
+/// cel(kc,γ²,1,γ), cel(kc,γ²,0,γ²)]`. `kcm1 = kc − 1`, computed accurately by
+/// the caller; `0 < kc ≤ 1`.
+#[inline]
+fn cel_fused(kc: f64, kcm1: f64, gamma: f64) -> [f64; 4] {
+    // p = 1 group, after the first Bulirsch step (pp = 1 initially):
+    // (c, s) = (1, −1): cc = 0, ss = 2 (s + c kc) = 2 (kc − 1);
+    // (c, s) = (0, 1):  cc = 1, ss = 2.
+    let mut pp1 = 1.0 + kc;
+    let (mut cc1, mut ss1) = (0.0, 2.0 * kcm1);
+    let (mut cc2, mut ss2) = (1.0, 2.0);
+    // p = γ² group.
+    let (mut pp2, mut cc3, mut ss3, mut cc4, mut ss4);
+    if gamma != 0.0 {
+        let pp = gamma.abs();
+        let s3 = gamma.signum(); // s/√p for (c, s) = (1, γ)
+        let g = kc / pp;
+        cc3 = 1.0 + s3 / pp;
+        ss3 = 2.0 * (s3 + g);
+        // (c, s) = (0, γ²): s/√p = |γ|
+        cc4 = 1.0;
+        ss4 = 2.0 * pp;
+        pp2 = g + pp;
+    } else {
+        // p = 0 branch of Bulirsch: pp = kc, (1, 0) -> cc = 1, ss = kc;
+        // (0, 0) -> all zero. First step with g = kc/pp = 1.
+        cc3 = 2.0;
+        ss3 = 2.0 * (kc + 1.0);
+        cc4 = 0.0;
+        ss4 = 0.0;
+        pp2 = 1.0 + kc;
+    }
+    let mut g = 1.0;
+    let mut em = 1.0 + kc;
+    let mut k = kc;
+    let mut kk = kc;
+    let mut iter = 0;
+    while (g - k).abs() > g * CEL_TOL && iter < 64 {
+        k = 2.0 * kk.sqrt();
+        kk = k * em;
+        let g1 = kk / pp1;
+        let f = cc1;
+        cc1 += ss1 / pp1;
+        ss1 = 2.0 * (ss1 + f * g1);
+        let f = cc2;
+        cc2 += ss2 / pp1;
+        ss2 = 2.0 * (ss2 + f * g1);
+        pp1 += g1;
+        let g2 = kk / pp2;
+        let f = cc3;
+        cc3 += ss3 / pp2;
+        ss3 = 2.0 * (ss3 + f * g2);
+        let f = cc4;
+        cc4 += ss4 / pp2;
+        ss4 = 2.0 * (ss4 + f * g2);
+        pp2 += g2;
+        g = em;
+        em += k;
+        iter += 1;
+    }
+    let h = FRAC_PI_2 / em;
+    let h1 = h / (em + pp1);
+    let h2 = h / (em + pp2);
+    [
+        h1 * (ss1 + cc1 * em),
+        h1 * (ss2 + cc2 * em),
+        h2 * (ss3 + cc3 * em),
+        h2 * (ss4 + cc4 * em),
+    ]
+}
+
+/// The axisymmetric response functions `(A, Bρ, C, T)` per unit polarisation
+/// (see module docs); `B = N J` with `N` built by [`Resp::apply`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Resp {
+    a: f64,
+    br: f64,
+    c: f64,
+    t: f64,
+}
+
+impl Resp {
+    #[inline]
+    fn sub(self, o: Resp) -> Resp {
+        Resp {
+            a: self.a - o.a,
+            br: self.br - o.br,
+            c: self.c - o.c,
+            t: self.t - o.t,
+        }
+    }
+
+    /// `N J` at a point with transverse coordinates `(x, y)`, `ρ = |(x, y)|`.
+    #[inline]
+    fn apply(self, x: f64, y: f64, rho: f64, j: &Vector3<f64>) -> Vector3<f64> {
+        let (ux, uy) = if rho > 0.0 {
+            (x / rho, y / rho)
+        } else {
+            (1.0, 0.0) // Bρ = T = 0 on the axis
+        };
+        let jr = j.x * ux + j.y * uy;
+        Vector3::new(
+            self.c * j.x + (self.t * jr + self.br * j.z) * ux,
+            self.c * j.y + (self.t * jr + self.br * j.z) * uy,
+            self.br * jr + self.a * j.z,
+        )
+    }
+}
+
+/// Solid cylinder (radius `a`, half-length `b`), closed form.
+#[inline]
+fn cyl_direct(a: f64, b: f64, rho: f64, z: f64, ins: f64) -> Resp {
+    let ap = a + rho;
+    let am = a - rho;
+    let gamma = am / ap;
+    let mut s_br = 0.0;
+    let mut s_bz = 0.0;
+    let mut s_c = 0.0;
+    for (zeta, sign) in [(z + b, 1.0), (z - b, -1.0)] {
+        let z2 = zeta * zeta;
+        let den2 = z2 + ap * ap;
+        let kc = ((z2 + am * am) / den2).sqrt();
+        let k2 = 4.0 * a * rho / den2;
+        let kcm1 = -k2 / (1.0 + kc);
+        let inv_a = 1.0 / den2.sqrt();
+        let [x1, x2, x3, x4] = cel_fused(kc, kcm1, gamma);
+        let zi = zeta * inv_a;
+        s_br += sign * inv_a * x1;
+        s_bz += sign * zi * x3;
+        s_c += sign * zi * (x2 - x4);
+    }
+    let br = a * s_br / PI;
+    let a_ = a / ap * s_bz / PI - ins;
+    let c = -a / (PI * rho) * s_c;
+    Resp {
+        a: a_,
+        br,
+        c,
+        t: -ins - a_ - 2.0 * c,
+    }
+}
+
+/// Order of the axis expansion: terms through `ρ^(2·AXIS_TERMS)`.
+const AXIS_TERMS: usize = 9;
+
+/// Solid cylinder near its axis (`ρ < AXIS_SERIES · a`): expansion of the
+/// harmonic function in `ρ` through `ρ^18` (truncation ≲ 1e−18 there), using
+/// `g^{(j)}(ζ) = (−1)^{j−1} (j−1)! a² P_j'(c)/w^{(j+2)/2}`, `w = ζ² + a²`,
+/// `c = ζ/√w` (the z-derivatives of `1/r` are Legendre polynomials).
+#[inline]
+fn cyl_series(a: f64, b: f64, rho: f64, z: f64, ins: f64) -> Resp {
+    const J: usize = 2 * AXIS_TERMS;
+    let a2 = a * a;
+    // h[j] = Σ± ± ρ^j g^{(j)}(ζ±), j ≥ 1; s0 = Σ± ± g(ζ±)
+    let mut h = [0.0; J + 1];
+    let mut s0 = 0.0;
+    for (zeta, sign) in [(z + b, 1.0), (z - b, -1.0)] {
+        let w = zeta * zeta + a2;
+        let r = w.sqrt();
+        let c = zeta / r;
+        let x = rho / r;
+        s0 += sign * c;
+        // Legendre recursion
+        let (mut p0, mut p1, mut dp1) = (1.0, c, 1.0);
+        let mut fac = sign * a2 / w * x; // sign · a²/r² · (j−1)! (−1)^{j−1} x^j, j = 1
+        h[1] += fac * dp1;
+        for j in 1..J {
+            let jf = j as f64;
+            let p2 = ((2.0 * jf + 1.0) * c * p1 - jf * p0) / (jf + 1.0);
+            let dp2 = (jf + 1.0) * p1 + c * dp1;
+            p0 = p1;
+            p1 = p2;
+            dp1 = dp2;
+            fac *= -jf * x;
+            h[j + 1] += fac * dp1;
+        }
+    }
+    // α_n = (−1)^n/(2·4^n (n!)²), γ_n = (−1)^n n/(4^n (n!)²), τ_n = −α_n − 2γ_{n+1}
+    let mut a_ = 0.5 * s0 - ins;
+    let mut c_ = -0.25 * s0;
+    let mut br = 0.0;
+    let mut t = 0.0;
+    let mut alpha = 0.5;
+    let mut gam = -0.25; // γ_1
+    for n in 1..=AXIS_TERMS {
+        let nf = n as f64;
+        alpha *= -1.0 / (4.0 * nf * nf);
+        let gam_next = -gam / (4.0 * (nf + 1.0) * nf);
+        a_ += alpha * h[2 * n];
+        br += gam * h[2 * n - 1];
+        c_ += gam_next * h[2 * n];
+        t += (-alpha - 2.0 * gam_next) * h[2 * n];
+        gam = gam_next;
+    }
+    Resp {
+        a: a_,
+        br,
+        c: c_,
+        t,
+    }
+}
+
+/// Solid cylinder response, valid everywhere except on its edges (inside it
+/// is `µ0 H`, i.e. `B − J`).
+#[inline]
+fn cyl_resp(a: f64, b: f64, rho: f64, z: f64) -> Resp {
+    let ins = if rho < a && z.abs() < b { 1.0 } else { 0.0 };
+    if rho < AXIS_SERIES * a {
+        cyl_series(a, b, rho, z, ins)
+    } else {
+        cyl_direct(a, b, rho, z, ins)
+    }
+}
+
+/// Multipole series of the ring (valid for `r` well outside the enclosing
+/// sphere; used for `r > FAR_RATIO · r_src`).
+fn ring_multipole(a1: f64, a2: f64, b: f64, rho: f64, z: f64) -> Resp {
+    let rsrc = (a2 * a2 + b * b).sqrt();
+    let r = rho.hypot(z);
+    let c = z / r;
+    let s = rho / r;
+    let t = rsrc / r;
+    // normalised moments m_l = I_l / (V rsrc^l), l even
+    let beta = b / rsrc;
+    let u = (a2 / rsrc) * (a2 / rsrc);
+    let v = (a1 / rsrc) * (a1 / rsrc);
+    // e_j = (u^{j+1} − v^{j+1})/(u − v), j = 0..LMAX/2
+    let mut e = [0.0; LMAX / 2 + 1];
+    e[0] = 1.0;
+    let mut vj = 1.0;
+    for j in 1..=LMAX / 2 {
+        vj *= v;
+        e[j] = u * e[j - 1] + vj;
+    }
+    // Legendre P_n, P'_n, n = 0..LMAX+2
+    let mut p = [0.0; LMAX + 3];
+    let mut dp = [0.0; LMAX + 3];
+    p[0] = 1.0;
+    p[1] = c;
+    dp[1] = 1.0;
+    for n in 1..LMAX + 2 {
+        let nf = n as f64;
+        p[n + 1] = ((2.0 * nf + 1.0) * c * p[n] - nf * p[n - 1]) / (nf + 1.0);
+        dp[n + 1] = (nf + 1.0) * p[n] + c * dp[n];
+    }
+    let b2 = beta * beta;
+    let (mut sa, mut sb, mut sc) = (0.0, 0.0, 0.0);
+    let mut tl = 1.0; // t^l
+    let mut bl = 1.0; // beta^l
+    for l in (0..=LMAX).step_by(2) {
+        // m_l = Σ_k c_{l,k} β^{l−2k}/(l−2k+1) · e_k/(k+1)
+        let mut m = 0.0;
+        let mut coef = 1.0;
+        let mut bpow = bl;
+        for k in 0..=l / 2 {
+            let n = (l - 2 * k) as f64;
+            m += coef * bpow / (n + 1.0) * e[k] / (k as f64 + 1.0);
+            if 2 * k + 2 <= l {
+                let kf = (k + 1) as f64;
+                coef *= -(n * (n - 1.0)) / (4.0 * kf * kf);
+                bpow /= b2;
+            }
+        }
+        let lf = l as f64;
+        let w = m * tl;
+        sa += w * (lf + 1.0) * (lf + 2.0) * p[l + 2];
+        sb += w * (lf + 1.0) * dp[l + 2];
+        sc -= w * dp[l + 1];
+        tl *= t * t;
+        bl *= b2;
+    }
+    let vol = PI * (a2 - a1) * (a2 + a1) * 2.0 * b;
+    let pref = vol / (4.0 * PI) / (r * r * r);
+    let a_ = pref * sa;
+    let c_ = pref * sc;
+    Resp {
+        a: a_,
+        br: pref * s * sb,
+        c: c_,
+        t: -a_ - 2.0 * c_,
+    }
+}
+
+/// Ring response (outer minus inner cylinder), no checks.
+#[inline]
+fn ring_resp(a1: f64, a2: f64, b: f64, rho: f64, z: f64) -> Resp {
+    let r2 = rho * rho + z * z;
+    let far2 = FAR_RATIO * FAR_RATIO * (a2 * a2 + b * b);
+    if r2 > far2 || !r2.is_finite() {
+        return ring_multipole(a1, a2, b, rho, z);
+    }
+    let outer = cyl_resp(a2, b, rho, z);
+    if a1 > 0.0 {
+        outer.sub(cyl_resp(a1, b, rho, z))
+    } else {
+        outer
+    }
+}
+
+#[inline]
+fn rho_of(x: f64, y: f64) -> f64 {
+    let r2 = x * x + y * y;
+    if r2.is_finite() {
+        r2.sqrt()
+    } else {
+        x.hypot(y)
+    }
+}
+
+/// Ring field without any checks (outer-minus-inner, `µ0 H` convention
+/// inside material, i.e. correct `B` everywhere outside material).
+#[inline]
+fn ring_field_unchecked(
+    r: &Vector3<f64>,
+    a1: f64,
+    a2: f64,
+    b: f64,
+    j: &Vector3<f64>,
+) -> Vector3<f64> {
+    let rho = rho_of(r.x, r.y);
+    ring_resp(a1, a2, b, rho, r.z).apply(r.x, r.y, rho, j)
+}
+
+fn check_vec(v: &Vector3<f64>, arg: &'static str, what: &'static str) -> Result<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(Error::NonFinite { arg, what, index }),
+        None => Ok(()),
+    }
+}
+
+fn check_ring(a1: f64, a2: f64, length: f64) -> Result<()> {
+    if !(a2.is_finite() && a2 > 0.0) {
+        return Err(Error::Invalid {
+            arg: "outer_radius_mm",
+            message: format!("must be finite and > 0, got {a2}"),
+        });
+    }
+    if !(a1.is_finite() && a1 >= 0.0 && a1 < a2) {
+        return Err(Error::Invalid {
+            arg: "inner_radius_mm",
+            message: format!("must be finite, >= 0 and < outer radius {a2}, got {a1}"),
+        });
+    }
+    if !(length.is_finite() && length > 0.0) {
+        return Err(Error::Invalid {
+            arg: "length_mm",
+            message: format!("must be finite and > 0, got {length}"),
+        });
+    }
+    Ok(())
+}
+
+/// Whether `(ρ, z)` is in the material of the ring or on its surface.
+#[inline]
+fn in_material(a1: f64, a2: f64, b: f64, rho: f64, z: f64) -> bool {
+    z.abs() <= b * (1.0 + SURFACE_RTOL)
+        && rho <= a2 * (1.0 + SURFACE_RTOL)
+        && rho >= a1 * (1.0 - SURFACE_RTOL)
+}
+
+fn checked(r: &Vector3<f64>, a1: f64, a2: f64, length: f64, j: &Vector3<f64>) -> Result<()> {
+    check_ring(a1, a2, length)?;
+    check_vec(r, "r_mm", "position")?;
+    check_vec(j, "polarization_uT", "polarization")?;
+    if in_material(a1, a2, 0.5 * length, rho_of(r.x, r.y), r.z) {
+        return Err(Error::InsideMagnet {
+            point_mm: [r.x, r.y, r.z],
+        });
+    }
+    Ok(())
+}
+
+/// Field (µT) of a uniformly polarised solid cylinder (axis z, centred at the
+/// origin), arbitrary polarisation `J` (µT). Axial part: Derby & Olbert,
+/// Am. J. Phys. 78, 229 (2010); transverse part: Caciagli et al., JMMM 456,
+/// 423 (2018) (in the form given in the module docs).
+///
+/// Errors: `InsideMagnet` inside or on the surface; `Invalid` / `NonFinite`
+/// for bad arguments.
+pub fn cylinder_field(
+    r_mm: Vector3<f64>,
+    radius_mm: f64,
+    length_mm: f64,
+    polarization_uT: Vector3<f64>,
+) -> Result<Vector3<f64>> {
+    ring_field(r_mm, 0.0, radius_mm, length_mm, polarization_uT)
+}
+
+/// Field (µT) of a uniformly polarised ring = outer cylinder minus inner
+/// cylinder (`inner_radius_mm = 0` gives the solid cylinder). Points in the
+/// material or on its surface give `InsideMagnet`; bore points are fine.
+pub fn ring_field(
+    r_mm: Vector3<f64>,
+    inner_radius_mm: f64,
+    outer_radius_mm: f64,
+    length_mm: f64,
+    polarization_uT: Vector3<f64>,
+) -> Result<Vector3<f64>> {
+    checked(
+        &r_mm,
+        inner_radius_mm,
+        outer_radius_mm,
+        length_mm,
+        &polarization_uT,
+    )?;
+    Ok(ring_field_unchecked(
+        &r_mm,
+        inner_radius_mm,
+        outer_radius_mm,
+        0.5 * length_mm,
+        &polarization_uT,
+    ))
+}
+
+/// Raw fourth-order central-difference gradient `G[i][j] = ∂B_i/∂r_j`
+/// (not projected), with the step of the module docs.
+fn raw_gradient(r: &Vector3<f64>, a1: f64, a2: f64, b: f64, j: &Vector3<f64>) -> Matrix3<f64> {
+    let rho = rho_of(r.x, r.y);
+    let dr = (a1 - rho).max(rho - a2).max(0.0);
+    let dz = (r.z.abs() - b).max(0.0);
+    let d = dr.hypot(dz);
+    let h = GRAD_STEP * d;
+    let mut g = Matrix3::zeros();
+    for col in 0..3 {
+        let mut e = Vector3::zeros();
+        e[col] = h;
+        let f = |s: f64| ring_field_unchecked(&(r + e * s), a1, a2, b, j);
+        let d1 = f(1.0) - f(-1.0);
+        let d2 = f(2.0) - f(-2.0);
+        g.set_column(col, &((d1 * 8.0 - d2) / (12.0 * h)));
+    }
+    g
+}
+
+/// Field (µT) and its gradient `G[i][j] = ∂B_i/∂r_j` (µT/mm) of a ring (see
+/// [`ring_field`]). The gradient is a fourth-order central difference with
+/// step `1e−3 ×` (distance to the magnet), projected onto symmetric traceless
+/// matrices; relative accuracy ~1e−10 (degrades within ~1e−9 of the surface).
+pub fn ring_field_and_gradient(
+    r_mm: Vector3<f64>,
+    inner_radius_mm: f64,
+    outer_radius_mm: f64,
+    length_mm: f64,
+    polarization_uT: Vector3<f64>,
+) -> Result<(Vector3<f64>, Matrix3<f64>)> {
+    checked(
+        &r_mm,
+        inner_radius_mm,
+        outer_radius_mm,
+        length_mm,
+        &polarization_uT,
+    )?;
+    let (a1, a2, b) = (inner_radius_mm, outer_radius_mm, 0.5 * length_mm);
+    let field = ring_field_unchecked(&r_mm, a1, a2, b, &polarization_uT);
+    let g = raw_gradient(&r_mm, a1, a2, b, &polarization_uT);
+    let mut g = (g + g.transpose()) * 0.5;
+    let tr = g.trace() / 3.0;
+    for i in 0..3 {
+        g[(i, i)] -= tr;
+    }
+    Ok((field, g))
+}
+
+/// Field (µT) of a uniformly polarised sphere of radius `radius_mm` centred
+/// at the origin: outside exactly the dipole `k (3 (k̂·r̂) r̂ − k̂)/r³` with
+/// `k = J V/(4π) = J R³/3`. Inside or on the surface: `InsideMagnet`.
+pub fn sphere_field(
+    r_mm: Vector3<f64>,
+    radius_mm: f64,
+    polarization_uT: Vector3<f64>,
+) -> Result<Vector3<f64>> {
+    if !(radius_mm.is_finite() && radius_mm > 0.0) {
+        return Err(Error::Invalid {
+            arg: "radius_mm",
+            message: format!("must be finite and > 0, got {radius_mm}"),
+        });
+    }
+    check_vec(&r_mm, "r_mm", "position")?;
+    check_vec(&polarization_uT, "polarization_uT", "polarization")?;
+    let r = r_mm.norm();
+    if r <= radius_mm * (1.0 + SURFACE_RTOL) {
+        return Err(Error::InsideMagnet {
+            point_mm: [r_mm.x, r_mm.y, r_mm.z],
+        });
+    }
+    let k = polarization_uT * (radius_mm * radius_mm * radius_mm / 3.0);
+    let n = r_mm / r;
+    Ok((n * (3.0 * k.dot(&n)) - k) / (r * r * r))
+}
+
+/// Dipole + octupole model of an axially polarised ring / cylinder (axis z):
+/// `B = k (3 (ẑ·r̂) r̂ − ẑ)/r³ + k q (x P4'(c)/r⁶, y P4'(c)/r⁶, 4 P4(c)/r⁵)`,
+/// i.e. `−k q ∇[P3(cos θ)/r⁴]` for the l = 3 zonal term, with
+/// `k = J V/(4π)` (µT·mm³), `q = [L² − 3(a1² + a2²)]/4` (mm²), `c = z/r`,
+/// `P4 = (35c⁴ − 30c² + 3)/8`, `P4' = (35c³ − 15c)/2`. On the axis
+/// `B_z = 2k/|z|³ + 4kq/|z|⁵`. `polarization_uT` is the scalar axial `J`.
+/// Non-finite at the origin.
+pub fn octupole_field(
+    r_mm: Vector3<f64>,
+    inner_radius_mm: f64,
+    outer_radius_mm: f64,
+    length_mm: f64,
+    polarization_uT: f64,
+) -> Vector3<f64> {
+    let (a1, a2, l) = (inner_radius_mm, outer_radius_mm, length_mm);
+    let k = polarization_uT * ring_volume_mm3(a1, a2, l) / (4.0 * PI);
+    let q = (l * l - 3.0 * (a1 * a1 + a2 * a2)) / 4.0;
+    let r = r_mm.norm();
+    let n = r_mm / r;
+    let c = n.z;
+    let r3 = r * r * r;
+    let dip = (n * (3.0 * c) - Vector3::z()) * (k / r3);
+    let c2 = c * c;
+    let p4 = (35.0 * c2 * c2 - 30.0 * c2 + 3.0) / 8.0;
+    let dp4 = (35.0 * c2 * c - 15.0 * c) / 2.0;
+    let kq = k * q / (r3 * r * r);
+    let oct = Vector3::new(n.x * dp4, n.y * dp4, 4.0 * p4) * kq;
+    dip + oct
+}
+
+/// Ring volume `π (a2² − a1²) L` in mm³.
+pub fn ring_volume_mm3(inner_radius_mm: f64, outer_radius_mm: f64, length_mm: f64) -> f64 {
+    PI * (outer_radius_mm - inner_radius_mm) * (outer_radius_mm + inner_radius_mm) * length_mm
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn rel(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+        (a - b).norm() / b.norm()
+    }
+
+    fn dipole(r: &Vector3<f64>, k: &Vector3<f64>) -> Vector3<f64> {
+        let rn = r.norm();
+        let n = r / rn;
+        (n * (3.0 * k.dot(&n)) - k) / (rn * rn * rn)
+    }
+
+    /// Geometries (a1, a2, L): solid and rings, squat and long.
+    const GEOMS: [(f64, f64, f64); 5] = [
+        (0.0, 4.0, 10.0),
+        (0.0, 5.0, 2.0),
+        (2.0, 5.0, 3.0),
+        (1.0, 3.0, 12.0),
+        (0.0, 1.5, 1.5),
+    ];
+
+    /// Stable `g(z + b) − g(z − b)`, `g(ζ) = ζ/√(ζ² + a²)`.
+    fn on_axis_diff(a: f64, b: f64, z: f64) -> f64 {
+        let (z1, z2) = (z + b, z - b);
+        let (s1, s2) = ((z1 * z1 + a * a).sqrt(), (z2 * z2 + a * a).sqrt());
+        if z1 * z2 > 0.0 {
+            4.0 * a * a * b * z / (s1 * s2 * (z1 * s2 + z2 * s1))
+        } else {
+            z1 / s1 - z2 / s2
+        }
+    }
+
+    // ---------- cel ----------
+
+    fn agm_k_e(k: f64) -> (f64, f64) {
+        // K, E by the arithmetic-geometric mean (independent of Bulirsch).
+        let (mut a, mut g) = (1.0f64, (1.0 - k * k).sqrt());
+        let mut c = k;
+        let mut sum = 0.5 * c * c;
+        let mut pow = 0.5;
+        for _ in 0..40 {
+            let an = 0.5 * (a + g);
+            c = 0.5 * (a - g);
+            g = (a * g).sqrt();
+            a = an;
+            pow *= 2.0;
+            sum += pow * c * c;
+        }
+        let kk = PI / (2.0 * a);
+        (kk, kk * (1.0 - sum))
+    }
+
+    #[test]
+    fn cel_matches_agm_and_quadrature() {
+        for &k in &[0.0, 0.1, 0.5, 0.9, 0.99, 0.999999] {
+            let kc = (1.0f64 - k * k).sqrt();
+            let (kk, ee) = agm_k_e(k);
+            assert!((cel(kc, 1.0, 1.0, 1.0) - kk).abs() < 1e-14 * kk, "K({k})");
+            assert!(
+                (cel(kc, 1.0, 1.0, kc * kc) - ee).abs() < 1e-14 * ee,
+                "E({k})"
+            );
+        }
+        // Π-type and general (c, s) against Gauss–Legendre on [0, π/2].
+        let (x, w) = gauss_legendre(64);
+        for &(kc, p, c, s) in &[
+            (0.3, 0.2, 1.0, -0.5),
+            (0.7, 2.5, 0.3, 1.0),
+            (0.5, 0.04, 1.0, 0.2),
+            (0.9, 1.0, 1.0, -1.0),
+        ] {
+            let mut q = 0.0;
+            for i in 0..x.len() {
+                // 4 panels
+                for pnl in 0..4 {
+                    let lo = pnl as f64 * PI / 8.0;
+                    let phi = lo + (x[i] + 1.0) * PI / 16.0;
+                    let (sn, cs) = phi.sin_cos();
+                    let (s2, c2) = (sn * sn, cs * cs);
+                    q += w[i] * PI / 16.0 * (c * c2 + s * s2)
+                        / ((c2 + p * s2) * (c2 + kc * kc * s2).sqrt());
+                }
+            }
+            let v = cel(kc, p, c, s);
+            assert!((v - q).abs() < 1e-13 * q.abs().max(1e-3), "{v} vs {q}");
+        }
+        // fused version equals the scalar one
+        for &(kc, g) in &[(0.3, 0.5), (0.01, -0.7), (0.999, 0.99), (0.6, 0.0)] {
+            let f = cel_fused(kc, kc - 1.0, g);
+            let e = [
+                cel(kc, 1.0, 1.0, -1.0),
+                cel(kc, 1.0, 0.0, 1.0),
+                cel(kc, g * g, 1.0, g),
+                cel(kc, g * g, 0.0, g * g),
+            ];
+            for i in 0..4 {
+                assert!((f[i] - e[i]).abs() < 1e-14 * e[i].abs().max(1.0), "{i}");
+            }
+        }
+        assert!(cel(0.0, 1.0, 1.0, 1.0).is_nan());
+    }
+
+    // ---------- 1. on-axis closed form ----------
+
+    #[test]
+    fn on_axis_closed_form() {
+        let jz = 1.35e6;
+        for &(a1, a2, l) in &GEOMS {
+            let b = 0.5 * l;
+            let mut zs: Vec<f64> = vec![
+                b * (1.0 + 1e-9),
+                b + 1e-3,
+                b + 0.1,
+                b + 1.0,
+                2.0 * b + a2,
+                10.0 * (a2 + b),
+                1000.0 * a2,
+                1e5 * a2,
+            ];
+            if a1 > 0.0 {
+                zs.extend([0.0, 0.3 * b, b * (1.0 - 1e-9), b]); // bore
+            }
+            for &z0 in &zs {
+                for z in [z0, -z0] {
+                    let exact = 0.5
+                        * jz
+                        * (on_axis_diff(a2, b, z)
+                            - if a1 > 0.0 {
+                                on_axis_diff(a1, b, z)
+                            } else {
+                                0.0
+                            });
+                    let bf = ring_field(Vector3::new(0.0, 0.0, z), a1, a2, l, Vector3::z() * jz)
+                        .unwrap();
+                    assert!(
+                        (bf.z - exact).abs() <= 1e-12 * exact.abs(),
+                        "geom {:?} z {z}: {} vs {exact}",
+                        (a1, a2, l),
+                        bf.z
+                    );
+                    assert!(bf.x == 0.0 && bf.y == 0.0);
+                    // transverse J on the axis: B = C J with C = −(1/4) Σ ± g
+                    let bt = ring_field(Vector3::new(0.0, 0.0, z), a1, a2, l, Vector3::x() * jz)
+                        .unwrap();
+                    let ex_t = -0.5 * exact;
+                    assert!(
+                        (bt.x - ex_t).abs() <= 1e-12 * ex_t.abs(),
+                        "transverse z {z}"
+                    );
+                    assert!(bt.y.abs() <= 1e-12 * ex_t.abs() && bt.z.abs() <= 1e-12 * ex_t.abs());
+                }
+            }
+        }
+    }
+
+    // ---------- 2. far field → dipole with relative error ∝ r⁻² ----------
+
+    #[test]
+    fn far_field_tends_to_dipole() {
+        let dirs = [
+            Vector3::new(0.3, 0.2, 1.0),
+            Vector3::new(1.0, -0.4, 0.1),
+            Vector3::new(-0.5, 0.8, -0.6),
+            Vector3::new(0.0, 0.0, 1.0),
+            Vector3::new(1.0, 0.0, 0.0),
+        ];
+        let pols = [
+            Vector3::new(0.0, 0.0, 1.2e6),
+            Vector3::new(1.2e6, 0.0, 0.0),
+            Vector3::new(0.0, 0.9e6, 0.0),
+        ];
+        for &(a1, a2, l) in &GEOMS[..4] {
+            let v = ring_volume_mm3(a1, a2, l);
+            let size = (a2 * a2 + 0.25 * l * l).sqrt();
+            for d in &dirs {
+                let n = d.normalize();
+                for jv in &pols {
+                    let k = jv * (v / (4.0 * PI));
+                    let err = |r: f64| {
+                        let p = n * r;
+                        rel(&ring_field(p, a1, a2, l, *jv).unwrap(), &dipole(&p, &k))
+                    };
+                    let (e1, e2) = (err(10.0 * size), err(40.0 * size));
+                    let ratio = e1 / e2;
+                    assert!(
+                        ratio > 14.0 && ratio < 18.5,
+                        "{:?} {d:?} {jv:?}: {ratio}",
+                        (a1, a2, l)
+                    );
+                    // at r = 1000 R the error still follows r⁻² (no cancellation)
+                    let (e3, e4) = (err(250.0 * a2), err(1000.0 * a2));
+                    let ratio = e3 / e4;
+                    assert!((ratio - 16.0).abs() < 0.05, "1000R: {ratio}");
+                    assert!(e4 < 1e-5);
+                }
+            }
+        }
+    }
+
+    // ---------- closed form vs multipole series at the switch ----------
+
+    #[test]
+    fn direct_matches_multipole_near_switch() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for &(a1, a2, l) in &GEOMS {
+            let b = 0.5 * l;
+            let rs = (a2 * a2 + b * b).sqrt();
+            for _ in 0..50 {
+                let n = Vector3::new(
+                    rng.gen_range(-1.0..1.0),
+                    rng.gen_range(-1.0..1.0),
+                    rng.gen_range(-1.0..1.0),
+                )
+                .normalize();
+                let r = rs * rng.gen_range(5.0..9.0);
+                let p = n * r;
+                let rho = p.x.hypot(p.y);
+                let mut d = cyl_resp(a2, b, rho, p.z);
+                if a1 > 0.0 {
+                    d = d.sub(cyl_resp(a1, b, rho, p.z));
+                }
+                let m = ring_multipole(a1, a2, b, rho, p.z);
+                let scale = d.a.abs().max(d.c.abs()).max(d.br.abs());
+                for (x, y) in [(d.a, m.a), (d.br, m.br), (d.c, m.c), (d.t, m.t)] {
+                    assert!(
+                        (x - y).abs() < 1e-11 * scale,
+                        "{x} vs {y} at r/rs {}",
+                        r / rs
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn axis_series_matches_closed_form_at_switch() {
+        for &(a, b) in &[(4.0, 5.0), (5.0, 1.0), (1.0, 6.0), (3.0, 0.05)] {
+            let rho = AXIS_SERIES * a;
+            for &z in &[
+                0.0,
+                0.5 * b,
+                0.999 * b,
+                b,
+                1.001 * b,
+                b + 0.1 * a,
+                2.0 * b + 3.0 * a,
+                -(b + a),
+            ] {
+                let ins = if z.abs() < b { 1.0 } else { 0.0 };
+                let s = cyl_series(a, b, rho, z, ins);
+                let d = cyl_direct(a, b, rho, z, ins);
+                let scale = s.a.abs().max(s.c.abs());
+                assert!((s.a - d.a).abs() < 5e-13 * scale, "A {:?} {:?}", s, d);
+                assert!((s.c - d.c).abs() < 1e-12 * scale, "C {:?} {:?}", s, d);
+                assert!((s.t - d.t).abs() < 2e-12 * scale, "T {:?} {:?}", s, d);
+
+                assert!(
+                    (s.br - d.br).abs() < 1e-12 * s.br.abs().max(1e-3 * scale),
+                    "Br {:?} {:?}",
+                    s,
+                    d
+                );
+            }
+        }
+    }
+
+    // ---------- 3. div B = 0, curl B = 0 ----------
+
+    fn random_outside(rng: &mut ChaCha8Rng, a1: f64, a2: f64, l: f64, margin: f64) -> Vector3<f64> {
+        let b = 0.5 * l;
+        loop {
+            let ext = 2.0 * (a2 + b);
+            let p = Vector3::new(
+                rng.gen_range(-ext..ext),
+                rng.gen_range(-ext..ext),
+                rng.gen_range(-ext..ext),
+            );
+            let rho = p.x.hypot(p.y);
+            let dr = (a1 - rho).max(rho - a2).max(0.0);
+            let dz = (p.z.abs() - b).max(0.0);
+            if dr.hypot(dz) > margin {
+                return p;
+            }
+        }
+    }
+
+    #[test]
+    fn divergence_and_curl_vanish() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let pols = [
+            Vector3::new(0.0, 0.0, 1e6),
+            Vector3::new(1e6, 0.0, 0.0),
+            Vector3::new(0.4e6, -0.7e6, 0.5e6),
+        ];
+        for &(a1, a2, l) in &GEOMS {
+            for _ in 0..40 {
+                let p = random_outside(&mut rng, a1, a2, l, 0.01 * a2);
+                for jv in &pols {
+                    // 4th-order central differences, step 1e-3 × distance
+                    let rho = p.x.hypot(p.y);
+                    let b = 0.5 * l;
+                    let d = (a1 - rho)
+                        .max(rho - a2)
+                        .max(0.0)
+                        .hypot((p.z.abs() - b).max(0.0));
+                    let h = 1e-3 * d;
+                    let mut g = Matrix3::zeros();
+                    for c in 0..3 {
+                        let mut e = Vector3::zeros();
+                        e[c] = h;
+                        let f = |s: f64| ring_field(p + e * s, a1, a2, l, *jv).unwrap();
+                        let d = (f(1.0) - f(-1.0)) * 8.0 - (f(2.0) - f(-2.0));
+                        g.set_column(c, &(d / (12.0 * h)));
+                    }
+                    let scale = g.norm();
+                    assert!(
+                        g.trace().abs() < 1e-8 * scale,
+                        "div at {p:?}: {}",
+                        g.trace() / scale
+                    );
+                    let asym = (g - g.transpose()).norm();
+                    assert!(asym < 1e-8 * scale, "curl at {p:?}: {}", asym / scale);
+                }
+            }
+        }
+    }
+
+    // ---------- 4. symmetries and linearity ----------
+
+    #[test]
+    fn symmetries_and_linearity() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for &(a1, a2, l) in &GEOMS {
+            for _ in 0..30 {
+                let p = random_outside(&mut rng, a1, a2, l, 1e-3);
+                let pm = Vector3::new(p.x, p.y, -p.z);
+                let f = |r: Vector3<f64>, j: Vector3<f64>| ring_field(r, a1, a2, l, j).unwrap();
+                // axial J: B_z even, B_x, B_y odd under z → −z
+                let jz = Vector3::z() * 1e6;
+                let (b1, b2) = (f(p, jz), f(pm, jz));
+                let s = b1.norm();
+                assert!((b1.z - b2.z).abs() < 1e-13 * s);
+                assert!((b1.x + b2.x).abs() < 1e-13 * s && (b1.y + b2.y).abs() < 1e-13 * s);
+                // transverse J: B_x, B_y even, B_z odd
+                let jx = Vector3::x() * 1e6;
+                let (b1, b2) = (f(p, jx), f(pm, jx));
+                let s = b1.norm();
+                assert!((b1.x - b2.x).abs() < 1e-13 * s && (b1.y - b2.y).abs() < 1e-13 * s);
+                assert!((b1.z + b2.z).abs() < 1e-13 * s);
+                // rotation about z rotates the field
+                let ang = rng.gen_range(0.0..2.0 * PI);
+                let rot = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), ang);
+                let jt = Vector3::new(0.8e6, -0.3e6, 0.2e6);
+                let br = f(rot * p, rot * jt);
+                let expect = rot * f(p, jt);
+                assert!(rel(&br, &expect) < 1e-12, "rotation {}", rel(&br, &expect));
+                // linearity
+                let j1 = Vector3::new(0.3e6, 0.1e6, -0.5e6);
+                let j2 = Vector3::new(-0.2e6, 0.7e6, 0.4e6);
+                let lin = f(p, j1 * 2.0 + j2 * -3.0);
+                let sum = f(p, j1) * 2.0 + f(p, j2) * -3.0;
+                assert!(rel(&lin, &sum) < 1e-13);
+            }
+        }
+    }
+
+    // ---------- 5. brute-force surface-charge quadrature ----------
+
+    fn gauss_legendre(n: usize) -> (Vec<f64>, Vec<f64>) {
+        let mut x = vec![0.0; n];
+        let mut w = vec![0.0; n];
+        for i in 0..n {
+            let mut t = (PI * (i as f64 + 0.75) / (n as f64 + 0.5)).cos();
+            for _ in 0..100 {
+                let (mut p0, mut p1) = (1.0, t);
+                for k in 2..=n {
+                    let kf = k as f64;
+                    let p2 = ((2.0 * kf - 1.0) * t * p1 - (kf - 1.0) * p0) / kf;
+                    p0 = p1;
+                    p1 = p2;
+                }
+                let dp = n as f64 * (t * p1 - p0) / (t * t - 1.0);
+                let dt = p1 / dp;
+                t -= dt;
+                if dt.abs() < 1e-16 {
+                    let (mut p0, mut p1) = (1.0, t);
+                    for k in 2..=n {
+                        let kf = k as f64;
+                        let p2 = ((2.0 * kf - 1.0) * t * p1 - (kf - 1.0) * p0) / kf;
+                        p0 = p1;
+                        p1 = p2;
+                    }
+                    let dp = n as f64 * (t * p1 - p0) / (t * t - 1.0);
+                    w[i] = 2.0 / ((1.0 - t * t) * dp * dp);
+                    break;
+                }
+            }
+            x[i] = t;
+        }
+        (x, w)
+    }
+
+    /// B = (1/4π) ∮ σ (r − r')/|r − r'|³ dA', σ = J·n: composite Gauss–Legendre
+    /// in ρ' and z', trapezoid (spectral for periodic integrands) in φ'.
+    fn brute_force(r: &Vector3<f64>, a1: f64, a2: f64, l: f64, j: &Vector3<f64>) -> Vector3<f64> {
+        let b = 0.5 * l;
+        let (gx, gw) = gauss_legendre(20);
+        let nphi = 720;
+        let panels = 12;
+        let kernel = |src: Vector3<f64>| {
+            let d = r - src;
+            let n = d.norm();
+            d / (n * n * n)
+        };
+        let mut acc = Vector3::zeros();
+        let dphi = 2.0 * PI / nphi as f64;
+        let trig: Vec<(f64, f64)> = (0..nphi).map(|i| (i as f64 * dphi).sin_cos()).collect();
+        let nodes = |lo: f64, hi: f64| {
+            let mut v = Vec::new();
+            let h = (hi - lo) / panels as f64;
+            for p in 0..panels {
+                for i in 0..gx.len() {
+                    v.push((lo + h * (p as f64 + 0.5 * (gx[i] + 1.0)), 0.5 * h * gw[i]));
+                }
+            }
+            v
+        };
+        // faces z = ±b, σ = ±J_z
+        if j.z != 0.0 {
+            for (rp, wr) in nodes(a1, a2) {
+                for &(sn, cs) in &trig {
+                    let w = wr * rp * dphi;
+                    acc += (kernel(Vector3::new(rp * cs, rp * sn, b))
+                        - kernel(Vector3::new(rp * cs, rp * sn, -b)))
+                        * (j.z * w);
+                }
+            }
+        }
+        // mantles, σ = ±(J_x cos φ + J_y sin φ)
+        for (rad, sign) in [(a2, 1.0), (a1, -1.0)] {
+            if rad == 0.0 {
+                continue;
+            }
+            for (zp, wz) in nodes(-b, b) {
+                for &(sn, cs) in &trig {
+                    let sigma = sign * (j.x * cs + j.y * sn);
+                    acc += kernel(Vector3::new(rad * cs, rad * sn, zp)) * (sigma * wz * rad * dphi);
+                }
+            }
+        }
+        acc / (4.0 * PI)
+    }
+
+    #[test]
+    fn matches_brute_force_surface_charges() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let pols = [
+            Vector3::new(0.0, 0.0, 1e6),
+            Vector3::new(1e6, 0.0, 0.0),
+            Vector3::new(0.3e6, -0.6e6, 0.7e6),
+        ];
+        for &(a1, a2, l) in &GEOMS[..4] {
+            let mut pts: Vec<Vector3<f64>> = (0..8)
+                .map(|_| random_outside(&mut rng, a1, a2, l, 0.35 * a2.min(0.5 * l)))
+                .collect();
+            pts.push(Vector3::new(0.0, 0.0, 0.5 * l + 0.5 * a2)); // on the axis
+            pts.push(Vector3::new(1e-4 * a2, 0.0, -0.5 * l - 0.5 * a2)); // near the axis
+            if a1 > 0.0 {
+                pts.push(Vector3::new(0.0, 0.0, 0.0)); // bore centre
+                pts.push(Vector3::new(0.3 * a1, -0.2 * a1, 0.3 * l)); // bore
+            }
+            for p in &pts {
+                for jv in &pols {
+                    let exact = ring_field(*p, a1, a2, l, *jv).unwrap();
+                    let bf = brute_force(p, a1, a2, l, jv);
+                    let e = rel(&exact, &bf);
+                    assert!(
+                        e < 1e-6,
+                        "{:?} at {p:?}, J {jv:?}: rel err {e}",
+                        (a1, a2, l)
+                    );
+                }
+            }
+        }
+    }
+
+    // ---------- 6. octupole model ----------
+
+    #[test]
+    fn octupole_model() {
+        // q = 0 at L/D = √3/2 → the octupole field is the pure dipole
+        let a = 2.0;
+        let l = 3.0f64.sqrt() * a;
+        let p = Vector3::new(3.0, -4.0, 20.0);
+        let k = 1e6 * ring_volume_mm3(0.0, a, l) / (4.0 * PI);
+        let o = octupole_field(p, 0.0, a, l, 1e6);
+        assert!(rel(&o, &dipole(&p, &(Vector3::z() * k))) < 1e-15);
+        // with q = 0 the exact dipole error falls as r⁻⁴ along the axis
+        let dip_err = |z: f64| {
+            let pz = Vector3::new(0.0, 0.0, z);
+            let e = ring_field(pz, 0.0, a, l, Vector3::z() * 1e6).unwrap();
+            rel(&e, &dipole(&pz, &(Vector3::z() * k)))
+        };
+        let ratio = dip_err(20.0 * a) / dip_err(40.0 * a);
+        assert!((ratio - 16.0).abs() < 0.5, "q = 0 ratio {ratio}");
+
+        for &(a1, a2, l) in &GEOMS[..4] {
+            let kk = 1e6 * ring_volume_mm3(a1, a2, l) / (4.0 * PI);
+            let size = (a2 * a2 + 0.25 * l * l).sqrt();
+            for d in [
+                Vector3::z(),
+                -Vector3::z(),
+                Vector3::new(0.4, 0.3, 1.0),
+                Vector3::new(1.0, 0.5, -0.2),
+            ] {
+                let n = d.normalize();
+                let errs = |r: f64| {
+                    let p = n * r;
+                    let e = ring_field(p, a1, a2, l, Vector3::z() * 1e6).unwrap();
+                    let o = octupole_field(p, a1, a2, l, 1e6);
+                    (rel(&o, &e), rel(&dipole(&p, &(Vector3::z() * kk)), &e))
+                };
+                let (o1, d1) = errs(8.0 * size);
+                let (o2, d2) = errs(16.0 * size);
+                let (ro, rd) = (o1 / o2, d1 / d2);
+                assert!(
+                    ro > 13.0 && ro < 20.0,
+                    "{:?} {d:?}: oct ratio {ro}",
+                    (a1, a2, l)
+                );
+                assert!(rd > 3.0 && rd < 5.0, "dip ratio {rd}");
+                assert!(o1 < d1);
+            }
+            // on-axis B_z = 2k/z³ + 4kq/z⁵ exactly as the two leading terms
+            let q = (l * l - 3.0 * (a1 * a1 + a2 * a2)) / 4.0;
+            let z = 50.0 * size;
+            let oz = octupole_field(Vector3::new(0.0, 0.0, z), a1, a2, l, 1e6).z;
+            let ex = 2.0 * kk / z.powi(3) + 4.0 * kk * q / z.powi(5);
+            assert!((oz - ex).abs() < 1e-14 * ex);
+        }
+    }
+
+    // ---------- 7. inside / bore ----------
+
+    #[test]
+    fn inside_points_rejected_bore_allowed() {
+        let j = Vector3::new(0.2e6, 0.1e6, 1e6);
+        let inside = |r: crate::Result<Vector3<f64>>| matches!(r, Err(Error::InsideMagnet { .. }));
+        // solid cylinder a = 3, L = 4
+        for p in [
+            Vector3::new(0.0, 0.0, 0.0),
+            Vector3::new(2.9, 0.0, 1.9),
+            Vector3::new(3.0, 0.0, 0.0),  // mantle
+            Vector3::new(0.0, 0.0, 2.0),  // face
+            Vector3::new(0.0, 3.0, -2.0), // edge
+            Vector3::new(1.0, 1.0, 2.0 * (1.0 + 1e-14)),
+        ] {
+            assert!(inside(cylinder_field(p, 3.0, 4.0, j)), "{p:?}");
+        }
+        assert!(cylinder_field(Vector3::new(0.0, 0.0, 2.0 * (1.0 + 1e-9)), 3.0, 4.0, j).is_ok());
+        // ring a1 = 1, a2 = 3, L = 4
+        for p in [
+            Vector3::new(2.0, 0.0, 0.0),
+            Vector3::new(0.0, -1.0, 0.5), // inner wall
+            Vector3::new(1.0, 0.0, 2.0),  // inner edge
+            Vector3::new(0.0, 2.5, -1.99),
+        ] {
+            assert!(inside(ring_field(p, 1.0, 3.0, 4.0, j)), "{p:?}");
+            assert!(matches!(
+                ring_field_and_gradient(p, 1.0, 3.0, 4.0, j),
+                Err(Error::InsideMagnet { .. })
+            ));
+        }
+        for p in [
+            Vector3::new(0.0, 0.0, 0.0),
+            Vector3::new(0.5, 0.3, 1.0),
+            Vector3::new(0.0, 0.0, 2.0), // bore opening plane
+            Vector3::new(0.7, 0.0, -2.0),
+            Vector3::new(1.0 - 1e-9, 0.0, 0.0),
+        ] {
+            let b = ring_field(p, 1.0, 3.0, 4.0, j).unwrap();
+            assert!(b.iter().all(|x| x.is_finite()), "{p:?}");
+            let (_, g) = ring_field_and_gradient(p, 1.0, 3.0, 4.0, j).unwrap();
+            assert!(g.iter().all(|x| x.is_finite()));
+        }
+        // sphere
+        assert!(inside(sphere_field(Vector3::new(0.0, 1.0, 0.0), 1.0, j)));
+        let p = Vector3::new(0.5, 1.0, -2.0);
+        let s = sphere_field(p, 1.0, j).unwrap();
+        assert!(rel(&s, &dipole(&p, &(j / 3.0))) < 1e-15);
+        // argument checks
+        assert!(matches!(
+            ring_field(p, 3.0, 2.0, 1.0, j),
+            Err(Error::Invalid { .. })
+        ));
+        assert!(matches!(
+            cylinder_field(Vector3::new(f64::NAN, 0.0, 0.0), 1.0, 1.0, j),
+            Err(Error::NonFinite { .. })
+        ));
+    }
+
+    #[test]
+    fn finite_everywhere_outside() {
+        let j = Vector3::new(0.5e6, -0.4e6, 1e6);
+        let (a1, a2, l) = (1.0, 3.0, 4.0);
+        let b = 0.5 * l;
+        let eps = [0.0, 1e-11, 1e-9, 1e-6, 1e-3, 0.1];
+        let mut n = 0;
+        for &e in &eps {
+            for &(rho, z) in &[
+                (a2 * (1.0 + 2e-12 + e), 0.0),
+                (a2 * (1.0 + 2e-12 + e), b),
+                (a2, b * (1.0 + 2e-12 + e)),
+                (a1 * (1.0 - 2e-12 - e), b),
+                (a1 * (1.0 - 2e-12 - e), 0.0),
+                (a1, b * (1.0 + 2e-12 + e)),
+                (0.0, b * (1.0 + 2e-12 + e)),
+                (e, b),
+                (e, 0.0),
+                (e * a2, 1e3 * a2),
+                (1e6 * a2, e),
+                (e, 1e150),
+                (1e200, 1e200),
+            ] {
+                for phi in [0.0, 1.0, 2.5] {
+                    let p = Vector3::new(rho * f64::cos(phi), rho * f64::sin(phi), z);
+                    for (i1, i2) in [(a1, a2), (0.0, a2)] {
+                        if in_material(i1, i2, b, rho, z) {
+                            continue;
+                        }
+                        let f = ring_field(p, i1, i2, l, j).unwrap();
+                        assert!(f.iter().all(|x| x.is_finite()), "{p:?}");
+                        let (_, g) = ring_field_and_gradient(p, i1, i2, l, j).unwrap();
+                        assert!(g.iter().all(|x| x.is_finite()), "{p:?}");
+                        n += 1;
+                    }
+                }
+            }
+        }
+        assert!(n > 300);
+    }
+
+    // ---------- 8. gradient ----------
+
+    #[test]
+    fn gradient_accurate_symmetric_traceless() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let pols = [
+            Vector3::new(0.0, 0.0, 1e6),
+            Vector3::new(0.0, 1e6, 0.0),
+            Vector3::new(0.6e6, 0.2e6, -0.5e6),
+        ];
+        for &(a1, a2, l) in &GEOMS {
+            let b = 0.5 * l;
+            let mut pts: Vec<Vector3<f64>> = (0..25)
+                .map(|_| random_outside(&mut rng, a1, a2, l, 0.02 * a2))
+                .collect();
+            pts.push(Vector3::new(0.0, 0.0, b + 0.3 * a2));
+            pts.push(Vector3::new(2e-3 * a2, 1e-3 * a2, -b - 0.3 * a2));
+            pts.push(Vector3::new(50.0 * a2, 3.0, 7.0)); // multipole region
+            if a1 > 0.0 {
+                pts.push(Vector3::new(0.2 * a1, 0.0, 0.1 * b));
+            }
+            for p in &pts {
+                for jv in &pols {
+                    let (f, g) = ring_field_and_gradient(*p, a1, a2, l, *jv).unwrap();
+                    assert_eq!(f, ring_field(*p, a1, a2, l, *jv).unwrap());
+                    // independent 6th-order central difference, larger step
+                    let rho = p.x.hypot(p.y);
+                    let d = (a1 - rho)
+                        .max(rho - a2)
+                        .max(0.0)
+                        .hypot((p.z.abs() - b).max(0.0));
+                    let h = 5e-3 * d;
+                    let mut refg = Matrix3::zeros();
+                    for c in 0..3 {
+                        let mut e = Vector3::zeros();
+                        e[c] = h;
+                        let fb = |s: f64| ring_field(p + e * s, a1, a2, l, *jv).unwrap();
+                        let col = ((fb(1.0) - fb(-1.0)) * 45.0 - (fb(2.0) - fb(-2.0)) * 9.0
+                            + (fb(3.0) - fb(-3.0)))
+                            / (60.0 * h);
+                        refg.set_column(c, &col);
+                    }
+                    let err = (g - refg).norm() / refg.norm();
+                    assert!(err < 1e-7, "{:?} at {p:?}: {err}", (a1, a2, l));
+                    assert!(
+                        (g - g.transpose()).norm() == 0.0 && g.trace().abs() < 1e-14 * g.norm()
+                    );
+                    // the raw (unprojected) difference is already symmetric, traceless
+                    let raw = raw_gradient(p, a1, a2, b, jv);
+                    let s = raw.norm();
+                    assert!((raw - raw.transpose()).norm() < 1e-8 * s);
+                    assert!(raw.trace().abs() < 1e-8 * s);
+                }
+            }
+        }
+        // far away the gradient matches the dipole's analytic gradient
+        let (a1, a2, l) = (1.0, 2.0, 3.0);
+        let jv = Vector3::new(0.3e6, 0.0, 1e6);
+        let k = jv * (ring_volume_mm3(a1, a2, l) / (4.0 * PI));
+        let p = Vector3::new(3e3, -1e3, 2e3);
+        let (_, g) = ring_field_and_gradient(p, a1, a2, l, jv).unwrap();
+        let r = p.norm();
+        let n = p / r;
+        let kn = k.dot(&n);
+        // ∂_j [3 (k·r) r_i / r⁵ − k_i / r³]
+        let mut gd = Matrix3::zeros();
+        for i in 0..3 {
+            for jj in 0..3 {
+                let dij = if i == jj { 1.0 } else { 0.0 };
+                gd[(i, jj)] = 3.0 / r.powi(4)
+                    * (k[jj] * n[i] + kn * dij + k[i] * n[jj] - 5.0 * kn * n[i] * n[jj]);
+            }
+        }
+        assert!((g - gd).norm() / gd.norm() < 1e-5);
+    }
+
+    // ---------- speed ----------
+
+    #[test]
+    #[ignore]
+    fn timing_ring_field() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let (a1, a2, l) = (2.0, 5.0, 4.0);
+        let pts: Vec<Vector3<f64>> = (0..10_000)
+            .map(|_| random_outside(&mut rng, a1, a2, l, 0.1))
+            .collect();
+        let j = Vector3::new(0.1e6, 0.2e6, 1.2e6);
+        for (name, a1) in [("ring", a1), ("cylinder", 0.0)] {
+            let mut acc = 0.0;
+            let t0 = std::time::Instant::now();
+            let reps = 50;
+            for _ in 0..reps {
+                for p in &pts {
+                    if let Ok(b) = ring_field(*p, a1, a2, l, j) {
+                        acc += b.x;
+                    }
+                }
+            }
+            let dt = t0.elapsed().as_secs_f64();
+            let n = (reps * pts.len()) as f64;
+            println!(
+                "{name}: {:.3} M evals/s ({:.1} ns/eval) [{acc:e}]",
+                n / dt / 1e6,
+                dt / n * 1e9
+            );
+        }
+    }
+}
