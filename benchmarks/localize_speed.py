@@ -1,6 +1,6 @@
 """Benchmark script: the same figures as `magrs bench`, as a script.
 
-    python benchmarks/localize_speed.py --frames 5000 --scipy-frames 300 --json out.json
+python benchmarks/localize_speed.py --frames 5000 --scipy-frames 300 --json out.json
 """
 
 from __future__ import annotations

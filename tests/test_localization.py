@@ -204,7 +204,7 @@ def test_core_errors_are_magrs_errors_not_panics(rig):
     with pytest.raises(magrs.MagrsError, match="workspace"):
         _core.localize(rig.sensor_positions, np.ones((1, 25, 3)), strength=1e8, workspace=np.zeros((3, 3)))
     with pytest.raises(magrs.MagrsError, match="poses"):
-        _core.dipole_field_batch(rig.sensor_positions, np.zeros((1, 6)), strength=1.0)
+        _core.field_batch(rig.sensor_positions, np.zeros((1, 6)), strength=1.0)
     # extreme values: never a PanicException
     huge = np.full((1, 25, 3), 1e300)
     huge[0, ::2] *= -1
@@ -218,3 +218,22 @@ def test_pose_errors_use_the_papers_definition():
     pe, oe = magrs.pose_errors(est, tru)
     assert pe[0] == pytest.approx(3.0)
     assert oe[0] == pytest.approx(np.degrees(0.1))
+
+
+@pytest.mark.parametrize("model", ["exact", "octupole"])
+def test_localize_with_body_models_recovers_their_own_fields(rig, model):
+    truth = random_poses(8, 21, rig)
+    b = magrs.simulate(rig, truth, model=model)
+    res = magrs.localize(b, rig, model=model)
+    pe, oe = magrs.pose_errors(res.pose, truth)
+    assert res.converged.all()
+    assert pe.max() < 1e-5 and oe.max() < 1e-5
+    # the dipole model on exact readings is biased (the finite-size effect)
+    if model == "exact":
+        near = truth.copy()
+        near[:, 2] = 62.0
+        bd = magrs.simulate(rig, near, model="exact")
+        dip = magrs.localize(bd, rig)
+        assert magrs.pose_errors(dip.pose, near)[0].mean() > 10 * magrs.pose_errors(
+            magrs.localize(bd, rig, model="exact").pose, near
+        )[0].mean()

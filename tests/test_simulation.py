@@ -73,3 +73,36 @@ def test_bad_input(rig):
         magrs.simulate("rig", [0, 0, 100, 0, 0, 1])
     with pytest.raises(ValueError, match="noise"):
         magrs.simulate(rig, [0, 0, 100, 0, 0, 1], noise=-1.0)
+
+
+def test_exact_and_octupole_models_tend_to_the_dipole_far_away():
+    rig = magrs.Rig.grid(3, 3, 400.0)
+    rig.workspace = magrs.Workspace((-100, -100, 300), (100, 100, 900))
+    pose = np.array([10.0, -20.0, 600.0, 0.3, 0.1, 0.95])
+    d, o, e = (magrs.simulate(rig, pose, model=m) for m in ("dipole", "octupole", "exact"))
+    scale = np.max(np.abs(d))
+    # finite size: relative error ~ |q| / r^2 ~ 69 mm^2 / (600 mm)^2 for the ring
+    assert 1e-5 < np.max(np.abs(e - d)) / scale < 1e-3
+    # the octupole term removes it to the next order (r^-4)
+    assert np.max(np.abs(e - o)) / scale < 1e-7
+
+
+def test_exact_model_near_field_differs_from_the_dipole_and_octupole_closes_most_of_the_gap(rig):
+    pose = np.array([0.0, 0.0, 30.0, 0.0, 0.0, 1.0])
+    d, o, e = (magrs.simulate(rig, pose, model=m) for m in ("dipole", "octupole", "exact"))
+    err_d = np.abs(d - e).max()
+    err_o = np.abs(o - e).max()
+    assert err_d > 1.0  # uT: finite size matters at 30 mm
+    assert err_o < 0.2 * err_d
+
+
+def test_sensor_inside_the_magnet_is_an_error(rig):
+    with pytest.raises(magrs.MagrsError, match="inside the magnet"):
+        magrs.simulate(rig, [-73.0, -80.0, 2.0, 0, 0, 1], model="exact")
+
+
+def test_exact_sphere_is_a_dipole(rig):
+    r2 = magrs.Rig.default()
+    r2.magnet = magrs.Magnet(shape="sphere", outer_radius_mm=5.0, remanence_T=1.3)
+    pose = [10.0, 5.0, 70.0, 0.0, 0.6, 0.8]
+    np.testing.assert_allclose(magrs.simulate(r2, pose, model="exact"), magrs.simulate(r2, pose), rtol=1e-12)

@@ -8,7 +8,7 @@ import numpy.typing as npt
 __all__ = [
     "MagrsError",
     "__version__",
-    "dipole_field_batch",
+    "field_batch",
     "localize",
     "num_threads",
     "termination_names",
@@ -17,13 +17,18 @@ __version__: str
 
 class MagrsError(ValueError): ...
 
-def dipole_field_batch(
+def field_batch(
     sensor_positions: npt.NDArray[np.float64],
     poses: npt.NDArray[np.float64],
     *,
     strength: float,
+    model: str = "dipole",
+    shape: str = "ring",
+    inner_radius_mm: float = 0.0,
+    outer_radius_mm: float = 0.0,
+    length_mm: float = 0.0,
 ) -> npt.NDArray[np.float64]:
-    """Point-dipole field (T, N, 3) uT at sensors (N, 3) mm for poses (T, 6); strength in uT·mm³."""
+    """Field (T, N, 3) uT at sensors (N, 3) mm for poses (T, 6); strength in uT·mm³."""
 
 def localize(
     sensor_positions: npt.NDArray[np.float64],
@@ -31,6 +36,10 @@ def localize(
     *,
     strength: float,
     model: str = "dipole",
+    shape: str = "ring",
+    inner_radius_mm: float = 0.0,
+    outer_radius_mm: float = 0.0,
+    length_mm: float = 0.0,
     init: Optional[npt.NDArray[np.float64]] = None,
     track: bool = False,
     fit_strength: bool = False,

@@ -16,7 +16,7 @@ from . import _core
 from ._validate import poses_array, readings_array
 from .errors import MagrsError
 from .rig import Rig
-from .simulation import MODELS
+from .simulation import source_kwargs
 
 TERMINATIONS: tuple[str, ...] = tuple(_core.termination_names())
 """Solver termination reasons, indexed by the codes in :attr:`Localization.termination_code`."""
@@ -122,7 +122,9 @@ def localize(
         one contiguous chunk per thread (each chunk head after the first is
         solved cold).
     model : str
-        Source model (``"dipole"``).
+        Source model: ``"dipole"``, ``"octupole"`` or ``"exact"`` (the rig's
+        magnet body; see :data:`magrs.MODELS`). The multi-start seeds always
+        come from the dipole's linear solve; the LM then uses the model.
     fit_strength, fit_background : bool
         Estimate the strength (uT·mm³) and/or a uniform background field.
     sigma_uT : float, optional
@@ -142,8 +144,7 @@ def localize(
     """
     if not isinstance(rig, Rig):
         raise MagrsError(f"rig: expected a magrs.Rig, got {type(rig).__name__}")
-    if model not in MODELS:
-        raise MagrsError(f"model: unknown model {model!r} (available: {', '.join(MODELS)})")
+    kw = source_kwargs(rig, model)
     b, _single = readings_array("readings", readings, rig.n_sensors)
     sigma = rig.sensor.noise_uT if sigma_uT is None else float(sigma_uT)
     init_arr = None if init is None else poses_array("init", init)
@@ -158,8 +159,7 @@ def localize(
     out = _core.localize(
         rig.sensor_positions,
         b,
-        strength=rig.magnet.strength_uT_mm3,
-        model=model,
+        **kw,
         init=init_arr,
         track=track,
         fit_strength=fit_strength,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional, Union
+from typing import Any, Optional, Union
 
 import numpy as np
 
@@ -11,8 +11,31 @@ from ._validate import poses_array
 from .errors import MagrsError
 from .rig import Rig
 
-MODELS = ("dipole",)
-"""Source models available to :func:`simulate` and :func:`magrs.localize`."""
+MODELS = ("dipole", "octupole", "exact")
+"""Source models available to :func:`simulate` and :func:`magrs.localize`:
+
+* ``"dipole"``: the point dipole of the paper (eq. 1-6), strength from the magnet;
+* ``"octupole"``: dipole plus the octupole fixed by the ring/cylinder geometry,
+  ``q = [L² − 3(a1² + a2²)]/4`` (a cheap near-field model, no free parameter);
+* ``"exact"``: the exact field of the rig's magnet body (ring or cylinder:
+  Derby & Olbert / Caciagli closed forms; sphere: exactly a dipole outside).
+"""
+
+
+def source_kwargs(rig: Rig, model: str) -> dict[str, Any]:
+    """Keyword arguments describing the rig's magnet for the core's field
+    and localisation functions."""
+    if model not in MODELS:
+        raise MagrsError(f"model: unknown model {model!r} (available: {', '.join(MODELS)})")
+    m = rig.magnet
+    return {
+        "strength": m.strength_uT_mm3,
+        "model": model,
+        "shape": m.shape,
+        "inner_radius_mm": float(m.inner_radius_mm if m.shape == "ring" else 0.0),
+        "outer_radius_mm": float(m.outer_radius_mm),
+        "length_mm": float(m.length_mm),
+    }
 
 
 def simulate(
@@ -33,7 +56,9 @@ def simulate(
     poses : array_like, shape (T, 6) or (6,)
         Magnet centre x, y, z (mm) and north-pole axis (normalised here).
     model : str
-        Source model; ``"dipole"`` (the paper's eq. 1–6).
+        Source model: ``"dipole"`` (the paper's eq. 1–6), ``"octupole"`` or
+        ``"exact"`` (see :data:`MODELS`). A sensor inside the magnet body is
+        an error.
     noise : bool or float
         ``False``: noise-free. ``True``: Gaussian noise of the rig's
         ``sensor.noise_uT`` per axis. A float: that sigma in uT.
@@ -47,10 +72,9 @@ def simulate(
     """
     if not isinstance(rig, Rig):
         raise MagrsError(f"rig: expected a magrs.Rig, got {type(rig).__name__}")
-    if model not in MODELS:
-        raise MagrsError(f"model: unknown model {model!r} (available: {', '.join(MODELS)})")
+    kw = source_kwargs(rig, model)
     p = poses_array("poses", poses)
-    b = _core.dipole_field_batch(rig.sensor_positions, p, strength=rig.magnet.strength_uT_mm3)
+    b = _core.field_batch(rig.sensor_positions, p, **kw)
     sigma = rig.sensor.noise_uT if noise is True else float(noise)
     if sigma < 0 or not np.isfinite(sigma):
         raise MagrsError(f"noise: sigma must be finite and >= 0, got {noise!r}")

@@ -19,7 +19,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use crate::error::Error;
-use crate::fields::{dipole_field, Dipole};
+use crate::fields::{AnySource, Body, BodySource, Dipole, Source};
 use crate::localize::{localize_batch, Batch, LocalizeOptions, PoseState, Unknowns};
 use crate::solver::{LmOptions, Termination};
 
@@ -133,32 +133,150 @@ fn pool(k: usize) -> Result<Arc<rayon::ThreadPool>, Error> {
     Ok(p)
 }
 
-/// Point-dipole field at every sensor for every pose.
+/// The source model from its name and the magnet geometry.
+fn parse_source(
+    model: &str,
+    shape: &str,
+    inner_radius_mm: f64,
+    outer_radius_mm: f64,
+    length_mm: f64,
+) -> Result<AnySource, Error> {
+    let finite = [inner_radius_mm, outer_radius_mm, length_mm]
+        .iter()
+        .all(|v| v.is_finite());
+    let bad = |what: &str| {
+        Error::Invalid {
+        arg: "magnet",
+        message: format!(
+            "invalid {what} geometry: inner radius {inner_radius_mm} mm, outer radius {outer_radius_mm} mm, length {length_mm} mm"
+        ),
+    }
+    };
+    match model {
+        "dipole" => return Ok(AnySource::Dipole(Dipole)),
+        "exact" | "octupole" => {}
+        other => {
+            return Err(Error::Invalid {
+                arg: "model",
+                message: format!(
+                    "unknown model {other:?} (available: \"dipole\", \"octupole\", \"exact\")"
+                ),
+            })
+        }
+    }
+    let inner = if shape == "cylinder" {
+        0.0
+    } else {
+        inner_radius_mm
+    };
+    let body = match shape {
+        "dipole" if model == "exact" => return Ok(AnySource::Dipole(Dipole)),
+        "sphere" if model == "exact" => {
+            if !(finite && outer_radius_mm > 0.0) {
+                return Err(bad(shape));
+            }
+            Body::Sphere {
+                radius_mm: outer_radius_mm,
+            }
+        }
+        "ring" | "cylinder" => {
+            if !(finite
+                && outer_radius_mm > 0.0
+                && length_mm > 0.0
+                && inner >= 0.0
+                && inner < outer_radius_mm)
+            {
+                return Err(bad(shape));
+            }
+            if model == "exact" {
+                Body::Ring {
+                    inner_radius_mm: inner,
+                    outer_radius_mm,
+                    length_mm,
+                }
+            } else {
+                Body::Octupole {
+                    inner_radius_mm: inner,
+                    outer_radius_mm,
+                    length_mm,
+                }
+            }
+        }
+        other if model == "octupole" => {
+            return Err(Error::Invalid {
+                arg: "model",
+                message: format!(
+                    "the octupole model needs a ring or cylinder magnet, not {other:?}"
+                ),
+            })
+        }
+        other => {
+            return Err(Error::Invalid {
+                arg: "magnet.shape",
+                message: format!("unknown magnet shape {other:?} (dipole, sphere, cylinder, ring)"),
+            })
+        }
+    };
+    Ok(AnySource::Body(BodySource::axial(body)))
+}
+
+fn fields_of<S: Source>(
+    source: &S,
+    s: &[Vector3<f64>],
+    p: &[PoseState],
+) -> Result<Vec<f64>, Error> {
+    use rayon::prelude::*;
+    let n = s.len();
+    let mut out = vec![0.0; p.len() * n * 3];
+    out.par_chunks_mut(n * 3)
+        .zip(p.par_iter())
+        .for_each(|(o, ps)| {
+            for (i, sp) in s.iter().enumerate() {
+                let b = source.field(&(sp - ps.position), &ps.axis, ps.strength);
+                o[3 * i..3 * i + 3].copy_from_slice(b.as_slice());
+            }
+        });
+    if let Some(bad) = out.iter().position(|v| !v.is_finite()) {
+        let i = (bad / 3) % n;
+        return Err(Error::InsideMagnet {
+            point_mm: [s[i].x, s[i].y, s[i].z],
+        });
+    }
+    Ok(out)
+}
+
+/// Field of the magnet at every sensor for every pose (T, N, 3), uT.
 #[pyfunction]
-#[pyo3(signature = (sensor_positions, poses, *, strength))]
-fn dipole_field_batch<'py>(
+#[pyo3(signature = (
+    sensor_positions, poses, *, strength, model = "dipole", shape = "ring",
+    inner_radius_mm = 0.0, outer_radius_mm = 0.0, length_mm = 0.0
+))]
+fn field_batch<'py>(
     py: Python<'py>,
     sensor_positions: PyReadonlyArray2<'py, f64>,
     poses: PyReadonlyArray2<'py, f64>,
     strength: f64,
+    model: &str,
+    shape: &str,
+    inner_radius_mm: f64,
+    outer_radius_mm: f64,
+    length_mm: f64,
 ) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
     let s = vectors2("sensor_positions", &sensor_positions.as_array())?;
     let p = self::poses("poses", &poses.as_array(), strength)?;
-    let n = s.len();
-    let t = p.len();
+    if !strength.is_finite() {
+        return Err(Error::Invalid {
+            arg: "strength",
+            message: format!("must be finite, got {strength}"),
+        }
+        .into());
+    }
+    let source = parse_source(model, shape, inner_radius_mm, outer_radius_mm, length_mm)?;
+    let (n, t) = (s.len(), p.len());
     let out = py.allow_threads(|| {
-        guarded("dipole_field", || {
-            use rayon::prelude::*;
-            let mut out = vec![0.0; t * n * 3];
-            out.par_chunks_mut(n * 3)
-                .zip(p.par_iter())
-                .for_each(|(o, ps)| {
-                    for (i, sp) in s.iter().enumerate() {
-                        let b = dipole_field(&(sp - ps.position), &ps.axis, ps.strength);
-                        o[3 * i..3 * i + 3].copy_from_slice(b.as_slice());
-                    }
-                });
-            Ok(out)
+        guarded("field_batch", || match &source {
+            AnySource::Dipole(d) => fields_of(d, &s, &p),
+            AnySource::Body(b) => fields_of(b, &s, &p),
         })
     })?;
     let arr =
@@ -175,7 +293,8 @@ fn termination_names() -> Vec<&'static str> {
 /// Localise a batch of frames (see `magrs.localize` for the documentation).
 #[pyfunction]
 #[pyo3(signature = (
-    sensor_positions, readings, *, strength, model = "dipole", init = None, track = false,
+    sensor_positions, readings, *, strength, model = "dipole", shape = "ring",
+    inner_radius_mm = 0.0, outer_radius_mm = 0.0, length_mm = 0.0, init = None, track = false,
     fit_strength = false, fit_background = false, sigma_uT = 0.3, range_uT = f64::INFINITY,
     workspace = None, grid = (5, 5, 3), n_starts = 3, max_iterations = 100,
     ftol = 1e-12, xtol = 1e-10, gtol = 1e-10, restart_rms_uT = 3.0, threads = None
@@ -186,6 +305,10 @@ fn localize<'py>(
     readings: PyReadonlyArray3<'py, f64>,
     strength: f64,
     model: &str,
+    shape: &str,
+    inner_radius_mm: f64,
+    outer_radius_mm: f64,
+    length_mm: f64,
     init: Option<PyReadonlyArray2<'py, f64>>,
     track: bool,
     fit_strength: bool,
@@ -202,11 +325,7 @@ fn localize<'py>(
     restart_rms_uT: f64,
     threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    if model != "dipole" {
-        return Err(MagrsError::new_err(format!(
-            "model: unknown model {model:?} (available: \"dipole\")"
-        )));
-    }
+    let source = parse_source(model, shape, inner_radius_mm, outer_radius_mm, length_mm)?;
     let s = vectors2("sensor_positions", &sensor_positions.as_array())?;
     let r = vectors3("readings", &readings.as_array(), s.len())?;
     let init = init
@@ -253,8 +372,14 @@ fn localize<'py>(
                 sensors: &s,
                 readings: &r,
             };
-            let run =
-                |parallel| localize_batch(&Dipole, &batch, init.as_deref(), track, parallel, &opts);
+            let run = |parallel| match &source {
+                AnySource::Dipole(d) => {
+                    localize_batch(d, &batch, init.as_deref(), track, parallel, &opts)
+                }
+                AnySource::Body(b) => {
+                    localize_batch(b, &batch, init.as_deref(), track, parallel, &opts)
+                }
+            };
             match threads {
                 Some(0) => Err(Error::Invalid {
                     arg: "threads",
@@ -341,7 +466,7 @@ fn num_threads() -> usize {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MagrsError", m.py().get_type::<MagrsError>())?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
-    m.add_function(wrap_pyfunction!(dipole_field_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(field_batch, m)?)?;
     m.add_function(wrap_pyfunction!(localize, m)?)?;
     m.add_function(wrap_pyfunction!(termination_names, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;

@@ -152,3 +152,328 @@ mod tests {
         assert!((b - dipole_field(&r, &u, k)).norm() < 1e-10 * b.norm());
     }
 }
+
+/// The body of a magnet, in its body frame (axis = body z, centre at 0).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Body {
+    /// Uniformly magnetised sphere (exactly a dipole outside).
+    Sphere {
+        /// Radius, mm.
+        radius_mm: f64,
+    },
+    /// Hollow (or, with `inner_radius_mm = 0`, solid) cylinder, exact field.
+    Ring {
+        /// Bore radius, mm (0: solid cylinder).
+        inner_radius_mm: f64,
+        /// Outer radius, mm.
+        outer_radius_mm: f64,
+        /// Length along the axis, mm.
+        length_mm: f64,
+    },
+    /// Dipole plus the geometry-fixed octupole of an axially magnetised ring
+    /// (`exact::octupole_field`); axial magnetisation only.
+    Octupole {
+        /// Bore radius, mm.
+        inner_radius_mm: f64,
+        /// Outer radius, mm.
+        outer_radius_mm: f64,
+        /// Length, mm.
+        length_mm: f64,
+    },
+}
+
+impl Body {
+    /// Magnetised volume, mm³.
+    pub fn volume_mm3(&self) -> f64 {
+        match *self {
+            Body::Sphere { radius_mm } => 4.0 / 3.0 * std::f64::consts::PI * radius_mm.powi(3),
+            Body::Ring {
+                inner_radius_mm,
+                outer_radius_mm,
+                length_mm,
+            }
+            | Body::Octupole {
+                inner_radius_mm,
+                outer_radius_mm,
+                length_mm,
+            } => crate::exact::ring_volume_mm3(inner_radius_mm, outer_radius_mm, length_mm),
+        }
+    }
+}
+
+/// A magnet with a body: the exact (or octupole) field of the body, rotated
+/// so that the body z axis is the pose axis `u`. The body frame is
+/// `[e1, e2, u]` with `(e1, e2) = tangent_basis(u)` (only relevant when the
+/// magnetisation is tilted against the body axis). The strength `k`
+/// (uT·mm³) sets the polarisation `J = 4π k / V` (so that `k` is the dipole
+/// strength of the body, as for [`Dipole`]).
+///
+/// Points inside the material give NaN fields (the solver treats them as
+/// rejected steps; `simulate` turns them into an error).
+///
+/// Derivatives: `∂B/∂r` from the body-frame gradient rotated, `R G Rᵀ`; the
+/// axis derivative from the rotation of the body, for a tangent direction
+/// `e`: with `ω = u × e`, `dB = ω × B − G (ω × r)`, i.e.
+/// `∂B/∂u = −[B]ₓ[u]ₓ + G [r]ₓ [u]ₓ` on the tangent plane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BodySource {
+    /// The body.
+    pub body: Body,
+    /// Unit magnetisation direction in the body frame (`z` for axial).
+    pub magnetization: Vector3<f64>,
+}
+
+#[inline]
+fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+impl BodySource {
+    /// An axially magnetised body.
+    pub fn axial(body: Body) -> Self {
+        BodySource {
+            body,
+            magnetization: Vector3::z(),
+        }
+    }
+
+    fn frame(u: &Vector3<f64>) -> Matrix3<f64> {
+        let (e1, e2) = crate::localize::tangent_basis(u);
+        Matrix3::from_columns(&[e1, e2, *u])
+    }
+
+    /// Field per unit strength in the body frame, and optionally its gradient.
+    fn body_eval(
+        &self,
+        rb: &Vector3<f64>,
+        with_grad: bool,
+    ) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+        let j = self.magnetization * (4.0 * std::f64::consts::PI / self.body.volume_mm3());
+        match self.body {
+            Body::Sphere { radius_mm } => {
+                if rb.norm() <= radius_mm {
+                    return None;
+                }
+                let e = Dipole.eval(rb, &self.magnetization, 1.0);
+                Some((e.b, e.db_dr))
+            }
+            Body::Ring {
+                inner_radius_mm,
+                outer_radius_mm,
+                length_mm,
+            } => {
+                if with_grad {
+                    crate::exact::ring_field_and_gradient(
+                        *rb,
+                        inner_radius_mm,
+                        outer_radius_mm,
+                        length_mm,
+                        j,
+                    )
+                    .ok()
+                } else {
+                    crate::exact::ring_field(*rb, inner_radius_mm, outer_radius_mm, length_mm, j)
+                        .ok()
+                        .map(|b| (b, Matrix3::zeros()))
+                }
+            }
+            Body::Octupole {
+                inner_radius_mm,
+                outer_radius_mm,
+                length_mm,
+            } => {
+                if rb.norm() <= outer_radius_mm.hypot(0.5 * length_mm) {
+                    return None;
+                }
+                let f = |x: &Vector3<f64>| {
+                    crate::exact::octupole_field(
+                        *x,
+                        inner_radius_mm,
+                        outer_radius_mm,
+                        length_mm,
+                        j.z,
+                    )
+                };
+                let b = f(rb);
+                let g = if with_grad {
+                    // 4th-order central differences, step 1e-3 of the distance
+                    let h = 1e-3 * rb.norm();
+                    let mut g = Matrix3::zeros();
+                    for c in 0..3 {
+                        let mut d = Vector3::zeros();
+                        d[c] = h;
+                        let col = (f(&(rb + d)) - f(&(rb - d))) * 8.0
+                            - (f(&(rb + 2.0 * d)) - f(&(rb - 2.0 * d)));
+                        g.set_column(c, &(col / (12.0 * h)));
+                    }
+                    (g + g.transpose()) * 0.5
+                } else {
+                    Matrix3::zeros()
+                };
+                Some((b, g))
+            }
+        }
+    }
+}
+
+impl Source for BodySource {
+    fn field(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> Vector3<f64> {
+        let rot = Self::frame(u);
+        match self.body_eval(&(rot.transpose() * r), false) {
+            Some((b, _)) => rot * b * k,
+            None => Vector3::repeat(f64::NAN),
+        }
+    }
+
+    fn eval(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> FieldEval {
+        let rot = Self::frame(u);
+        match self.body_eval(&(rot.transpose() * r), true) {
+            Some((b1, g1)) => {
+                let unit = rot * b1;
+                let b = unit * k;
+                let g = rot * g1 * rot.transpose() * k;
+                let ux = skew(u);
+                FieldEval {
+                    b,
+                    db_dr: g,
+                    db_du: -skew(&b) * ux + g * skew(r) * ux,
+                    db_dk: unit,
+                }
+            }
+            None => FieldEval {
+                b: Vector3::repeat(f64::NAN),
+                db_dr: Matrix3::repeat(f64::NAN),
+                db_du: Matrix3::repeat(f64::NAN),
+                db_dk: Vector3::repeat(f64::NAN),
+            },
+        }
+    }
+}
+
+/// Any source model, for run-time selection (the bindings).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum AnySource {
+    /// Point dipole.
+    Dipole(Dipole),
+    /// A magnet body (exact or octupole).
+    Body(BodySource),
+}
+
+#[cfg(test)]
+mod body_tests {
+    use super::*;
+    use crate::localize::tangent_basis;
+
+    fn ring() -> BodySource {
+        BodySource::axial(Body::Ring {
+            inner_radius_mm: 5.0,
+            outer_radius_mm: 10.0,
+            length_mm: 10.0,
+        })
+    }
+
+    #[test]
+    fn body_sources_tend_to_the_dipole_far_away() {
+        let k = 2.5e8;
+        let u = Vector3::new(0.2, -0.4, 0.9).normalize();
+        for src in [
+            ring(),
+            BodySource::axial(Body::Sphere { radius_mm: 6.0 }),
+            BodySource::axial(Body::Octupole {
+                inner_radius_mm: 5.0,
+                outer_radius_mm: 10.0,
+                length_mm: 10.0,
+            }),
+        ] {
+            let r = Vector3::new(300.0, -200.0, -900.0);
+            let b = src.field(&r, &u, k);
+            let d = dipole_field(&r, &u, k);
+            assert!((b - d).norm() < 1e-4 * d.norm(), "{src:?}");
+        }
+        // the sphere is exactly a dipole outside
+        let s = BodySource::axial(Body::Sphere { radius_mm: 6.0 });
+        let r = Vector3::new(3.0, 4.0, -7.0);
+        assert!(
+            (s.field(&r, &u, k) - dipole_field(&r, &u, k)).norm()
+                < 1e-12 * dipole_field(&r, &u, k).norm()
+        );
+    }
+
+    #[test]
+    fn rotated_exact_field_matches_the_body_frame_on_the_axis() {
+        // on the axis of a ring pointing along u, the field is along u with the closed form
+        let u = Vector3::new(1.0, 2.0, 2.0) / 3.0;
+        let k = 1.0e8;
+        let src = ring();
+        let d = 40.0;
+        let b = src.field(&(u * d), &u, k);
+        let j = 4.0 * std::f64::consts::PI * k / src.body.volume_mm3();
+        let g = |z: f64, a: f64| z / (z * z + a * a).sqrt();
+        let bz =
+            j / 2.0 * ((g(d + 5.0, 10.0) - g(d - 5.0, 10.0)) - (g(d + 5.0, 5.0) - g(d - 5.0, 5.0)));
+        assert!((b - u * bz).norm() < 1e-10 * bz.abs());
+    }
+
+    #[test]
+    fn body_derivatives_match_finite_differences() {
+        let k = 2.0e8;
+        let u = Vector3::new(-0.3, 0.5, 0.81).normalize();
+        let r = Vector3::new(25.0, -14.0, -38.0);
+        for src in [
+            ring(),
+            BodySource::axial(Body::Octupole {
+                inner_radius_mm: 5.0,
+                outer_radius_mm: 10.0,
+                length_mm: 10.0,
+            }),
+        ] {
+            let e = src.eval(&r, &u, k);
+            assert!((e.b - src.field(&r, &u, k)).norm() < 1e-12 * e.b.norm());
+            for c in 0..3 {
+                let mut d = Vector3::zeros();
+                d[c] = 1e-4;
+                let num = (src.field(&(r + d), &u, k) - src.field(&(r - d), &u, k)) / 2e-4;
+                assert!(
+                    (num - e.db_dr.column(c)).norm() < 1e-6 * e.db_dr.norm(),
+                    "dB/dr col {c}"
+                );
+            }
+            let (e1, e2) = tangent_basis(&u);
+            for t in [e1, e2] {
+                let h = 1e-6;
+                let up = (u + t * h).normalize();
+                let um = (u - t * h).normalize();
+                let num = (src.field(&r, &up, k) - src.field(&r, &um, k)) / (2.0 * h);
+                assert!(
+                    (num - e.db_du * t).norm() < 1e-5 * (e.db_du * t).norm(),
+                    "dB/du {:?}",
+                    src.body
+                );
+            }
+            assert!((e.db_dk * k - e.b).norm() < 1e-12 * e.b.norm());
+        }
+    }
+
+    #[test]
+    fn the_rotation_derivative_agrees_with_the_dipole_analytic_one() {
+        // A sphere's field is the dipole; its rotation-based dB/du must equal the
+        // dipole's analytic dB/du on the tangent plane.
+        let s = BodySource::axial(Body::Sphere { radius_mm: 1.0 });
+        let u = Vector3::new(0.6, 0.0, 0.8);
+        let r = Vector3::new(10.0, 40.0, -70.0);
+        let a = s.eval(&r, &u, 3e8);
+        let b = Dipole.eval(&r, &u, 3e8);
+        let (e1, e2) = tangent_basis(&u);
+        for t in [e1, e2] {
+            assert!((a.db_du * t - b.db_du * t).norm() < 1e-9 * (b.db_du * t).norm());
+        }
+    }
+
+    #[test]
+    fn inside_the_body_is_nan() {
+        let b = ring().field(&Vector3::new(7.0, 0.0, 0.0), &Vector3::z(), 1e8);
+        assert!(b.iter().all(|v| v.is_nan()));
+        let bore = ring().field(&Vector3::new(1.0, 0.0, 0.0), &Vector3::z(), 1e8);
+        assert!(bore.iter().all(|v| v.is_finite()));
+    }
+}
