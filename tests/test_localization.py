@@ -234,6 +234,7 @@ def test_localize_with_body_models_recovers_their_own_fields(rig, model):
         near[:, 2] = 62.0
         bd = magrs.simulate(rig, near, model="exact")
         dip = magrs.localize(bd, rig)
-        assert magrs.pose_errors(dip.pose, near)[0].mean() > 10 * magrs.pose_errors(
-            magrs.localize(bd, rig, model="exact").pose, near
-        )[0].mean()
+        assert (
+            magrs.pose_errors(dip.pose, near)[0].mean()
+            > 10 * magrs.pose_errors(magrs.localize(bd, rig, model="exact").pose, near)[0].mean()
+        )
