@@ -14,6 +14,7 @@ the north pole. Every bad-input error is a :class:`MagrsError` (a ``ValueError``
 
 from __future__ import annotations
 
+from . import effects
 from ._core import __version__
 from .errors import FormatError, MagrsError
 from .io import (
@@ -43,6 +44,7 @@ __all__ = [
     "SensorModel",
     "Workspace",
     "__version__",
+    "effects",
     "localize",
     "pose_errors",
     "read_poses",

@@ -8,9 +8,11 @@ import numpy.typing as npt
 __all__ = [
     "MagrsError",
     "__version__",
+    "check_model",
     "field_batch",
     "localize",
     "num_threads",
+    "simulate_model",
     "termination_names",
 ]
 __version__: str
@@ -57,6 +59,16 @@ def localize(
     threads: Optional[int] = None,
 ) -> dict[str, npt.NDArray[np.generic]]:
     """Localise frames (T, N, 3); returns a dict of per-frame arrays."""
+
+def simulate_model(
+    model_json: str,
+    poses: npt.NDArray[np.float64],
+    t: npt.NDArray[np.float64],
+) -> npt.NDArray[np.float64]:
+    """Readings (T, N, 3) uT of a forward-model JSON spec for poses (T, 6) at times (T,) s."""
+
+def check_model(model_json: str) -> int:
+    """Validate a forward-model JSON spec; returns the number of sensors."""
 
 def termination_names() -> list[str]: ...
 def num_threads() -> int: ...

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Optional, Union
 
 import numpy as np
@@ -38,12 +39,19 @@ def source_kwargs(rig: Rig, model: str) -> dict[str, Any]:
     }
 
 
+TIME_EFFECTS = ("time_lag", "offset_drift")
+
+
 def simulate(
     rig: Rig,
     poses: np.ndarray,
     model: str = "dipole",
     *,
-    noise: Union[bool, float] = False,
+    effects: Optional[Sequence[Any]] = None,
+    t: Optional[Any] = None,
+    noise: Union[bool, float, Sequence[float], np.ndarray] = False,
+    quantize: bool = False,
+    clip: bool = False,
     seed: Optional[int] = None,
     rng: Optional[np.random.Generator] = None,
 ) -> np.ndarray:
@@ -54,31 +62,73 @@ def simulate(
     rig : Rig
         Sensor positions and the magnet (its moment sets the dipole strength).
     poses : array_like, shape (T, 6) or (6,)
-        Magnet centre x, y, z (mm) and north-pole axis (normalised here).
+        Magnet centre x, y, z (mm) and north-pole axis (normalised here); the
+        reference poses when ``effects`` include frame terms (``array_pose``,
+        ``marker_offset``).
     model : str
         Source model: ``"dipole"`` (the paper's eq. 1–6), ``"octupole"`` or
         ``"exact"`` (see :data:`MODELS`). A sensor inside the magnet body is
         an error.
-    noise : bool or float
+    effects : sequence of magrs.effects.Effect, optional
+        Catalogue terms to add (any subset, see :mod:`magrs.effects`).
+    t : array_like, shape (T,), optional
+        Frame times, s (needed by ``time_lag`` and ``offset_drift``).
+    noise : bool, float or array of shape (N,)
         ``False``: noise-free. ``True``: Gaussian noise of the rig's
-        ``sensor.noise_uT`` per axis. A float: that sigma in uT.
+        ``sensor.noise_uT`` per axis. A float: that sigma (uT). An (N,) array:
+        a sigma per sensor.
+    quantize : bool
+        Round to the sensor's LSB (``rig.sensor.lsb_uT``), after the noise.
+    clip : bool
+        Clip at the sensor's range ``±rig.sensor.range_uT`` (saturation).
     seed, rng : optional
         Random source for the noise.
 
     Returns
     -------
     ndarray, shape (T, N, 3)
-        Field at each sensor, uT, in the array axes.
+        Readings, uT, in the array axes.
     """
     if not isinstance(rig, Rig):
         raise MagrsError(f"rig: expected a magrs.Rig, got {type(rig).__name__}")
     kw = source_kwargs(rig, model)
     p = poses_array("poses", poses)
-    b = _core.field_batch(rig.sensor_positions, p, **kw)
-    sigma = rig.sensor.noise_uT if noise is True else float(noise)
-    if sigma < 0 or not np.isfinite(sigma):
+    if effects:
+        from .effects import model_json
+
+        names = [getattr(e, "name", "") for e in effects]
+        if t is None:
+            if any(n in TIME_EFFECTS for n in names):
+                raise MagrsError(f"t: frame times are needed by {', '.join(n for n in names if n in TIME_EFFECTS)}")
+            tt = np.zeros(p.shape[0])
+        else:
+            tt = np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
+            if tt.shape != (p.shape[0],):
+                raise MagrsError(f"t: expected shape ({p.shape[0]},), got {np.shape(t)}")
+        b = _core.simulate_model(model_json(rig, model, list(effects)), p, tt)
+    else:
+        b = _core.field_batch(rig.sensor_positions, p, **kw)
+    if noise is True:
+        sigma: Any = rig.sensor.noise_uT
+    elif noise is False:
+        sigma = 0.0
+    else:
+        sigma = np.asarray(noise, dtype=np.float64)
+        if sigma.ndim == 1:
+            if sigma.shape != (rig.n_sensors,):
+                raise MagrsError(f"noise: per-sensor sigma must have shape ({rig.n_sensors},), got {sigma.shape}")
+            sigma = sigma[None, :, None]
+        elif sigma.ndim != 0:
+            raise MagrsError(f"noise: expected a bool, a sigma or ({rig.n_sensors},) sigmas, got shape {sigma.shape}")
+    if np.any(~np.isfinite(sigma)) or np.any(np.asarray(sigma) < 0):
         raise MagrsError(f"noise: sigma must be finite and >= 0, got {noise!r}")
-    if sigma > 0:
+    if np.any(np.asarray(sigma) > 0):
         gen = rng if rng is not None else np.random.default_rng(seed)
-        b = b + gen.normal(0.0, sigma, size=b.shape)
+        b = b + gen.normal(0.0, 1.0, size=b.shape) * sigma
+    if quantize:
+        lsb = rig.sensor.lsb_uT
+        b = np.round(b / lsb) * lsb
+    if clip:
+        r = rig.sensor.range_uT
+        b = np.clip(b, -r, r)
     return b

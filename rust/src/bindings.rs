@@ -18,6 +18,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use crate::effects::ForwardModel;
 use crate::error::Error;
 use crate::fields::{AnySource, Body, BodySource, Dipole, Source};
 use crate::localize::{localize_batch, Batch, LocalizeOptions, PoseState, Unknowns};
@@ -284,6 +285,33 @@ fn field_batch<'py>(
     Ok(arr.into_pyarray(py))
 }
 
+/// Readings (T, N, 3) of a composed forward model (JSON spec, see
+/// `magrs.effects`) for reference poses (T, 6) at times (T,) s.
+#[pyfunction]
+#[pyo3(signature = (model_json, poses, t))]
+fn simulate_model<'py>(
+    py: Python<'py>,
+    model_json: &str,
+    poses: PyReadonlyArray2<'py, f64>,
+    t: numpy::PyReadonlyArray1<'py, f64>,
+) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
+    let model = ForwardModel::from_json(model_json)?;
+    let p = self::poses("poses", &poses.as_array(), 1.0)?;
+    let t: Vec<f64> = t.as_array().iter().copied().collect();
+    let n = model.n_sensors();
+    let out = py.allow_threads(|| guarded("simulate_model", || model.predict(&p, &t)))?;
+    let flat: Vec<f64> = out.iter().flat_map(|b| [b.x, b.y, b.z]).collect();
+    let arr = Array3::from_shape_vec((p.len(), n, 3), flat)
+        .map_err(|e| MagrsError::new_err(e.to_string()))?;
+    Ok(arr.into_pyarray(py))
+}
+
+/// Validate a forward-model JSON spec; raises `MagrsError` naming the problem.
+#[pyfunction]
+fn check_model(model_json: &str) -> PyResult<usize> {
+    Ok(ForwardModel::from_json(model_json)?.n_sensors())
+}
+
 /// Names of the solver's termination reasons, indexed by their codes.
 #[pyfunction]
 fn termination_names() -> Vec<&'static str> {
@@ -469,6 +497,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(field_batch, m)?)?;
     m.add_function(wrap_pyfunction!(localize, m)?)?;
     m.add_function(wrap_pyfunction!(termination_names, m)?)?;
+    m.add_function(wrap_pyfunction!(simulate_model, m)?)?;
+    m.add_function(wrap_pyfunction!(check_model, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     Ok(())
 }
