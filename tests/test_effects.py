@@ -78,7 +78,7 @@ def test_noise_model_options(rig):
 
 def test_bad_effects_are_clear_errors(rig):
     pose = [0.0, 0.0, 100.0, 0, 0, 1]
-    with pytest.raises(magrs.MagrsError, match="sensor_gain.gain: expected 25 sensors"):
+    with pytest.raises(magrs.MagrsError, match=r"sensor_gain\.gain: expected 25 sensors"):
         magrs.simulate(rig, pose, effects=[fx.SensorGain(np.ones((3, 3)))])
     with pytest.raises(magrs.MagrsError, match="traceless"):
         magrs.simulate(rig, pose, effects=[fx.FieldGradient(np.eye(3))])

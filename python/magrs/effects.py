@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Any, ClassVar, Optional, Union
 
 import numpy as np
@@ -68,15 +68,13 @@ class Effect:
 
     def check(self, n_sensors: int) -> None:
         """Raise :class:`MagrsError` if the parameters do not fit N sensors."""
-        for f in fields(self):  # type: ignore[arg-type]
-            v = getattr(self, f.name)
-            if isinstance(v, (list, tuple, np.ndarray)) and f.metadata.get("per_sensor"):
-                if len(v) != n_sensors:
-                    raise MagrsError(f"{self.name}.{f.name}: expected {n_sensors} sensors, got {len(v)}")
+        for key in self.per_sensor:
+            v = np.asarray(getattr(self, key), dtype=np.float64)
+            if v.ndim < 2 or len(v) != n_sensors:
+                raise MagrsError(f"{self.name}.{key}: expected {n_sensors} sensors, got shape {v.shape}")
 
-
-def _per_sensor(**kw: Any) -> Any:
-    return field(metadata={"per_sensor": True}, **kw)
+    per_sensor: ClassVar[tuple[str, ...]] = ()
+    """Parameters with one entry per sensor."""
 
 
 @dataclass
@@ -104,8 +102,9 @@ class FieldGradient(Effect):
 class SensorOffset(Effect):
     """Per-sensor hard-iron offsets, uT, (N, 3)."""
 
-    offset_uT: ArrayLike = _per_sensor()
+    offset_uT: ArrayLike
     name: ClassVar[str] = "sensor_offset"
+    per_sensor: ClassVar[tuple[str, ...]] = ("offset_uT",)
 
     @staticmethod
     def random(rig: Rig, sigma_uT: float = 5.0, seed: Seed = None) -> SensorOffset:
@@ -116,8 +115,9 @@ class SensorOffset(Effect):
 class SensorGain(Effect):
     """Per-sensor per-axis scale, (N, 3)."""
 
-    gain: ArrayLike = _per_sensor()
+    gain: ArrayLike
     name: ClassVar[str] = "sensor_gain"
+    per_sensor: ClassVar[tuple[str, ...]] = ("gain",)
 
     @staticmethod
     def random(rig: Rig, sigma: float = 0.03, seed: Seed = None) -> SensorGain:
@@ -128,8 +128,9 @@ class SensorGain(Effect):
 class SensorMisalignment(Effect):
     """Per-sensor response matrix (rows: the real sensing axes), (N, 3, 3)."""
 
-    matrix: ArrayLike = _per_sensor()
+    matrix: ArrayLike
     name: ClassVar[str] = "sensor_misalignment"
+    per_sensor: ClassVar[tuple[str, ...]] = ("matrix",)
 
     @staticmethod
     def random(rig: Rig, sigma_deg: float = 1.0, seed: Seed = None) -> SensorMisalignment:
@@ -146,8 +147,9 @@ class SensorMisalignment(Effect):
 class SensorPosition(Effect):
     """Sensing points off their nominal positions, mm, (N, 3)."""
 
-    delta_mm: ArrayLike = _per_sensor()
+    delta_mm: ArrayLike
     name: ClassVar[str] = "sensor_position"
+    per_sensor: ClassVar[tuple[str, ...]] = ("delta_mm",)
 
     @staticmethod
     def common_height(rig: Rig, dz_mm: float) -> SensorPosition:

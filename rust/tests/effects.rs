@@ -427,7 +427,8 @@ fn continuous_parameters_are_differentiable() {
         let m = model(json!([{"name": name, "params": params(x)}]));
         predict(&m, &p)
     };
-    let cases: Vec<(&str, Box<dyn Fn(f64) -> Value>, f64, f64)> = vec![
+    type Case = (&'static str, Box<dyn Fn(f64) -> Value>, f64, f64);
+    let cases: Vec<Case> = vec![
         (
             "soft_iron_image",
             Box::new(|x| json!({"plane_z_mm": x, "strength": 0.5})),
