@@ -20,6 +20,7 @@ from .errors import MagrsError
 from .io import read_recording, write_poses
 from .localization import localize, pose_errors
 from .rig import Rig
+from .simulation import MODELS
 
 
 def _progress(total: int, desc: str):  # type: ignore[no-untyped-def]
@@ -29,6 +30,12 @@ def _progress(total: int, desc: str):  # type: ignore[no-untyped-def]
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
+    if args.model not in MODELS:
+        if args.model.endswith(".json") or Path(args.model).exists():
+            raise MagrsError(
+                f"--model {args.model}: calibrated model files (magrs diagnose's model.json) are not supported yet"
+            )
+        raise MagrsError(f"--model: unknown model {args.model!r} (available: {', '.join(MODELS)})")
     rec = read_recording(args.recording)
     rig = Rig.load(args.rig) if args.rig else rec.rig
     if rig.n_sensors != rec.rig.n_sensors:
@@ -59,6 +66,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
                     rig,
                     init=prev if args.track else None,
                     track=args.track,
+                    model=args.model,
                     fit_strength=args.fit_strength,
                     fit_background=args.fit_background,
                     threads=args.threads,
@@ -70,7 +78,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
                 prev = res.pose[-1]
             bar.update(e - s)
     dt = time.perf_counter() - t0
-    model = "dipole" + (" +background" if args.fit_background else "") + (" +strength" if args.fit_strength else "")
+    model = args.model + (" +background" if args.fit_background else "") + (" +strength" if args.fit_strength else "")
     write_poses(args.out, poses, resid, conv, covariance=cov, model=model)
     print(f"{args.recording}: {t_total} frames, {conv.sum()} converged, {skipped} without enough readings")
     print(
@@ -111,6 +119,86 @@ def cmd_rig(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from . import datasets as ds
+    from .effects import random_effects
+    from .io import write_recording
+
+    rig = Rig.load(args.rig) if args.rig else Rig.default()
+    t0 = time.perf_counter()
+    if args.dataset == "paper-sim":
+        poses, b = ds.paper_simulated_set(rig, noise=not args.no_noise, seed=args.seed)
+        ds.write_simulated_set(args.out, rig, poses, b, progress=True)
+        print(
+            f"wrote {args.out}: {len(poses)} simulated samples (dipole{'' if args.no_noise else ', noisy'}) "
+            f"in {time.perf_counter() - t0:.1f} s"
+        )
+        return 0
+    if args.conceal_random is not None:
+        if args.effects:
+            raise MagrsError("--effects and --conceal-random exclude each other")
+        effects = random_effects(rig, args.conceal_random, dynamic=args.dataset == "trajectory")
+        seed = args.conceal_random
+    else:
+        effects = ds.parse_effects(args.effects, rig, args.seed)
+        seed = args.seed
+    if args.dataset == "measured":
+        m = ds.measured_like(
+            rig,
+            effects,
+            seed=seed,
+            n_configs=args.configs,
+            repeats=args.repeats,
+            n_test=args.test_poses,
+            model=args.model,
+        )
+        write_recording(args.out, m.recording)
+        print(f"wrote {args.out}: {m.recording.n_frames} frames ({args.configs} configurations x {args.repeats})")
+        if args.test_out:
+            write_recording(args.test_out, m.test)
+            print(f"wrote {args.test_out}: {m.test.n_frames} test frames ({args.test_poses} poses)")
+        truth = m.truth
+    else:
+        n = round(args.seconds * args.rate)
+        if n < 2:
+            raise MagrsError("--seconds x --rate must give at least 2 frames")
+        if args.kind == "circle":
+            poses = ds.circle_trajectory(n, revolutions=args.revolutions)
+        else:
+            poses = ds.random_walk(rig, n, args.rate, seed=seed)
+        rec = ds.dynamic_recording(rig, poses, args.rate, effects, model=args.model, seed=seed)
+        write_recording(args.out, rec)
+        print(f"wrote {args.out}: {n} frames of a {args.kind} trajectory at {args.rate:g} Hz")
+        truth = {
+            "format": ds.TRUTH_FORMAT,
+            "version": 1,
+            "seed": seed,
+            "model": args.model,
+            "effects": [e.to_dict() for e in effects],
+            "noise_uT": rig.sensor.noise_uT,
+        }
+    if args.truth:
+        ds.write_truth(args.truth, truth)
+        print(f"wrote {args.truth} (the effects the recording holds)")
+    elif args.conceal_random is None and effects:
+        print("effects: " + ", ".join(e.name for e in effects))
+    return 0
+
+
+def cmd_import_csv(args: argparse.Namespace) -> int:
+    from .datasets import import_csv
+    from .io import write_recording
+
+    rig = Rig.load(args.rig) if args.rig else Rig.default()
+    rec = import_csv(args.csv, rig, units=args.units, counts=args.counts)
+    write_recording(args.out, rec)
+    print(
+        f"wrote {args.out}: {rec.n_frames} frames, {rig.n_sensors} sensors"
+        + (", with reference poses" if rec.pose is not None else "")
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="magrs", description="Track a permanent magnet with a magnetometer array.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -119,6 +207,11 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("recording", help="recording file (HDF5, FORMAT.md section 1)")
     lo.add_argument("--out", required=True, help="pose estimates to write (HDF5, FORMAT.md section 4)")
     lo.add_argument("--rig", help="rig TOML overriding the rig stored in the recording")
+    lo.add_argument(
+        "--model",
+        default="dipole",
+        help="source model: dipole (default), octupole or exact (the recording's magnet body)",
+    )
     lo.add_argument("--track", action="store_true", help="warm-start each frame from the previous one")
     lo.add_argument("--fit-strength", action="store_true", help="estimate the magnet strength per frame")
     lo.add_argument("--fit-background", action="store_true", help="estimate a uniform background field per frame")
@@ -132,6 +225,56 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seed", type=int, default=0)
     be.add_argument("--json", help="also write the figures as JSON")
     be.set_defaults(func=cmd_bench)
+
+    from .datasets import CSV_DOC
+
+    si = sub.add_parser(
+        "simulate",
+        help="generate datasets: the paper's simulated set, measured-like recordings, trajectories",
+        description="paper-sim: the 58,320-sample dipole set; measured: 288 configurations x 50 repeats of the "
+        "exact magnet plus effects, with a 147-pose test set; trajectory: a circle or random walk.",
+    )
+    si.add_argument("dataset", choices=["paper-sim", "measured", "trajectory"])
+    si.add_argument("--out", required=True, help="recording to write (HDF5)")
+    si.add_argument("--rig", help="rig TOML (default: the paper's rig)")
+    si.add_argument("--seed", type=int, default=0)
+    si.add_argument("--no-noise", action="store_true", help="paper-sim: no synthetic noise")
+    si.add_argument(
+        "--model",
+        default="exact",
+        choices=["dipole", "octupole", "exact"],
+        help="source model of measured/trajectory data (default: exact)",
+    )
+    si.add_argument("--effects", help="comma-separated catalogue names (parameters drawn from --seed), or @FILE.json")
+    si.add_argument(
+        "--conceal-random",
+        type=int,
+        metavar="SEED",
+        help="a random set of effects drawn from SEED; the recording does not say which",
+    )
+    si.add_argument("--truth", help="write the effects held by the recording here (JSON)")
+    si.add_argument("--test-out", help="measured: also write the 147-pose test set here")
+    si.add_argument("--configs", type=int, default=288)
+    si.add_argument("--repeats", type=int, default=50)
+    si.add_argument("--test-poses", type=int, default=147)
+    si.add_argument("--kind", default="circle", choices=["circle", "random-walk"], help="trajectory kind")
+    si.add_argument("--rate", type=float, default=100.0, help="trajectory frame rate, Hz")
+    si.add_argument("--seconds", type=float, default=10.0, help="trajectory duration, s")
+    si.add_argument("--revolutions", type=float, default=1.0, help="circle: turns over the duration")
+    si.set_defaults(func=cmd_simulate)
+
+    ic = sub.add_parser(
+        "import-csv",
+        help="convert a CSV log into a recording",
+        description=CSV_DOC,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ic.add_argument("csv")
+    ic.add_argument("--out", required=True)
+    ic.add_argument("--rig", help="rig TOML (default: the paper's rig)")
+    ic.add_argument("--units", default="uT", help="units of the readings: uT (default), mT, G, nT")
+    ic.add_argument("--counts", action="store_true", help="readings are raw counts (scaled by the rig's lsb_uT)")
+    ic.set_defaults(func=cmd_import_csv)
 
     rg = sub.add_parser("rig", help="print or write the paper's default rig as TOML")
     rg.add_argument("--out", help="file to write")
