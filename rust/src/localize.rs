@@ -8,7 +8,7 @@
 //! background field `b0` (uT, 3 unknowns). The tangent dimension is therefore
 //! 5, 6, 8 or 9 and is a const generic of the solver.
 
-use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
+use nalgebra::{Const, Matrix3, SMatrix, SVector, Vector3};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -114,8 +114,12 @@ impl<'a, S: Source> PoseProblem<'a, S> {
     }
 }
 
-impl<S: Source, const P: usize> Problem<P> for PoseProblem<'_, S> {
+impl<S: Source, const P: usize> Problem<Const<P>> for PoseProblem<'_, S> {
     type State = PoseState;
+
+    fn dim(&self) -> Const<P> {
+        Const
+    }
 
     fn cost(&self, x: &PoseState) -> f64 {
         let f = self.frame;
@@ -309,7 +313,7 @@ fn run_lm<S: Source>(
     macro_rules! go {
         ($p:literal) => {{
             let pb = PoseProblem::new(source, frame, opts.unknowns);
-            let rep = solve::<_, $p>(&pb, x0, &opts.lm);
+            let rep = solve::<Const<$p>, _>(&pb, x0, &opts.lm);
             let mut cov = SMatrix::<f64, 9, 9>::zeros();
             let inv = rep.jtj.try_inverse();
             if let Some(inv) = inv {

@@ -21,12 +21,21 @@
 //!   scaled gradient (cosine between `r` and the columns of `J`) `≤ gtol`, the
 //!   iteration cap, or a stall when the damping overflows.
 
-use nalgebra::{SMatrix, SVector};
+use nalgebra::allocator::Allocator;
+use nalgebra::{Const, DefaultAllocator, Dim, OMatrix, OVector};
 
-/// A nonlinear least-squares problem in `P` (tangent) parameters.
-pub trait Problem<const P: usize> {
+/// A nonlinear least-squares problem in `D` (tangent) parameters: a
+/// compile-time size (`Const<P>`, no heap allocation on the hot path) or a
+/// run-time one (`Dyn`, for calibration problems with many parameters).
+pub trait Problem<D: Dim>
+where
+    DefaultAllocator: Allocator<D, D> + Allocator<D>,
+{
     /// The state; may be a manifold point, updated only through [`Problem::retract`].
     type State: Clone;
+
+    /// The parameter dimension.
+    fn dim(&self) -> D;
 
     /// Sum of squared residuals at `x` (may be non-finite: the step is rejected).
     fn cost(&self, x: &Self::State) -> f64;
@@ -35,12 +44,12 @@ pub trait Problem<const P: usize> {
     fn linearize(
         &self,
         x: &Self::State,
-        jtj: &mut SMatrix<f64, P, P>,
-        jtr: &mut SVector<f64, P>,
+        jtj: &mut OMatrix<f64, D, D>,
+        jtr: &mut OVector<f64, D>,
     ) -> f64;
 
     /// `x ⊞ δ`: the state reached by the tangent step `δ`.
-    fn retract(&self, x: &Self::State, delta: &SVector<f64, P>) -> Self::State;
+    fn retract(&self, x: &Self::State, delta: &OVector<f64, D>) -> Self::State;
 
     /// Size of `x` for the relative step test (`‖δ‖ ≤ xtol (‖x‖ + xtol)`).
     fn state_norm(&self, x: &Self::State) -> f64;
@@ -134,7 +143,10 @@ impl Default for LmOptions {
 
 /// What a solve returns.
 #[derive(Debug, Clone)]
-pub struct LmReport<S, const P: usize> {
+pub struct LmReport<S, D: Dim>
+where
+    DefaultAllocator: Allocator<D, D>,
+{
     /// Final state.
     pub x: S,
     /// Final cost `Σ r²`.
@@ -146,10 +158,13 @@ pub struct LmReport<S, const P: usize> {
     /// Why it stopped.
     pub termination: Termination,
     /// `JᵀJ` at the final state (for the covariance `σ² (JᵀJ)⁻¹`).
-    pub jtj: SMatrix<f64, P, P>,
+    pub jtj: OMatrix<f64, D, D>,
 }
 
-impl<S, const P: usize> LmReport<S, P> {
+impl<S, D: Dim> LmReport<S, D>
+where
+    DefaultAllocator: Allocator<D, D>,
+{
     /// Whether the solver met a convergence test.
     pub fn converged(&self) -> bool {
         self.termination.converged()
@@ -157,14 +172,19 @@ impl<S, const P: usize> LmReport<S, P> {
 }
 
 /// Minimise the problem from `x0`.
-pub fn solve<Pr: Problem<P>, const P: usize>(
+pub fn solve<D: Dim, Pr: Problem<D>>(
     problem: &Pr,
     x0: Pr::State,
     opts: &LmOptions,
-) -> LmReport<Pr::State, P> {
+) -> LmReport<Pr::State, D>
+where
+    DefaultAllocator: Allocator<D, D> + Allocator<D>,
+{
+    let d = problem.dim();
+    let p = d.value();
     let mut x = x0;
-    let mut jtj = SMatrix::<f64, P, P>::zeros();
-    let mut jtr = SVector::<f64, P>::zeros();
+    let mut jtj = OMatrix::<f64, D, D>::zeros_generic(d, d);
+    let mut jtr = OVector::<f64, D>::zeros_generic(d, Const::<1>);
     let mut cost = problem.linearize(&x, &mut jtj, &mut jtr);
     let mut evaluations = 1;
     let report = |x, cost, iterations, evaluations, termination, jtj| LmReport {
@@ -179,7 +199,7 @@ pub fn solve<Pr: Problem<P>, const P: usize>(
     {
         return report(x, cost, 0, evaluations, Termination::NonFiniteStart, jtj);
     }
-    let mut scale = SVector::<f64, P>::zeros();
+    let mut scale = OVector::<f64, D>::zeros_generic(d, Const::<1>);
     update_scale(&mut scale, &jtj);
     let mut mu = opts.initial_damping;
     let mut nu = 2.0;
@@ -209,8 +229,8 @@ pub fn solve<Pr: Problem<P>, const P: usize>(
             return report(x, cost, iterations, evaluations, Termination::Stalled, jtj);
         }
         iterations += 1;
-        let mut a = jtj;
-        for j in 0..P {
+        let mut a = jtj.clone();
+        for j in 0..p {
             a[(j, j)] += mu * scale[j];
         }
         let Some(chol) = a.cholesky() else {
@@ -227,13 +247,13 @@ pub fn solve<Pr: Problem<P>, const P: usize>(
         }
         let xn = problem.retract(&x, &delta);
         let mut scaled = 0.0;
-        for j in 0..P {
+        for j in 0..p {
             scaled += scale[j] * delta[j] * delta[j];
         }
         // L(0) − L(δ) = δᵀ JᵀJ δ + 2 μ δᵀ D δ  (> 0 for a non-zero step)
-        let predicted = (jtj * delta).dot(&delta) + 2.0 * mu * scaled;
-        let mut jtj_n = SMatrix::<f64, P, P>::zeros();
-        let mut jtr_n = SVector::<f64, P>::zeros();
+        let predicted = (&jtj * &delta).dot(&delta) + 2.0 * mu * scaled;
+        let mut jtj_n = OMatrix::<f64, D, D>::zeros_generic(d, d);
+        let mut jtr_n = OVector::<f64, D>::zeros_generic(d, Const::<1>);
         let cost_n = problem.linearize(&xn, &mut jtj_n, &mut jtr_n);
         evaluations += 1;
         let finite = cost_n.is_finite()
@@ -290,8 +310,11 @@ pub fn solve<Pr: Problem<P>, const P: usize>(
     }
 }
 
-fn update_scale<const P: usize>(scale: &mut SVector<f64, P>, jtj: &SMatrix<f64, P, P>) {
-    for j in 0..P {
+fn update_scale<D: Dim>(scale: &mut OVector<f64, D>, jtj: &OMatrix<f64, D, D>)
+where
+    DefaultAllocator: Allocator<D, D> + Allocator<D>,
+{
+    for j in 0..scale.len() {
         let d = jtj[(j, j)];
         if d > scale[j] {
             scale[j] = d;
@@ -304,18 +327,21 @@ fn update_scale<const P: usize>(scale: &mut SVector<f64, P>, jtj: &SMatrix<f64, 
 
 /// MINPACK's gradient test: the largest cosine between the residual vector and
 /// a column of the Jacobian, `|(Jᵀr)_j| / (‖J_j‖ ‖r‖)`.
-fn gradient_small<const P: usize>(
-    jtj: &SMatrix<f64, P, P>,
-    jtr: &SVector<f64, P>,
+fn gradient_small<D: Dim>(
+    jtj: &OMatrix<f64, D, D>,
+    jtr: &OVector<f64, D>,
     cost: f64,
     gtol: f64,
-) -> bool {
+) -> bool
+where
+    DefaultAllocator: Allocator<D, D> + Allocator<D>,
+{
     if cost == 0.0 {
         return true;
     }
     let rnorm = cost.sqrt();
     let mut worst: f64 = 0.0;
-    for j in 0..P {
+    for j in 0..jtr.len() {
         let cn = jtj[(j, j)].sqrt();
         if cn > 0.0 {
             worst = worst.max(jtr[j].abs() / (cn * rnorm));
@@ -327,10 +353,14 @@ fn gradient_small<const P: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::{SMatrix, SVector};
 
     /// Rosenbrock as least squares: r = [10 (y − x²), 1 − x].
     struct Rosenbrock;
-    impl Problem<2> for Rosenbrock {
+    impl Problem<Const<2>> for Rosenbrock {
+        fn dim(&self) -> Const<2> {
+            Const
+        }
         type State = SVector<f64, 2>;
         fn cost(&self, x: &Self::State) -> f64 {
             let r0 = 10.0 * (x[1] - x[0] * x[0]);
@@ -384,7 +414,10 @@ mod tests {
     /// Residual r = x − 3 that turns NaN for x > 1: the solver must never
     /// step there and never report convergence across the wall.
     struct NanWall;
-    impl Problem<1> for NanWall {
+    impl Problem<Const<1>> for NanWall {
+        fn dim(&self) -> Const<1> {
+            Const
+        }
         type State = f64;
         fn cost(&self, x: &f64) -> f64 {
             if *x > 1.0 {
@@ -424,7 +457,10 @@ mod tests {
 
     /// A problem whose residual is NaN everywhere except the start.
     struct AllNan;
-    impl Problem<1> for AllNan {
+    impl Problem<Const<1>> for AllNan {
+        fn dim(&self) -> Const<1> {
+            Const
+        }
         type State = f64;
         fn cost(&self, x: &f64) -> f64 {
             if *x == 0.0 {
@@ -468,6 +504,76 @@ mod tests {
         );
         assert_eq!(rep.termination, Termination::GradientTolerance);
         assert_eq!(rep.iterations, 0);
+    }
+
+    /// A run-time-sized problem: fit y = Σ_j θ_j x^j (polynomial, 12 terms).
+    struct Poly {
+        xs: Vec<f64>,
+        ys: Vec<f64>,
+    }
+    impl Problem<nalgebra::Dyn> for Poly {
+        type State = nalgebra::DVector<f64>;
+        fn dim(&self) -> nalgebra::Dyn {
+            nalgebra::Dyn(12)
+        }
+        fn cost(&self, th: &Self::State) -> f64 {
+            self.xs
+                .iter()
+                .zip(&self.ys)
+                .map(|(x, y)| {
+                    let m: f64 = (0..12).map(|j| th[j] * x.powi(j as i32)).sum();
+                    (m - y).powi(2)
+                })
+                .sum()
+        }
+        fn linearize(
+            &self,
+            th: &Self::State,
+            jtj: &mut nalgebra::DMatrix<f64>,
+            jtr: &mut nalgebra::DVector<f64>,
+        ) -> f64 {
+            jtj.fill(0.0);
+            jtr.fill(0.0);
+            let mut c = 0.0;
+            for (x, y) in self.xs.iter().zip(&self.ys) {
+                let row = nalgebra::DVector::from_fn(12, |j, _| x.powi(j as i32));
+                let r = row.dot(th) - y;
+                c += r * r;
+                jtj.ger(1.0, &row, &row, 1.0);
+                jtr.axpy(r, &row, 1.0);
+            }
+            c
+        }
+        fn retract(&self, th: &Self::State, d: &nalgebra::DVector<f64>) -> Self::State {
+            th + d
+        }
+        fn state_norm(&self, th: &Self::State) -> f64 {
+            th.norm()
+        }
+    }
+
+    #[test]
+    fn dynamic_size_problems_use_the_same_solver() {
+        let truth: Vec<f64> = (0..12).map(|j| ((j * 7) % 5) as f64 - 2.0).collect();
+        let xs: Vec<f64> = (0..60).map(|i| -1.0 + i as f64 / 30.0).collect();
+        let ys = xs
+            .iter()
+            .map(|x| (0..12).map(|j| truth[j] * x.powi(j as i32)).sum())
+            .collect();
+        let rep = solve(
+            &Poly { xs, ys },
+            nalgebra::DVector::zeros(12),
+            &LmOptions::default(),
+        );
+        assert!(rep.converged(), "{:?}", rep.termination);
+        for j in 0..12 {
+            assert!(
+                (rep.x[j] - truth[j]).abs() < 1e-6,
+                "coefficient {j}: {}",
+                rep.x[j]
+            );
+        }
+        assert_eq!(rep.jtj.nrows(), 12);
     }
 
     #[test]
