@@ -1,16 +1,18 @@
 # Hand-written stubs of the compiled core; checked against the module by
 # `python -m mypy.stubtest magrs._core` in CI.
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 import numpy.typing as npt
 
 __all__ = [
     "MagrsError",
+    "calibrate",
     "__version__",
     "check_model",
     "field_batch",
     "localize",
+    "model_jacobian",
     "num_threads",
     "simulate_model",
     "termination_names",
@@ -66,6 +68,30 @@ def simulate_model(
     t: npt.NDArray[np.float64],
 ) -> npt.NDArray[np.float64]:
     """Readings (T, N, 3) uT of a forward-model JSON spec for poses (T, 6) at times (T,) s."""
+
+def calibrate(
+    model_json: str,
+    paths: list[str],
+    steps: list[float],
+    poses: npt.NDArray[np.float64],
+    t: npt.NDArray[np.float64],
+    readings: npt.NDArray[np.float64],
+    weights: npt.NDArray[np.float64],
+    *,
+    max_iterations: int = 50,
+) -> dict[str, Any]:
+    """Fit the parameters at `paths` (JSON pointers into the model spec); chi2 with weights 1/sigma."""
+
+def model_jacobian(
+    model_json: str,
+    paths: list[str],
+    steps: list[float],
+    poses: npt.NDArray[np.float64],
+    t: npt.NDArray[np.float64],
+    readings: npt.NDArray[np.float64],
+    weights: npt.NDArray[np.float64],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Weighted residuals (M,) and the Jacobian (M, P) in the parameters at `paths`."""
 
 def check_model(model_json: str) -> int:
     """Validate a forward-model JSON spec; returns the number of sensors."""

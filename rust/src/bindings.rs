@@ -18,6 +18,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use crate::calibrate::{CalibrationData, CalibrationProblem};
 use crate::effects::ForwardModel;
 use crate::error::Error;
 use crate::fields::{AnySource, Body, BodySource, Dipole, Source};
@@ -306,6 +307,107 @@ fn simulate_model<'py>(
     Ok(arr.into_pyarray(py))
 }
 
+fn calibration_data(
+    poses: &PyReadonlyArray2<'_, f64>,
+    t: &numpy::PyReadonlyArray1<'_, f64>,
+    readings: &PyReadonlyArray3<'_, f64>,
+    weights: &PyReadonlyArray3<'_, f64>,
+) -> Result<CalibrationData, Error> {
+    let p = self::poses("poses", &poses.as_array(), 1.0)?;
+    let r = readings.as_array();
+    let n = r.shape()[1];
+    let measured = vectors3("readings", &r, n)?;
+    let w = vectors3("weights", &weights.as_array(), n)?;
+    if w.len() != measured.len() {
+        return Err(Error::Shape {
+            arg: "weights",
+            expected: format!("{:?}", r.shape()),
+            got: format!("{:?}", weights.as_array().shape()),
+        });
+    }
+    Ok(CalibrationData {
+        poses: p,
+        t: t.as_array().iter().copied().collect(),
+        measured,
+        weights: w,
+    })
+}
+
+/// Fit the model parameters at `paths` (JSON pointers) to readings (T, N, 3)
+/// with weights 1/sigma (T, N, 3) at reference poses (T, 6) and times (T,).
+#[pyfunction]
+#[pyo3(signature = (model_json, paths, steps, poses, t, readings, weights, *, max_iterations = 50))]
+fn calibrate<'py>(
+    py: Python<'py>,
+    model_json: &str,
+    paths: Vec<String>,
+    steps: Vec<f64>,
+    poses: PyReadonlyArray2<'py, f64>,
+    t: numpy::PyReadonlyArray1<'py, f64>,
+    readings: PyReadonlyArray3<'py, f64>,
+    weights: PyReadonlyArray3<'py, f64>,
+    max_iterations: usize,
+) -> PyResult<Bound<'py, PyDict>> {
+    let data = calibration_data(&poses, &t, &readings, &weights)?;
+    let res = py.allow_threads(|| {
+        guarded("calibrate", || {
+            let pb = CalibrationProblem::new(model_json, paths, steps, &data)?;
+            let opts = LmOptions {
+                max_iterations,
+                ftol: 1e-10,
+                xtol: 1e-10,
+                gtol: 1e-10,
+                ..LmOptions::default()
+            };
+            Ok(crate::calibrate::calibrate(&pb, &opts))
+        })
+    })?;
+    let d = PyDict::new(py);
+    let p = res.theta.len();
+    d.set_item(
+        "theta",
+        Array1::from_iter(res.theta.iter().copied()).into_pyarray(py),
+    )?;
+    d.set_item("chi2", res.chi2)?;
+    d.set_item("iterations", res.iterations)?;
+    d.set_item("termination", res.termination.as_str())?;
+    d.set_item("converged", res.termination.converged())?;
+    let jtj = Array2::from_shape_fn((p, p), |(i, j)| res.jtj[(i, j)]);
+    d.set_item("jtj", jtj.into_pyarray(py))?;
+    Ok(d)
+}
+
+/// Weighted residuals (M,) and their Jacobian (M, P) in the parameters at `paths`.
+#[pyfunction]
+#[pyo3(signature = (model_json, paths, steps, poses, t, readings, weights))]
+fn model_jacobian<'py>(
+    py: Python<'py>,
+    model_json: &str,
+    paths: Vec<String>,
+    steps: Vec<f64>,
+    poses: PyReadonlyArray2<'py, f64>,
+    t: numpy::PyReadonlyArray1<'py, f64>,
+    readings: PyReadonlyArray3<'py, f64>,
+    weights: PyReadonlyArray3<'py, f64>,
+) -> PyResult<(
+    Bound<'py, numpy::PyArray1<f64>>,
+    Bound<'py, numpy::PyArray2<f64>>,
+)> {
+    let data = calibration_data(&poses, &t, &readings, &weights)?;
+    let (r, j) = py.allow_threads(|| {
+        guarded("model_jacobian", || {
+            let pb = CalibrationProblem::new(model_json, paths, steps, &data)?;
+            pb.jacobian(&pb.initial())
+        })
+    })?;
+    let (m, p) = j.shape();
+    let ja = Array2::from_shape_fn((m, p), |(a, b)| j[(a, b)]);
+    Ok((
+        Array1::from_iter(r.iter().copied()).into_pyarray(py),
+        ja.into_pyarray(py),
+    ))
+}
+
 /// Validate a forward-model JSON spec; raises `MagrsError` naming the problem.
 #[pyfunction]
 fn check_model(model_json: &str) -> PyResult<usize> {
@@ -499,6 +601,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(termination_names, m)?)?;
     m.add_function(wrap_pyfunction!(simulate_model, m)?)?;
     m.add_function(wrap_pyfunction!(check_model, m)?)?;
+    m.add_function(wrap_pyfunction!(calibrate, m)?)?;
+    m.add_function(wrap_pyfunction!(model_jacobian, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     Ok(())
 }

@@ -93,8 +93,17 @@ pub enum Effect {
         #[serde(default = "default_exact")]
         model: String,
     },
-    /// Magnetisation rotated by `tilt_deg` about `axis` (magnet frame).
-    MagnetizationTilt { tilt_deg: f64, axis: [f64; 3] },
+    /// Magnetisation rotated by `tilt_deg` about `axis` (magnet frame);
+    /// alternatively (smooth at zero tilt, for fitting) by the rotation
+    /// vector `rotation_deg`, which then takes precedence.
+    MagnetizationTilt {
+        #[serde(default)]
+        tilt_deg: f64,
+        #[serde(default = "x_axis")]
+        axis: [f64; 3],
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        rotation_deg: Option<[f64; 3]>,
+    },
     /// Reference pose is of a point at `offset_mm` in the magnet frame.
     MarkerOffset { offset_mm: [f64; 3] },
     /// Permeable plane under the array.
@@ -123,6 +132,10 @@ pub enum Effect {
         #[serde(default)]
         t_ref_s: Option<f64>,
     },
+}
+
+fn x_axis() -> [f64; 3] {
+    [1.0, 0.0, 0.0]
 }
 
 fn default_exact() -> String {
@@ -432,7 +445,14 @@ impl ForwardModel {
                         ));
                     }
                 }
-                Effect::MagnetizationTilt { tilt_deg, axis } => {
+                Effect::MagnetizationTilt {
+                    rotation_deg: Some(rv),
+                    ..
+                } => {
+                    finite("magnetization_tilt", rv)?;
+                    m.magnetization = rotation_from_deg(rv) * Vector3::z();
+                }
+                Effect::MagnetizationTilt { tilt_deg, axis, .. } => {
                     finite("magnetization_tilt", &[*tilt_deg])?;
                     finite("magnetization_tilt", axis)?;
                     let a = Vector3::from(*axis);
@@ -578,22 +598,17 @@ impl ForwardModel {
         )
     }
 
-    /// Readings of one frame for the reference pose `(p, u)` at time `t`;
-    /// `t0` is the drift's reference time when the effect gives none.
-    pub fn predict_frame(
+    /// Source part of one frame: the field of the magnet (and its soft-iron
+    /// image) at the true sensing points, in array axes, before the
+    /// environment and the sensor response.
+    pub fn source_frame(
         &self,
         p_ref: &Vector3<f64>,
         u_ref: &Vector3<f64>,
-        t: f64,
-        t0: f64,
         out: &mut [Vector3<f64>],
     ) {
         let (p, u) = self.array_frame_pose(p_ref, u_ref);
         let k = self.strength;
-        let drift = self
-            .drift
-            .map(|(rate, tr)| rate * (t - tr.unwrap_or(t0)))
-            .unwrap_or_else(Vector3::zeros);
         let image = self.image.map(|(zp, s)| {
             (
                 Vector3::new(p.x, p.y, 2.0 * zp - p.z),
@@ -608,7 +623,20 @@ impl ForwardModel {
                     b += self.source_field(&(s - pi), ui, *ki);
                 }
             }
-            b += self.background + self.gradient * s;
+            out[i] = b;
+        }
+    }
+
+    /// Response part of one frame, in place: environment, sensor response,
+    /// offsets and drift, faults, saturation (`t0`: the drift's reference time
+    /// when the effect gives none).
+    pub fn respond_frame(&self, t: f64, t0: f64, out: &mut [Vector3<f64>]) {
+        let drift = self
+            .drift
+            .map(|(rate, tr)| rate * (t - tr.unwrap_or(t0)))
+            .unwrap_or_else(Vector3::zeros);
+        for (i, s) in self.sensors.iter().enumerate() {
+            let b = out[i] + self.background + self.gradient * s;
             out[i] = self.response[i] * b + self.offsets[i] + drift;
         }
         for f in &self.faults {
@@ -634,11 +662,69 @@ impl ForwardModel {
         }
     }
 
-    /// Readings (T·N, frame-major) for reference poses at times `t` (s).
-    ///
-    /// With a `time_lag`, the pose at `t − lag` is interpolated along the
-    /// given frames (which must then be in time order) and clamped at the ends.
-    pub fn predict(&self, poses: &[PoseState], t: &[f64]) -> Result<Vec<Vector3<f64>>> {
+    /// Readings of one frame for the reference pose `(p, u)` at time `t`.
+    pub fn predict_frame(
+        &self,
+        p_ref: &Vector3<f64>,
+        u_ref: &Vector3<f64>,
+        t: f64,
+        t0: f64,
+        out: &mut [Vector3<f64>],
+    ) {
+        self.source_frame(p_ref, u_ref, out);
+        self.respond_frame(t, t0, out);
+    }
+
+    /// Whether a parameter of this effect acts on the source part (and so
+    /// needs the magnet's field re-evaluated when it changes).
+    pub fn acts_on_source(name: &str) -> bool {
+        !matches!(
+            name,
+            "background_field"
+                | "field_gradient"
+                | "sensor_offset"
+                | "sensor_gain"
+                | "sensor_misalignment"
+                | "offset_drift"
+                | "faulty_sensor"
+                | "saturation"
+        )
+    }
+
+    /// The source part (T·N) for all frames, see [`ForwardModel::source_frame`].
+    pub fn source_fields(&self, poses: &[PoseState], t: &[f64]) -> Result<Vec<Vector3<f64>>> {
+        self.check_times(poses, t)?;
+        let n = self.n_sensors();
+        let mut out = vec![Vector3::zeros(); poses.len() * n];
+        out.par_chunks_mut(n).enumerate().for_each(|(k, o)| {
+            let (p, u) = if self.lag != 0.0 {
+                interpolate_pose(poses, t, t[k] - self.lag)
+            } else {
+                (poses[k].position, poses[k].axis)
+            };
+            self.source_frame(&p, &u, o);
+        });
+        if let Some(bad) = out.iter().position(|b| b.iter().any(|v| !v.is_finite())) {
+            let s = self.sensors[bad % n];
+            return Err(Error::InsideMagnet {
+                point_mm: [s.x, s.y, s.z],
+            });
+        }
+        Ok(out)
+    }
+
+    /// Apply the response part to source fields (T·N) at times `t`.
+    pub fn respond(&self, fields: &[Vector3<f64>], t: &[f64]) -> Vec<Vector3<f64>> {
+        let n = self.n_sensors();
+        let t0 = t.first().copied().unwrap_or(0.0);
+        let mut out = fields.to_vec();
+        out.par_chunks_mut(n)
+            .enumerate()
+            .for_each(|(k, o)| self.respond_frame(t[k], t0, o));
+        out
+    }
+
+    fn check_times(&self, poses: &[PoseState], t: &[f64]) -> Result<()> {
         if poses.len() != t.len() {
             return Err(Error::Shape {
                 arg: "t",
@@ -656,24 +742,16 @@ impl ForwardModel {
         if self.lag != 0.0 && t.windows(2).any(|w| w[1] < w[0]) {
             return Err(invalid("t", "time_lag needs frames in time order".into()));
         }
-        let n = self.n_sensors();
-        let t0 = t.first().copied().unwrap_or(0.0);
-        let mut out = vec![Vector3::zeros(); poses.len() * n];
-        out.par_chunks_mut(n).enumerate().for_each(|(k, o)| {
-            let (p, u) = if self.lag != 0.0 {
-                interpolate_pose(poses, t, t[k] - self.lag)
-            } else {
-                (poses[k].position, poses[k].axis)
-            };
-            self.predict_frame(&p, &u, t[k], t0, o);
-        });
-        if let Some(bad) = out.iter().position(|b| b.iter().any(|v| !v.is_finite())) {
-            let s = self.sensors[bad % n];
-            return Err(Error::InsideMagnet {
-                point_mm: [s.x, s.y, s.z],
-            });
-        }
-        Ok(out)
+        Ok(())
+    }
+
+    /// Readings (T·N, frame-major) for reference poses at times `t` (s).
+    ///
+    /// With a `time_lag`, the pose at `t − lag` is interpolated along the
+    /// given frames (which must then be in time order) and clamped at the ends.
+    pub fn predict(&self, poses: &[PoseState], t: &[f64]) -> Result<Vec<Vector3<f64>>> {
+        let fields = self.source_fields(poses, t)?;
+        Ok(self.respond(&fields, t))
     }
 }
 

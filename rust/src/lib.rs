@@ -7,6 +7,7 @@
 //!
 //! The crate is Python-free; the `python` feature adds the pyo3 bindings.
 
+pub mod calibrate;
 pub mod effects;
 pub mod error;
 pub mod exact;
