@@ -377,6 +377,12 @@ fn calibrate<'py>(
     Ok(d)
 }
 
+/// Residuals (M,) and Jacobian (M, P) as NumPy arrays.
+type ResidualsAndJacobian<'py> = (
+    Bound<'py, numpy::PyArray1<f64>>,
+    Bound<'py, numpy::PyArray2<f64>>,
+);
+
 /// Weighted residuals (M,) and their Jacobian (M, P) in the parameters at `paths`.
 #[pyfunction]
 #[pyo3(signature = (model_json, paths, steps, poses, t, readings, weights))]
@@ -389,10 +395,7 @@ fn model_jacobian<'py>(
     t: numpy::PyReadonlyArray1<'py, f64>,
     readings: PyReadonlyArray3<'py, f64>,
     weights: PyReadonlyArray3<'py, f64>,
-) -> PyResult<(
-    Bound<'py, numpy::PyArray1<f64>>,
-    Bound<'py, numpy::PyArray2<f64>>,
-)> {
+) -> PyResult<ResidualsAndJacobian<'py>> {
     let data = calibration_data(&poses, &t, &readings, &weights)?;
     let (r, j) = py.allow_threads(|| {
         guarded("model_jacobian", || {
