@@ -12,6 +12,7 @@ __all__ = [
     "check_model",
     "field_batch",
     "localize",
+    "localize_model",
     "model_jacobian",
     "num_threads",
     "simulate_model",
@@ -92,6 +93,18 @@ def model_jacobian(
     weights: npt.NDArray[np.float64],
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Weighted residuals (M,) and the Jacobian (M, P) in the parameters at `paths`."""
+
+def localize_model(
+    model_json: str,
+    readings: npt.NDArray[np.float64],
+    weights: npt.NDArray[np.float64],
+    init: npt.NDArray[np.float64],
+    t: npt.NDArray[np.float64],
+    *,
+    init_in_array_frame: bool = True,
+    max_iterations: int = 100,
+) -> dict[str, npt.NDArray[np.generic]]:
+    """Localise frames with a composed forward model (poses in its reference frame)."""
 
 def check_model(model_json: str) -> int:
     """Validate a forward-model JSON spec; returns the number of sensors."""

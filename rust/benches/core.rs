@@ -3,20 +3,14 @@
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use magrs_core::fields::{dipole_field, Dipole};
-use magrs_core::localize::{
-    frame_weights, localize_cold, localize_from, Frame, LocalizeOptions, PoseState,
-};
+use magrs_core::localize::{frame_weights, localize_cold, localize_from, Frame, LocalizeOptions, PoseState};
 use nalgebra::Vector3;
 
 fn rig() -> Vec<Vector3<f64>> {
     let mut s = Vec::new();
     for iy in 0..5 {
         for ix in 0..5 {
-            s.push(Vector3::new(
-                -80.0 + 40.0 * ix as f64,
-                -80.0 + 40.0 * iy as f64,
-                0.0,
-            ));
+            s.push(Vector3::new(-80.0 + 40.0 * ix as f64, -80.0 + 40.0 * iy as f64, 0.0));
         }
     }
     s
@@ -46,11 +40,7 @@ fn benches(c: &mut Criterion) {
         b.iter(|| {
             let mut acc = Vector3::zeros();
             for s in &sensors {
-                acc += dipole_field(
-                    black_box(&(s - truth.position)),
-                    &truth.axis,
-                    truth.strength,
-                );
+                acc += dipole_field(black_box(&(s - truth.position)), &truth.axis, truth.strength);
             }
             acc
         })

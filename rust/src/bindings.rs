@@ -22,7 +22,7 @@ use crate::calibrate::{CalibrationData, CalibrationProblem};
 use crate::effects::ForwardModel;
 use crate::error::Error;
 use crate::fields::{AnySource, Body, BodySource, Dipole, Source};
-use crate::localize::{localize_batch, Batch, LocalizeOptions, PoseState, Unknowns};
+use crate::localize::{localize_batch, localize_with_model, Batch, LocalizeOptions, PoseState, Unknowns};
 use crate::solver::{LmOptions, Termination};
 
 create_exception!(
@@ -42,9 +42,7 @@ impl From<Error> for PyErr {
 fn guarded<T>(what: &str, f: impl FnOnce() -> Result<T, Error>) -> PyResult<T> {
     match catch_unwind(AssertUnwindSafe(f)) {
         Ok(r) => r.map_err(PyErr::from),
-        Err(_) => Err(MagrsError::new_err(format!(
-            "internal error in {what} (please report)"
-        ))),
+        Err(_) => Err(MagrsError::new_err(format!("internal error in {what} (please report)"))),
     }
 }
 
@@ -56,10 +54,7 @@ fn vectors2(arg: &'static str, a: &ArrayView2<f64>) -> Result<Vec<Vector3<f64>>,
             got: format!("{:?}", a.shape()),
         });
     }
-    Ok(a.rows()
-        .into_iter()
-        .map(|r| Vector3::new(r[0], r[1], r[2]))
-        .collect())
+    Ok(a.rows().into_iter().map(|r| Vector3::new(r[0], r[1], r[2])).collect())
 }
 
 fn vectors3(arg: &'static str, a: &ArrayView3<f64>, n: usize) -> Result<Vec<Vector3<f64>>, Error> {
@@ -160,17 +155,11 @@ fn parse_source(
         other => {
             return Err(Error::Invalid {
                 arg: "model",
-                message: format!(
-                    "unknown model {other:?} (available: \"dipole\", \"octupole\", \"exact\")"
-                ),
+                message: format!("unknown model {other:?} (available: \"dipole\", \"octupole\", \"exact\")"),
             })
         }
     }
-    let inner = if shape == "cylinder" {
-        0.0
-    } else {
-        inner_radius_mm
-    };
+    let inner = if shape == "cylinder" { 0.0 } else { inner_radius_mm };
     let body = match shape {
         "dipole" if model == "exact" => return Ok(AnySource::Dipole(Dipole)),
         "sphere" if model == "exact" => {
@@ -182,12 +171,7 @@ fn parse_source(
             }
         }
         "ring" | "cylinder" => {
-            if !(finite
-                && outer_radius_mm > 0.0
-                && length_mm > 0.0
-                && inner >= 0.0
-                && inner < outer_radius_mm)
-            {
+            if !(finite && outer_radius_mm > 0.0 && length_mm > 0.0 && inner >= 0.0 && inner < outer_radius_mm) {
                 return Err(bad(shape));
             }
             if model == "exact" {
@@ -207,9 +191,7 @@ fn parse_source(
         other if model == "octupole" => {
             return Err(Error::Invalid {
                 arg: "model",
-                message: format!(
-                    "the octupole model needs a ring or cylinder magnet, not {other:?}"
-                ),
+                message: format!("the octupole model needs a ring or cylinder magnet, not {other:?}"),
             })
         }
         other => {
@@ -222,22 +204,16 @@ fn parse_source(
     Ok(AnySource::Body(BodySource::axial(body)))
 }
 
-fn fields_of<S: Source>(
-    source: &S,
-    s: &[Vector3<f64>],
-    p: &[PoseState],
-) -> Result<Vec<f64>, Error> {
+fn fields_of<S: Source>(source: &S, s: &[Vector3<f64>], p: &[PoseState]) -> Result<Vec<f64>, Error> {
     use rayon::prelude::*;
     let n = s.len();
     let mut out = vec![0.0; p.len() * n * 3];
-    out.par_chunks_mut(n * 3)
-        .zip(p.par_iter())
-        .for_each(|(o, ps)| {
-            for (i, sp) in s.iter().enumerate() {
-                let b = source.field(&(sp - ps.position), &ps.axis, ps.strength);
-                o[3 * i..3 * i + 3].copy_from_slice(b.as_slice());
-            }
-        });
+    out.par_chunks_mut(n * 3).zip(p.par_iter()).for_each(|(o, ps)| {
+        for (i, sp) in s.iter().enumerate() {
+            let b = source.field(&(sp - ps.position), &ps.axis, ps.strength);
+            o[3 * i..3 * i + 3].copy_from_slice(b.as_slice());
+        }
+    });
     if let Some(bad) = out.iter().position(|v| !v.is_finite()) {
         let i = (bad / 3) % n;
         return Err(Error::InsideMagnet {
@@ -281,8 +257,7 @@ fn field_batch<'py>(
             AnySource::Body(b) => fields_of(b, &s, &p),
         })
     })?;
-    let arr =
-        Array3::from_shape_vec((t, n, 3), out).map_err(|e| MagrsError::new_err(e.to_string()))?;
+    let arr = Array3::from_shape_vec((t, n, 3), out).map_err(|e| MagrsError::new_err(e.to_string()))?;
     Ok(arr.into_pyarray(py))
 }
 
@@ -302,8 +277,7 @@ fn simulate_model<'py>(
     let n = model.n_sensors();
     let out = py.allow_threads(|| guarded("simulate_model", || model.predict(&p, &t)))?;
     let flat: Vec<f64> = out.iter().flat_map(|b| [b.x, b.y, b.z]).collect();
-    let arr = Array3::from_shape_vec((p.len(), n, 3), flat)
-        .map_err(|e| MagrsError::new_err(e.to_string()))?;
+    let arr = Array3::from_shape_vec((p.len(), n, 3), flat).map_err(|e| MagrsError::new_err(e.to_string()))?;
     Ok(arr.into_pyarray(py))
 }
 
@@ -364,10 +338,7 @@ fn calibrate<'py>(
     })?;
     let d = PyDict::new(py);
     let p = res.theta.len();
-    d.set_item(
-        "theta",
-        Array1::from_iter(res.theta.iter().copied()).into_pyarray(py),
-    )?;
+    d.set_item("theta", Array1::from_iter(res.theta.iter().copied()).into_pyarray(py))?;
     d.set_item("chi2", res.chi2)?;
     d.set_item("iterations", res.iterations)?;
     d.set_item("termination", res.termination.as_str())?;
@@ -378,10 +349,7 @@ fn calibrate<'py>(
 }
 
 /// Residuals (M,) and Jacobian (M, P) as NumPy arrays.
-type ResidualsAndJacobian<'py> = (
-    Bound<'py, numpy::PyArray1<f64>>,
-    Bound<'py, numpy::PyArray2<f64>>,
-);
+type ResidualsAndJacobian<'py> = (Bound<'py, numpy::PyArray1<f64>>, Bound<'py, numpy::PyArray2<f64>>);
 
 /// Weighted residuals (M,) and their Jacobian (M, P) in the parameters at `paths`.
 #[pyfunction]
@@ -409,6 +377,82 @@ fn model_jacobian<'py>(
         Array1::from_iter(r.iter().copied()).into_pyarray(py),
         ja.into_pyarray(py),
     ))
+}
+
+/// Localise frames (T, N, 3) with a composed forward model, from starts
+/// `init` (T, 6) given in the array frame (e.g. a dipole solution) or, with
+/// `init_in_array_frame=False`, in the model's reference frame. Poses are
+/// returned in the reference frame.
+#[pyfunction]
+#[pyo3(signature = (model_json, readings, weights, init, t, *, init_in_array_frame = true, max_iterations = 100))]
+fn localize_model<'py>(
+    py: Python<'py>,
+    model_json: &str,
+    readings: PyReadonlyArray3<'py, f64>,
+    weights: PyReadonlyArray3<'py, f64>,
+    init: PyReadonlyArray2<'py, f64>,
+    t: numpy::PyReadonlyArray1<'py, f64>,
+    init_in_array_frame: bool,
+    max_iterations: usize,
+) -> PyResult<Bound<'py, PyDict>> {
+    let model = ForwardModel::from_json(model_json)?;
+    let n = model.n_sensors();
+    let r = vectors3("readings", &readings.as_array(), n)?;
+    let w = vectors3("weights", &weights.as_array(), n)?;
+    let mut x0 = poses("init", &init.as_array(), 1.0)?;
+    if init_in_array_frame {
+        for s in x0.iter_mut() {
+            let (p, u) = model.reference_pose(&s.position, &s.axis);
+            s.position = p;
+            s.axis = u;
+        }
+    }
+    let t: Vec<f64> = t.as_array().iter().copied().collect();
+    let lm = LmOptions {
+        max_iterations,
+        ..LmOptions::default()
+    };
+    let res = py.allow_threads(|| guarded("localize_model", || localize_with_model(&model, &r, &w, &x0, &t, &lm)))?;
+    let k = res.len();
+    let mut pose = Array2::<f64>::zeros((k, 6));
+    let mut cov = Array3::<f64>::zeros((k, 6, 6));
+    for (i, fr) in res.iter().enumerate() {
+        for a in 0..3 {
+            pose[[i, a]] = fr.state.position[a];
+            pose[[i, 3 + a]] = fr.state.axis[a];
+        }
+        let c6 = fr.covariance6();
+        for a in 0..6 {
+            for b in 0..6 {
+                cov[[i, a, b]] = c6[(a, b)];
+            }
+        }
+    }
+    let d = PyDict::new(py);
+    d.set_item("pose", pose.into_pyarray(py))?;
+    d.set_item(
+        "residual_uT",
+        Array1::from_iter(res.iter().map(|f| f.rms)).into_pyarray(py),
+    )?;
+    d.set_item("chi2", Array1::from_iter(res.iter().map(|f| f.cost)).into_pyarray(py))?;
+    d.set_item(
+        "converged",
+        Array1::from_iter(res.iter().map(|f| f.converged())).into_pyarray(py),
+    )?;
+    d.set_item(
+        "iterations",
+        Array1::from_iter(res.iter().map(|f| f.iterations as i64)).into_pyarray(py),
+    )?;
+    d.set_item(
+        "termination",
+        Array1::from_iter(res.iter().map(|f| f.termination.code())).into_pyarray(py),
+    )?;
+    d.set_item(
+        "n_used",
+        Array1::from_iter(res.iter().map(|f| f.n_used as i64)).into_pyarray(py),
+    )?;
+    d.set_item("covariance", cov.into_pyarray(py))?;
+    Ok(d)
 }
 
 /// Validate a forward-model JSON spec; raises `MagrsError` naming the problem.
@@ -461,9 +505,7 @@ fn localize<'py>(
     let source = parse_source(model, shape, inner_radius_mm, outer_radius_mm, length_mm)?;
     let s = vectors2("sensor_positions", &sensor_positions.as_array())?;
     let r = vectors3("readings", &readings.as_array(), s.len())?;
-    let init = init
-        .map(|a| poses("init", &a.as_array(), strength))
-        .transpose()?;
+    let init = init.map(|a| poses("init", &a.as_array(), strength)).transpose()?;
     let mut opts = LocalizeOptions {
         unknowns: Unknowns {
             strength: fit_strength,
@@ -494,10 +536,7 @@ fn localize<'py>(
             }
             .into());
         }
-        opts.workspace = [
-            [w[[0, 0]], w[[0, 1]], w[[0, 2]]],
-            [w[[1, 0]], w[[1, 1]], w[[1, 2]]],
-        ];
+        opts.workspace = [[w[[0, 0]], w[[0, 1]], w[[0, 2]]], [w[[1, 0]], w[[1, 1]], w[[1, 2]]]];
     }
     let res = py.allow_threads(|| {
         guarded("localize", || {
@@ -506,12 +545,8 @@ fn localize<'py>(
                 readings: &r,
             };
             let run = |parallel| match &source {
-                AnySource::Dipole(d) => {
-                    localize_batch(d, &batch, init.as_deref(), track, parallel, &opts)
-                }
-                AnySource::Body(b) => {
-                    localize_batch(b, &batch, init.as_deref(), track, parallel, &opts)
-                }
+                AnySource::Dipole(d) => localize_batch(d, &batch, init.as_deref(), track, parallel, &opts),
+                AnySource::Body(b) => localize_batch(b, &batch, init.as_deref(), track, parallel, &opts),
             };
             match threads {
                 Some(0) => Err(Error::Invalid {
@@ -559,10 +594,7 @@ fn localize<'py>(
         "residual_uT",
         Array1::from_iter(res.iter().map(|f| f.rms)).into_pyarray(py),
     )?;
-    d.set_item(
-        "cost",
-        Array1::from_iter(res.iter().map(|f| f.cost)).into_pyarray(py),
-    )?;
+    d.set_item("cost", Array1::from_iter(res.iter().map(|f| f.cost)).into_pyarray(py))?;
     d.set_item(
         "converged",
         Array1::from_iter(res.iter().map(|f| f.converged())).into_pyarray(py),
@@ -606,6 +638,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(check_model, m)?)?;
     m.add_function(wrap_pyfunction!(calibrate, m)?)?;
     m.add_function(wrap_pyfunction!(model_jacobian, m)?)?;
+    m.add_function(wrap_pyfunction!(localize_model, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     Ok(())
 }

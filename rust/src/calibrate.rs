@@ -57,12 +57,7 @@ fn effect_name_of(base: &Value, path: &str) -> Option<String> {
 impl<'a> CalibrationProblem<'a> {
     /// A problem over the JSON `spec`, freeing the numeric values at `paths`
     /// (finite-difference steps `steps`, in the parameters' units).
-    pub fn new(
-        spec: &str,
-        paths: Vec<String>,
-        steps: Vec<f64>,
-        data: &'a CalibrationData,
-    ) -> Result<Self> {
+    pub fn new(spec: &str, paths: Vec<String>, steps: Vec<f64>, data: &'a CalibrationData) -> Result<Self> {
         let base: Value = serde_json::from_str(spec).map_err(|e| Error::Invalid {
             arg: "model",
             message: format!("malformed model JSON: {e}"),
@@ -143,11 +138,10 @@ impl<'a> CalibrationProblem<'a> {
     }
 
     fn model(&self, theta: &DVector<f64>) -> Result<ForwardModel> {
-        let spec: ModelSpec =
-            serde_json::from_value(self.spec(theta)).map_err(|e| Error::Invalid {
-                arg: "model",
-                message: format!("malformed model: {e}"),
-            })?;
+        let spec: ModelSpec = serde_json::from_value(self.spec(theta)).map_err(|e| Error::Invalid {
+            arg: "model",
+            message: format!("malformed model: {e}"),
+        })?;
         ForwardModel::new(&spec)
     }
 
@@ -156,11 +150,7 @@ impl<'a> CalibrationProblem<'a> {
         let mut r = Vec::with_capacity(pred.len() * 3);
         for ((p, m), w) in pred.iter().zip(&self.data.measured).zip(&self.data.weights) {
             for a in 0..3 {
-                r.push(if w[a] != 0.0 {
-                    (p[a] - m[a]) * w[a]
-                } else {
-                    0.0
-                });
+                r.push(if w[a] != 0.0 { (p[a] - m[a]) * w[a] } else { 0.0 });
             }
         }
         r
@@ -184,11 +174,7 @@ impl<'a> CalibrationProblem<'a> {
                     mj.respond(&fields, &self.data.t)
                 };
                 let rj = self.residuals_of(&pred);
-                Ok(rj
-                    .iter()
-                    .zip(&r0)
-                    .map(|(a, b)| (a - b) / self.steps[j])
-                    .collect())
+                Ok(rj.iter().zip(&r0).map(|(a, b)| (a - b) / self.steps[j]).collect())
             })
             .collect();
         let mut jac = DMatrix::zeros(r0.len(), self.paths.len());
@@ -216,12 +202,7 @@ impl Problem<Dyn> for CalibrationProblem<'_> {
         }
     }
 
-    fn linearize(
-        &self,
-        theta: &DVector<f64>,
-        jtj: &mut DMatrix<f64>,
-        jtr: &mut DVector<f64>,
-    ) -> f64 {
+    fn linearize(&self, theta: &DVector<f64>, jtj: &mut DMatrix<f64>, jtr: &mut DVector<f64>) -> f64 {
         match self.jacobian(theta) {
             Ok((r, j)) => {
                 *jtj = j.tr_mul(&j);
@@ -279,13 +260,7 @@ mod tests {
     #[test]
     fn recovers_background_gain_and_moment_from_reference_poses() {
         let sensors: Vec<[f64; 3]> = (0..25)
-            .map(|i| {
-                [
-                    -80.0 + 40.0 * (i % 5) as f64,
-                    -80.0 + 40.0 * (i / 5) as f64,
-                    0.0,
-                ]
-            })
+            .map(|i| [-80.0 + 40.0 * (i % 5) as f64, -80.0 + 40.0 * (i / 5) as f64, 0.0])
             .collect();
         let truth = json!({
             "sensor_positions_mm": sensors,
@@ -342,10 +317,7 @@ mod tests {
         assert!(res.termination.converged(), "{:?}", res.termination);
         assert!(res.chi2 < 1e-6, "chi2 {}", res.chi2);
         assert!((res.theta[3] - 0.94).abs() < 1e-6, "scale {}", res.theta[3]);
-        assert!(
-            (res.theta[4 + 3 * 4 + 1] - 0.98).abs() < 1e-6,
-            "gain of sensor 5, y"
-        );
+        assert!((res.theta[4 + 3 * 4 + 1] - 0.98).abs() < 1e-6, "gain of sensor 5, y");
         assert!((res.theta[2] + 42.0).abs() < 1e-3);
     }
 
@@ -358,14 +330,9 @@ mod tests {
             measured: vec![],
             weights: vec![],
         };
-        let err = CalibrationProblem::new(
-            &spec.to_string(),
-            vec!["/effects/0/params/x".into()],
-            vec![1.0],
-            &data,
-        )
-        .err()
-        .unwrap();
+        let err = CalibrationProblem::new(&spec.to_string(), vec!["/effects/0/params/x".into()], vec![1.0], &data)
+            .err()
+            .unwrap();
         assert!(err.to_string().contains("not a numeric parameter"), "{err}");
     }
 }

@@ -64,14 +64,28 @@ pub enum FaultKind {
 pub enum Effect {
     /// Uniform ambient field, uT.
     BackgroundField { field_uT: [f64; 3] },
-    /// Linear ambient gradient about the array origin (traceless, symmetric), uT/mm.
-    FieldGradient { gradient_uT_per_mm: [[f64; 3]; 3] },
+    /// Linear ambient gradient about the array origin (traceless, symmetric),
+    /// uT/mm; alternatively (for fitting) its five free components
+    /// `[gxx, gyy, gxy, gxz, gyz]`, which then take precedence.
+    FieldGradient {
+        #[serde(default)]
+        gradient_uT_per_mm: [[f64; 3]; 3],
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        components_uT_per_mm: Option<[f64; 5]>,
+    },
     /// Per-sensor hard-iron offsets, uT.
     SensorOffset { offset_uT: Vec<[f64; 3]> },
     /// Per-sensor per-axis scale.
     SensorGain { gain: Vec<[f64; 3]> },
-    /// Per-sensor response matrix (rows: sensing axes).
-    SensorMisalignment { matrix: Vec<[[f64; 3]; 3]> },
+    /// Per-sensor response matrix (rows: sensing axes); alternatively (for
+    /// fitting) a small rotation per sensor as a rotation vector in degrees,
+    /// which then takes precedence.
+    SensorMisalignment {
+        #[serde(default)]
+        matrix: Vec<[[f64; 3]; 3]>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        rotation_deg: Option<Vec<[f64; 3]>>,
+    },
     /// Sensing points off their nominal positions, mm.
     SensorPosition { delta_mm: Vec<[f64; 3]> },
     /// Array frame against the reference frame.
@@ -286,7 +300,9 @@ fn body_from(shape: &str, a1: f64, a2: f64, l: f64, model: &str) -> Result<Optio
         }
         _ => Err(invalid(
             "source",
-            format!("unsupported model/shape {model:?}/{shape:?} (dipole, octupole or exact; sphere, cylinder or ring)"),
+            format!(
+                "unsupported model/shape {model:?}/{shape:?} (dipole, octupole or exact; sphere, cylinder or ring)"
+            ),
         )),
     }
 }
@@ -294,8 +310,8 @@ fn body_from(shape: &str, a1: f64, a2: f64, l: f64, model: &str) -> Result<Optio
 impl ForwardModel {
     /// Parse a JSON model spec.
     pub fn from_json(json: &str) -> Result<Self> {
-        let spec: ModelSpec = serde_json::from_str(json)
-            .map_err(|e| invalid("model", format!("malformed model JSON: {e}")))?;
+        let spec: ModelSpec =
+            serde_json::from_str(json).map_err(|e| invalid("model", format!("malformed model JSON: {e}")))?;
         Self::new(&spec)
     }
 
@@ -324,11 +340,7 @@ impl ForwardModel {
             ));
         }
         let mut m = ForwardModel {
-            sensors: spec
-                .sensor_positions_mm
-                .iter()
-                .map(|s| Vector3::from(*s))
-                .collect(),
+            sensors: spec.sensor_positions_mm.iter().map(|s| Vector3::from(*s)).collect(),
             body: body_from(
                 &src.shape,
                 src.inner_radius_mm,
@@ -357,10 +369,7 @@ impl ForwardModel {
         for e in &spec.effects {
             let repeatable = matches!(e, Effect::FaultySensor { .. } | Effect::Saturation { .. });
             if !repeatable && !seen.insert(e.name()) {
-                return Err(invalid(
-                    "effects",
-                    format!("{} appears more than once", e.name()),
-                ));
+                return Err(invalid("effects", format!("{} appears more than once", e.name())));
             }
             match e {
                 Effect::BackgroundField { field_uT } => {
@@ -369,13 +378,15 @@ impl ForwardModel {
                 }
                 Effect::FieldGradient {
                     gradient_uT_per_mm: g,
+                    components_uT_per_mm,
                 } => {
-                    let gm = Matrix3::from_fn(|i, j| g[i][j]);
+                    let gm = match components_uT_per_mm {
+                        Some([xx, yy, xy, xz, yz]) => Matrix3::new(*xx, *xy, *xz, *xy, *yy, *yz, *xz, *yz, -xx - yy),
+                        None => Matrix3::from_fn(|i, j| g[i][j]),
+                    };
                     finite("field_gradient", gm.as_slice())?;
                     let scale = gm.norm().max(1e-300);
-                    if (gm - gm.transpose()).norm() > 1e-9 * scale
-                        || gm.trace().abs() > 1e-9 * scale
-                    {
+                    if (gm - gm.transpose()).norm() > 1e-9 * scale || gm.trace().abs() > 1e-9 * scale {
                         return Err(invalid(
                             "field_gradient",
                             "gradient_uT_per_mm must be symmetric and traceless (curl B = 0, div B = 0)".into(),
@@ -393,12 +404,18 @@ impl ForwardModel {
                     finite("sensor_gain", gain.as_flattened())?;
                     gains = Some(gain.iter().map(|g| Vector3::from(*g)).collect());
                 }
-                Effect::SensorMisalignment { matrix } => {
-                    per_sensor("sensor_misalignment", matrix, n)?;
-                    let ms: Vec<Matrix3<f64>> = matrix
-                        .iter()
-                        .map(|a| Matrix3::from_fn(|i, j| a[i][j]))
-                        .collect();
+                Effect::SensorMisalignment { matrix, rotation_deg } => {
+                    let ms: Vec<Matrix3<f64>> = match rotation_deg {
+                        Some(rv) => {
+                            per_sensor("sensor_misalignment", rv, n)?;
+                            finite("sensor_misalignment", rv.as_flattened())?;
+                            rv.iter().map(rotation_from_deg).collect()
+                        }
+                        None => {
+                            per_sensor("sensor_misalignment", matrix, n)?;
+                            matrix.iter().map(|a| Matrix3::from_fn(|i, j| a[i][j])).collect()
+                        }
+                    };
                     for mm in &ms {
                         finite("sensor_misalignment", mm.as_slice())?;
                     }
@@ -436,8 +453,7 @@ impl ForwardModel {
                     length_mm,
                     model,
                 } => {
-                    m.body =
-                        body_from(shape, *inner_radius_mm, *outer_radius_mm, *length_mm, model)?;
+                    m.body = body_from(shape, *inner_radius_mm, *outer_radius_mm, *length_mm, model)?;
                     if m.body.is_none() {
                         return Err(invalid(
                             "finite_magnet_size",
@@ -446,8 +462,7 @@ impl ForwardModel {
                     }
                 }
                 Effect::MagnetizationTilt {
-                    rotation_deg: Some(rv),
-                    ..
+                    rotation_deg: Some(rv), ..
                 } => {
                     finite("magnetization_tilt", rv)?;
                     m.magnetization = rotation_from_deg(rv) * Vector3::z();
@@ -457,25 +472,16 @@ impl ForwardModel {
                     finite("magnetization_tilt", axis)?;
                     let a = Vector3::from(*axis);
                     if a.norm() == 0.0 {
-                        return Err(invalid(
-                            "magnetization_tilt",
-                            "axis must be non-zero".into(),
-                        ));
+                        return Err(invalid("magnetization_tilt", "axis must be non-zero".into()));
                     }
-                    let rot = Rotation3::from_axis_angle(
-                        &nalgebra::Unit::new_normalize(a),
-                        tilt_deg.to_radians(),
-                    );
+                    let rot = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(a), tilt_deg.to_radians());
                     m.magnetization = rot * Vector3::z();
                 }
                 Effect::MarkerOffset { offset_mm } => {
                     finite("marker_offset", offset_mm)?;
                     m.marker = Some(Vector3::from(*offset_mm));
                 }
-                Effect::SoftIronImage {
-                    plane_z_mm,
-                    strength,
-                } => {
+                Effect::SoftIronImage { plane_z_mm, strength } => {
                     finite("soft_iron_image", &[*plane_z_mm, *strength])?;
                     if !(0.0..1.0).contains(strength) {
                         return Err(invalid(
@@ -493,10 +499,7 @@ impl ForwardModel {
                         ));
                     }
                     if let Some(&bad) = sensors.iter().find(|&&s| s >= n) {
-                        return Err(invalid(
-                            "saturation",
-                            format!("sensor {bad} out of range (N = {n})"),
-                        ));
+                        return Err(invalid("saturation", format!("sensor {bad} out of range (N = {n})")));
                     }
                     m.saturation.push((*range_uT, sensors.clone()));
                 }
@@ -510,9 +513,7 @@ impl ForwardModel {
                     if *sensor >= n || *axis > 2 {
                         return Err(invalid(
                             "faulty_sensor",
-                            format!(
-                                "sensor {sensor} / axis {axis} out of range (N = {n}, axes 0..2)"
-                            ),
+                            format!("sensor {sensor} / axis {axis} out of range (N = {n}, axes 0..2)"),
                         ));
                     }
                     let w = match (kind, with_axis) {
@@ -538,24 +539,15 @@ impl ForwardModel {
                     finite("time_lag", &[*lag_s])?;
                     m.lag = *lag_s;
                 }
-                Effect::OffsetDrift {
-                    rate_uT_per_s,
-                    t_ref_s,
-                } => {
+                Effect::OffsetDrift { rate_uT_per_s, t_ref_s } => {
                     finite("offset_drift", rate_uT_per_s)?;
                     m.drift = Some((Vector3::from(*rate_uT_per_s), *t_ref_s));
                 }
             }
         }
         for i in 0..n {
-            let a = misalign
-                .as_ref()
-                .map(|v| v[i])
-                .unwrap_or_else(Matrix3::identity);
-            let g = gains
-                .as_ref()
-                .map(|v| v[i])
-                .unwrap_or_else(|| Vector3::repeat(1.0));
+            let a = misalign.as_ref().map(|v| v[i]).unwrap_or_else(Matrix3::identity);
+            let g = gains.as_ref().map(|v| v[i]).unwrap_or_else(|| Vector3::repeat(1.0));
             m.response[i] = Matrix3::from_diagonal(&g) * a;
         }
         Ok(m)
@@ -582,11 +574,7 @@ impl ForwardModel {
     }
 
     /// Magnet centre and axis in the array frame for a reference pose.
-    pub fn array_frame_pose(
-        &self,
-        p_ref: &Vector3<f64>,
-        u_ref: &Vector3<f64>,
-    ) -> (Vector3<f64>, Vector3<f64>) {
+    pub fn array_frame_pose(&self, p_ref: &Vector3<f64>, u_ref: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
         let mut p = *p_ref;
         if let Some(off) = self.marker {
             let (e1, e2) = tangent_basis(u_ref);
@@ -601,12 +589,7 @@ impl ForwardModel {
     /// Source part of one frame: the field of the magnet (and its soft-iron
     /// image) at the true sensing points, in array axes, before the
     /// environment and the sensor response.
-    pub fn source_frame(
-        &self,
-        p_ref: &Vector3<f64>,
-        u_ref: &Vector3<f64>,
-        out: &mut [Vector3<f64>],
-    ) {
+    pub fn source_frame(&self, p_ref: &Vector3<f64>, u_ref: &Vector3<f64>, out: &mut [Vector3<f64>]) {
         let (p, u) = self.array_frame_pose(p_ref, u_ref);
         let k = self.strength;
         let image = self.image.map(|(zp, s)| {
@@ -663,14 +646,7 @@ impl ForwardModel {
     }
 
     /// Readings of one frame for the reference pose `(p, u)` at time `t`.
-    pub fn predict_frame(
-        &self,
-        p_ref: &Vector3<f64>,
-        u_ref: &Vector3<f64>,
-        t: f64,
-        t0: f64,
-        out: &mut [Vector3<f64>],
-    ) {
+    pub fn predict_frame(&self, p_ref: &Vector3<f64>, u_ref: &Vector3<f64>, t: f64, t0: f64, out: &mut [Vector3<f64>]) {
         self.source_frame(p_ref, u_ref, out);
         self.respond_frame(t, t0, out);
     }
@@ -768,10 +744,7 @@ fn interpolate_pose(poses: &[PoseState], t: &[f64], tq: f64) -> (Vector3<f64>, V
     let (a, b) = (&poses[j - 1], &poses[j]);
     let dt = t[j] - t[j - 1];
     let w = if dt > 0.0 { (tq - t[j - 1]) / dt } else { 0.0 };
-    (
-        a.position * (1.0 - w) + b.position * w,
-        slerp(&a.axis, &b.axis, w),
-    )
+    (a.position * (1.0 - w) + b.position * w, slerp(&a.axis, &b.axis, w))
 }
 
 /// Spherical linear interpolation of unit vectors (the paper's eq. 13).
@@ -785,8 +758,23 @@ pub fn slerp(a: &Vector3<f64>, b: &Vector3<f64>, w: f64) -> Vector3<f64> {
     if s < 1e-12 {
         // antipodal: any great circle; pick one through a perpendicular
         let (e1, _) = tangent_basis(a);
-        return (a * (w * std::f64::consts::PI).cos() + e1 * (w * std::f64::consts::PI).sin())
-            .normalize();
+        return (a * (w * std::f64::consts::PI).cos() + e1 * (w * std::f64::consts::PI).sin()).normalize();
     }
     (a * (((1.0 - w) * th).sin() / s) + b * ((w * th).sin() / s)).normalize()
+}
+
+impl ForwardModel {
+    /// Inverse of [`ForwardModel::array_frame_pose`]: the reference pose (of
+    /// the marker, when there is a marker offset) of a magnet at `p`, `u` in
+    /// the array frame.
+    pub fn reference_pose(&self, p: &Vector3<f64>, u: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+        let rt = self.array_rot.transpose();
+        let u_ref = (rt * u).normalize();
+        let mut p_ref = rt * (p - self.array_shift);
+        if let Some(off) = self.marker {
+            let (e1, e2) = tangent_basis(&u_ref);
+            p_ref += Matrix3::from_columns(&[e1, e2, u_ref]) * off;
+        }
+        (p_ref, u_ref)
+    }
 }

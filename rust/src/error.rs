@@ -27,9 +27,7 @@ pub enum Error {
     #[error("{arg}: {message}")]
     Invalid { arg: &'static str, message: String },
     /// Fewer finite readings than unknowns in a frame.
-    #[error(
-        "readings: frame {frame} has {finite} finite readings, fewer than the {unknowns} unknowns"
-    )]
+    #[error("readings: frame {frame} has {finite} finite readings, fewer than the {unknowns} unknowns")]
     TooFewReadings {
         frame: usize,
         finite: usize,

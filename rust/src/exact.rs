@@ -361,12 +361,7 @@ fn cyl_series(a: f64, b: f64, rho: f64, z: f64, ins: f64) -> Resp {
         t += (-alpha - 2.0 * gam_next) * h[2 * n];
         gam = gam_next;
     }
-    Resp {
-        a: a_,
-        br,
-        c: c_,
-        t,
-    }
+    Resp { a: a_, br, c: c_, t }
 }
 
 /// Solid cylinder response, valid everywhere except on its edges (inside it
@@ -479,13 +474,7 @@ fn rho_of(x: f64, y: f64) -> f64 {
 /// Ring field without any checks (outer-minus-inner, `µ0 H` convention
 /// inside material, i.e. correct `B` everywhere outside material).
 #[inline]
-fn ring_field_unchecked(
-    r: &Vector3<f64>,
-    a1: f64,
-    a2: f64,
-    b: f64,
-    j: &Vector3<f64>,
-) -> Vector3<f64> {
+fn ring_field_unchecked(r: &Vector3<f64>, a1: f64, a2: f64, b: f64, j: &Vector3<f64>) -> Vector3<f64> {
     let rho = rho_of(r.x, r.y);
     ring_resp(a1, a2, b, rho, r.z).apply(r.x, r.y, rho, j)
 }
@@ -522,9 +511,7 @@ fn check_ring(a1: f64, a2: f64, length: f64) -> Result<()> {
 /// Whether `(ρ, z)` is in the material of the ring or on its surface.
 #[inline]
 fn in_material(a1: f64, a2: f64, b: f64, rho: f64, z: f64) -> bool {
-    z.abs() <= b * (1.0 + SURFACE_RTOL)
-        && rho <= a2 * (1.0 + SURFACE_RTOL)
-        && rho >= a1 * (1.0 - SURFACE_RTOL)
+    z.abs() <= b * (1.0 + SURFACE_RTOL) && rho <= a2 * (1.0 + SURFACE_RTOL) && rho >= a1 * (1.0 - SURFACE_RTOL)
 }
 
 fn checked(r: &Vector3<f64>, a1: f64, a2: f64, length: f64, j: &Vector3<f64>) -> Result<()> {
@@ -565,13 +552,7 @@ pub fn ring_field(
     length_mm: f64,
     polarization_uT: Vector3<f64>,
 ) -> Result<Vector3<f64>> {
-    checked(
-        &r_mm,
-        inner_radius_mm,
-        outer_radius_mm,
-        length_mm,
-        &polarization_uT,
-    )?;
+    checked(&r_mm, inner_radius_mm, outer_radius_mm, length_mm, &polarization_uT)?;
     Ok(ring_field_unchecked(
         &r_mm,
         inner_radius_mm,
@@ -612,13 +593,7 @@ pub fn ring_field_and_gradient(
     length_mm: f64,
     polarization_uT: Vector3<f64>,
 ) -> Result<(Vector3<f64>, Matrix3<f64>)> {
-    checked(
-        &r_mm,
-        inner_radius_mm,
-        outer_radius_mm,
-        length_mm,
-        &polarization_uT,
-    )?;
+    checked(&r_mm, inner_radius_mm, outer_radius_mm, length_mm, &polarization_uT)?;
     let (a1, a2, b) = (inner_radius_mm, outer_radius_mm, 0.5 * length_mm);
     let field = ring_field_unchecked(&r_mm, a1, a2, b, &polarization_uT);
     let g = raw_gradient(&r_mm, a1, a2, b, &polarization_uT);
@@ -633,11 +608,7 @@ pub fn ring_field_and_gradient(
 /// Field (µT) of a uniformly polarised sphere of radius `radius_mm` centred
 /// at the origin: outside exactly the dipole `k (3 (k̂·r̂) r̂ − k̂)/r³` with
 /// `k = J V/(4π) = J R³/3`. Inside or on the surface: `InsideMagnet`.
-pub fn sphere_field(
-    r_mm: Vector3<f64>,
-    radius_mm: f64,
-    polarization_uT: Vector3<f64>,
-) -> Result<Vector3<f64>> {
+pub fn sphere_field(r_mm: Vector3<f64>, radius_mm: f64, polarization_uT: Vector3<f64>) -> Result<Vector3<f64>> {
     if !(radius_mm.is_finite() && radius_mm > 0.0) {
         return Err(Error::Invalid {
             arg: "radius_mm",
@@ -754,10 +725,7 @@ mod tests {
             let kc = (1.0f64 - k * k).sqrt();
             let (kk, ee) = agm_k_e(k);
             assert!((cel(kc, 1.0, 1.0, 1.0) - kk).abs() < 1e-14 * kk, "K({k})");
-            assert!(
-                (cel(kc, 1.0, 1.0, kc * kc) - ee).abs() < 1e-14 * ee,
-                "E({k})"
-            );
+            assert!((cel(kc, 1.0, 1.0, kc * kc) - ee).abs() < 1e-14 * ee, "E({k})");
         }
         // Π-type and general (c, s) against Gauss–Legendre on [0, π/2].
         let (x, w) = gauss_legendre(64);
@@ -775,8 +743,7 @@ mod tests {
                     let phi = lo + (x[i] + 1.0) * PI / 16.0;
                     let (sn, cs) = phi.sin_cos();
                     let (s2, c2) = (sn * sn, cs * cs);
-                    q += w[i] * PI / 16.0 * (c * c2 + s * s2)
-                        / ((c2 + p * s2) * (c2 + kc * kc * s2).sqrt());
+                    q += w[i] * PI / 16.0 * (c * c2 + s * s2) / ((c2 + p * s2) * (c2 + kc * kc * s2).sqrt());
                 }
             }
             let v = cel(kc, p, c, s);
@@ -820,16 +787,9 @@ mod tests {
             }
             for &z0 in &zs {
                 for z in [z0, -z0] {
-                    let exact = 0.5
-                        * jz
-                        * (on_axis_diff(a2, b, z)
-                            - if a1 > 0.0 {
-                                on_axis_diff(a1, b, z)
-                            } else {
-                                0.0
-                            });
-                    let bf = ring_field(Vector3::new(0.0, 0.0, z), a1, a2, l, Vector3::z() * jz)
-                        .unwrap();
+                    let exact =
+                        0.5 * jz * (on_axis_diff(a2, b, z) - if a1 > 0.0 { on_axis_diff(a1, b, z) } else { 0.0 });
+                    let bf = ring_field(Vector3::new(0.0, 0.0, z), a1, a2, l, Vector3::z() * jz).unwrap();
                     assert!(
                         (bf.z - exact).abs() <= 1e-12 * exact.abs(),
                         "geom {:?} z {z}: {} vs {exact}",
@@ -838,13 +798,9 @@ mod tests {
                     );
                     assert!(bf.x == 0.0 && bf.y == 0.0);
                     // transverse J on the axis: B = C J with C = −(1/4) Σ ± g
-                    let bt = ring_field(Vector3::new(0.0, 0.0, z), a1, a2, l, Vector3::x() * jz)
-                        .unwrap();
+                    let bt = ring_field(Vector3::new(0.0, 0.0, z), a1, a2, l, Vector3::x() * jz).unwrap();
                     let ex_t = -0.5 * exact;
-                    assert!(
-                        (bt.x - ex_t).abs() <= 1e-12 * ex_t.abs(),
-                        "transverse z {z}"
-                    );
+                    assert!((bt.x - ex_t).abs() <= 1e-12 * ex_t.abs(), "transverse z {z}");
                     assert!(bt.y.abs() <= 1e-12 * ex_t.abs() && bt.z.abs() <= 1e-12 * ex_t.abs());
                 }
             }
@@ -880,11 +836,7 @@ mod tests {
                     };
                     let (e1, e2) = (err(10.0 * size), err(40.0 * size));
                     let ratio = e1 / e2;
-                    assert!(
-                        ratio > 14.0 && ratio < 18.5,
-                        "{:?} {d:?} {jv:?}: {ratio}",
-                        (a1, a2, l)
-                    );
+                    assert!(ratio > 14.0 && ratio < 18.5, "{:?} {d:?} {jv:?}: {ratio}", (a1, a2, l));
                     // at r = 1000 R the error still follows r⁻² (no cancellation)
                     let (e3, e4) = (err(250.0 * a2), err(1000.0 * a2));
                     let ratio = e3 / e4;
@@ -920,11 +872,7 @@ mod tests {
                 let m = ring_multipole(a1, a2, b, rho, p.z);
                 let scale = d.a.abs().max(d.c.abs()).max(d.br.abs());
                 for (x, y) in [(d.a, m.a), (d.br, m.br), (d.c, m.c), (d.t, m.t)] {
-                    assert!(
-                        (x - y).abs() < 1e-11 * scale,
-                        "{x} vs {y} at r/rs {}",
-                        r / rs
-                    );
+                    assert!((x - y).abs() < 1e-11 * scale, "{x} vs {y} at r/rs {}", r / rs);
                 }
             }
         }
@@ -997,10 +945,7 @@ mod tests {
                     // 4th-order central differences, step 1e-3 × distance
                     let rho = p.x.hypot(p.y);
                     let b = 0.5 * l;
-                    let d = (a1 - rho)
-                        .max(rho - a2)
-                        .max(0.0)
-                        .hypot((p.z.abs() - b).max(0.0));
+                    let d = (a1 - rho).max(rho - a2).max(0.0).hypot((p.z.abs() - b).max(0.0));
                     let h = 1e-3 * d;
                     let mut g = Matrix3::zeros();
                     for c in 0..3 {
@@ -1011,11 +956,7 @@ mod tests {
                         g.set_column(c, &(d / (12.0 * h)));
                     }
                     let scale = g.norm();
-                    assert!(
-                        g.trace().abs() < 1e-8 * scale,
-                        "div at {p:?}: {}",
-                        g.trace() / scale
-                    );
+                    assert!(g.trace().abs() < 1e-8 * scale, "div at {p:?}: {}", g.trace() / scale);
                     let asym = (g - g.transpose()).norm();
                     assert!(asym < 1e-8 * scale, "curl at {p:?}: {}", asym / scale);
                 }
@@ -1128,8 +1069,7 @@ mod tests {
             for (rp, wr) in nodes(a1, a2) {
                 for &(sn, cs) in &trig {
                     let w = wr * rp * dphi;
-                    acc += (kernel(Vector3::new(rp * cs, rp * sn, b))
-                        - kernel(Vector3::new(rp * cs, rp * sn, -b)))
+                    acc += (kernel(Vector3::new(rp * cs, rp * sn, b)) - kernel(Vector3::new(rp * cs, rp * sn, -b)))
                         * (j.z * w);
                 }
             }
@@ -1172,11 +1112,7 @@ mod tests {
                     let exact = ring_field(*p, a1, a2, l, *jv).unwrap();
                     let bf = brute_force(p, a1, a2, l, jv);
                     let e = rel(&exact, &bf);
-                    assert!(
-                        e < 1e-6,
-                        "{:?} at {p:?}, J {jv:?}: rel err {e}",
-                        (a1, a2, l)
-                    );
+                    assert!(e < 1e-6, "{:?} at {p:?}, J {jv:?}: rel err {e}", (a1, a2, l));
                 }
             }
         }
@@ -1221,11 +1157,7 @@ mod tests {
                 let (o1, d1) = errs(8.0 * size);
                 let (o2, d2) = errs(16.0 * size);
                 let (ro, rd) = (o1 / o2, d1 / d2);
-                assert!(
-                    ro > 13.0 && ro < 20.0,
-                    "{:?} {d:?}: oct ratio {ro}",
-                    (a1, a2, l)
-                );
+                assert!(ro > 13.0 && ro < 20.0, "{:?} {d:?}: oct ratio {ro}", (a1, a2, l));
                 assert!(rd > 3.0 && rd < 5.0, "dip ratio {rd}");
                 assert!(o1 < d1);
             }
@@ -1287,10 +1219,7 @@ mod tests {
         let s = sphere_field(p, 1.0, j).unwrap();
         assert!(rel(&s, &dipole(&p, &(j / 3.0))) < 1e-15);
         // argument checks
-        assert!(matches!(
-            ring_field(p, 3.0, 2.0, 1.0, j),
-            Err(Error::Invalid { .. })
-        ));
+        assert!(matches!(ring_field(p, 3.0, 2.0, 1.0, j), Err(Error::Invalid { .. })));
         assert!(matches!(
             cylinder_field(Vector3::new(f64::NAN, 0.0, 0.0), 1.0, 1.0, j),
             Err(Error::NonFinite { .. })
@@ -1365,26 +1294,20 @@ mod tests {
                     assert_eq!(f, ring_field(*p, a1, a2, l, *jv).unwrap());
                     // independent 6th-order central difference, larger step
                     let rho = p.x.hypot(p.y);
-                    let d = (a1 - rho)
-                        .max(rho - a2)
-                        .max(0.0)
-                        .hypot((p.z.abs() - b).max(0.0));
+                    let d = (a1 - rho).max(rho - a2).max(0.0).hypot((p.z.abs() - b).max(0.0));
                     let h = 5e-3 * d;
                     let mut refg = Matrix3::zeros();
                     for c in 0..3 {
                         let mut e = Vector3::zeros();
                         e[c] = h;
                         let fb = |s: f64| ring_field(p + e * s, a1, a2, l, *jv).unwrap();
-                        let col = ((fb(1.0) - fb(-1.0)) * 45.0 - (fb(2.0) - fb(-2.0)) * 9.0
-                            + (fb(3.0) - fb(-3.0)))
+                        let col = ((fb(1.0) - fb(-1.0)) * 45.0 - (fb(2.0) - fb(-2.0)) * 9.0 + (fb(3.0) - fb(-3.0)))
                             / (60.0 * h);
                         refg.set_column(c, &col);
                     }
                     let err = (g - refg).norm() / refg.norm();
                     assert!(err < 1e-7, "{:?} at {p:?}: {err}", (a1, a2, l));
-                    assert!(
-                        (g - g.transpose()).norm() == 0.0 && g.trace().abs() < 1e-14 * g.norm()
-                    );
+                    assert!((g - g.transpose()).norm() == 0.0 && g.trace().abs() < 1e-14 * g.norm());
                     // the raw (unprojected) difference is already symmetric, traceless
                     let raw = raw_gradient(p, a1, a2, b, jv);
                     let s = raw.norm();
@@ -1407,8 +1330,7 @@ mod tests {
         for i in 0..3 {
             for jj in 0..3 {
                 let dij = if i == jj { 1.0 } else { 0.0 };
-                gd[(i, jj)] = 3.0 / r.powi(4)
-                    * (k[jj] * n[i] + kn * dij + k[i] * n[jj] - 5.0 * kn * n[i] * n[jj]);
+                gd[(i, jj)] = 3.0 / r.powi(4) * (k[jj] * n[i] + kn * dij + k[i] * n[jj] - 5.0 * kn * n[i] * n[jj]);
             }
         }
         assert!((g - gd).norm() / gd.norm() < 1e-5);
@@ -1421,9 +1343,7 @@ mod tests {
     fn timing_ring_field() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let (a1, a2, l) = (2.0, 5.0, 4.0);
-        let pts: Vec<Vector3<f64>> = (0..10_000)
-            .map(|_| random_outside(&mut rng, a1, a2, l, 0.1))
-            .collect();
+        let pts: Vec<Vector3<f64>> = (0..10_000).map(|_| random_outside(&mut rng, a1, a2, l, 0.1)).collect();
         let j = Vector3::new(0.1e6, 0.2e6, 1.2e6);
         for (name, a1) in [("ring", a1), ("cylinder", 0.0)] {
             let mut acc = 0.0;

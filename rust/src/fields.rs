@@ -72,8 +72,7 @@ impl Source for Dipole {
         let b = db_dk * k;
         // dB/dr = k/R⁵ [3 r uᵀ + 3 (u·r) I + 3 u rᵀ − 15 (u·r) r rᵀ / R²]
         let uvt = r * u.transpose();
-        let db_dr = (uvt * 3.0 + uvt.transpose() * 3.0 + Matrix3::identity() * (3.0 * ur)
-            - rrt * (15.0 * ur * inv_r2))
+        let db_dr = (uvt * 3.0 + uvt.transpose() * 3.0 + Matrix3::identity() * (3.0 * ur) - rrt * (15.0 * ur * inv_r2))
             * (k * inv_r5);
         FieldEval {
             b,
@@ -88,11 +87,7 @@ impl Source for Dipole {
 mod tests {
     use super::*;
 
-    fn central_diff<F: Fn(&Vector3<f64>) -> Vector3<f64>>(
-        f: F,
-        x: &Vector3<f64>,
-        h: f64,
-    ) -> Matrix3<f64> {
+    fn central_diff<F: Fn(&Vector3<f64>) -> Vector3<f64>>(f: F, x: &Vector3<f64>, h: f64) -> Matrix3<f64> {
         let mut m = Matrix3::zeros();
         for j in 0..3 {
             let mut xp = *x;
@@ -243,11 +238,7 @@ impl BodySource {
     }
 
     /// Field per unit strength in the body frame, and optionally its gradient.
-    fn body_eval(
-        &self,
-        rb: &Vector3<f64>,
-        with_grad: bool,
-    ) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+    fn body_eval(&self, rb: &Vector3<f64>, with_grad: bool) -> Option<(Vector3<f64>, Matrix3<f64>)> {
         let j = self.magnetization * (4.0 * std::f64::consts::PI / self.body.volume_mm3());
         match self.body {
             Body::Sphere { radius_mm } => {
@@ -263,14 +254,7 @@ impl BodySource {
                 length_mm,
             } => {
                 if with_grad {
-                    crate::exact::ring_field_and_gradient(
-                        *rb,
-                        inner_radius_mm,
-                        outer_radius_mm,
-                        length_mm,
-                        j,
-                    )
-                    .ok()
+                    crate::exact::ring_field_and_gradient(*rb, inner_radius_mm, outer_radius_mm, length_mm, j).ok()
                 } else {
                     crate::exact::ring_field(*rb, inner_radius_mm, outer_radius_mm, length_mm, j)
                         .ok()
@@ -286,13 +270,7 @@ impl BodySource {
                     return None;
                 }
                 let f = |x: &Vector3<f64>| {
-                    crate::exact::octupole_field(
-                        *x,
-                        inner_radius_mm,
-                        outer_radius_mm,
-                        length_mm,
-                        j.z,
-                    )
+                    crate::exact::octupole_field(*x, inner_radius_mm, outer_radius_mm, length_mm, j.z)
                 };
                 let b = f(rb);
                 let g = if with_grad {
@@ -302,8 +280,7 @@ impl BodySource {
                     for c in 0..3 {
                         let mut d = Vector3::zeros();
                         d[c] = h;
-                        let col = (f(&(rb + d)) - f(&(rb - d))) * 8.0
-                            - (f(&(rb + 2.0 * d)) - f(&(rb - 2.0 * d)));
+                        let col = (f(&(rb + d)) - f(&(rb - d))) * 8.0 - (f(&(rb + 2.0 * d)) - f(&(rb - 2.0 * d)));
                         g.set_column(c, &(col / (12.0 * h)));
                     }
                     (g + g.transpose()) * 0.5
@@ -393,10 +370,7 @@ mod body_tests {
         // the sphere is exactly a dipole outside
         let s = BodySource::axial(Body::Sphere { radius_mm: 6.0 });
         let r = Vector3::new(3.0, 4.0, -7.0);
-        assert!(
-            (s.field(&r, &u, k) - dipole_field(&r, &u, k)).norm()
-                < 1e-12 * dipole_field(&r, &u, k).norm()
-        );
+        assert!((s.field(&r, &u, k) - dipole_field(&r, &u, k)).norm() < 1e-12 * dipole_field(&r, &u, k).norm());
     }
 
     #[test]
@@ -409,8 +383,7 @@ mod body_tests {
         let b = src.field(&(u * d), &u, k);
         let j = 4.0 * std::f64::consts::PI * k / src.body.volume_mm3();
         let g = |z: f64, a: f64| z / (z * z + a * a).sqrt();
-        let bz =
-            j / 2.0 * ((g(d + 5.0, 10.0) - g(d - 5.0, 10.0)) - (g(d + 5.0, 5.0) - g(d - 5.0, 5.0)));
+        let bz = j / 2.0 * ((g(d + 5.0, 10.0) - g(d - 5.0, 10.0)) - (g(d + 5.0, 5.0) - g(d - 5.0, 5.0)));
         assert!((b - u * bz).norm() < 1e-10 * bz.abs());
     }
 

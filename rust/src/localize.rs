@@ -82,11 +82,7 @@ pub struct Frame<'a> {
 /// `w ∘ (model − measured)`, exactly 0 where the weight is 0 (so a NaN
 /// reading of a missing sensor never leaks into the cost).
 #[inline]
-pub fn weighted_residual(
-    model: &Vector3<f64>,
-    measured: &Vector3<f64>,
-    w: &Vector3<f64>,
-) -> Vector3<f64> {
+pub fn weighted_residual(model: &Vector3<f64>, measured: &Vector3<f64>, w: &Vector3<f64>) -> Vector3<f64> {
     Vector3::from_fn(|a, _| {
         if w[a] != 0.0 {
             (model[a] - measured[a]) * w[a]
@@ -125,21 +121,13 @@ impl<S: Source, const P: usize> Problem<Const<P>> for PoseProblem<'_, S> {
         let f = self.frame;
         let mut c = 0.0;
         for i in 0..f.sensors.len() {
-            let b = self
-                .source
-                .field(&(f.sensors[i] - x.position), &x.axis, x.strength)
-                + x.background;
+            let b = self.source.field(&(f.sensors[i] - x.position), &x.axis, x.strength) + x.background;
             c += weighted_residual(&b, &f.readings[i], &f.weights[i]).norm_squared();
         }
         c
     }
 
-    fn linearize(
-        &self,
-        x: &PoseState,
-        jtj: &mut SMatrix<f64, P, P>,
-        jtr: &mut SVector<f64, P>,
-    ) -> f64 {
+    fn linearize(&self, x: &PoseState, jtj: &mut SMatrix<f64, P, P>, jtr: &mut SVector<f64, P>) -> f64 {
         debug_assert_eq!(P, self.unknowns.dim());
         let f = self.frame;
         let (e1, e2) = tangent_basis(&x.axis);
@@ -154,9 +142,7 @@ impl<S: Source, const P: usize> Problem<Const<P>> for PoseProblem<'_, S> {
             if w.iter().all(|&v| v == 0.0) {
                 continue;
             }
-            let e = self
-                .source
-                .eval(&(f.sensors[i] - x.position), &x.axis, x.strength);
+            let e = self.source.eval(&(f.sensors[i] - x.position), &x.axis, x.strength);
             let r = weighted_residual(&(e.b + x.background), &f.readings[i], w);
             c += r.norm_squared();
             let du1 = e.db_du * e1;
@@ -377,11 +363,7 @@ pub fn grid_seeds(frame: &Frame, opts: &LocalizeOptions, out: &mut Vec<(f64, Pos
 
 /// Linear least squares for the moment `m` (and background `b0`) at a fixed
 /// position `c`: minimise `Σ ‖W (G(sᵢ − c) m + b0 − Bᵢ)‖²`.
-fn linear_seed(
-    frame: &Frame,
-    c: &Vector3<f64>,
-    opts: &LocalizeOptions,
-) -> Option<(f64, PoseState)> {
+fn linear_seed(frame: &Frame, c: &Vector3<f64>, opts: &LocalizeOptions) -> Option<(f64, PoseState)> {
     let fit_bg = opts.unknowns.background;
     let mut btb = 0.0;
     let (sol, atb) = if fit_bg {
@@ -435,11 +417,7 @@ fn linear_seed(
     if !(mn.is_finite() && mn > 0.0) {
         return None;
     }
-    let strength = if opts.unknowns.strength {
-        mn
-    } else {
-        opts.strength
-    };
+    let strength = if opts.unknowns.strength { mn } else { opts.strength };
     Some((
         res,
         PoseState {
@@ -523,11 +501,7 @@ pub fn localize_cold<S: Source>(
 
 /// Order candidates: converged and finite first, then by cost.
 fn rank(r: &FrameResult) -> (u8, f64) {
-    let c = if r.cost.is_finite() {
-        r.cost
-    } else {
-        f64::INFINITY
-    };
+    let c = if r.cost.is_finite() { r.cost } else { f64::INFINITY };
     ((!r.cost.is_finite()) as u8, c)
 }
 
@@ -621,11 +595,7 @@ pub fn validate(batch: &Batch, opts: &LocalizeOptions) -> Result<()> {
     for (t, fr) in batch.readings.chunks(n).enumerate() {
         let finite = fr
             .iter()
-            .map(|b| {
-                b.iter()
-                    .filter(|v| v.is_finite() && v.abs() < opts.range)
-                    .count()
-            })
+            .map(|b| b.iter().filter(|v| v.is_finite() && v.abs() < opts.range).count())
             .sum::<usize>();
         if finite < unknowns {
             return Err(Error::TooFewReadings {
@@ -736,17 +706,12 @@ pub fn localize_batch<S: Source>(
         }
         let mut seeds = Vec::with_capacity(64);
         let mut weights = Vec::with_capacity(n);
-        return Ok((0..t)
-            .map(|k| solve_frame(k, None, &mut seeds, &mut weights))
-            .collect());
+        return Ok((0..t).map(|k| solve_frame(k, None, &mut seeds, &mut weights)).collect());
     }
     if track && init.map(|i| i.len() != t).unwrap_or(true) {
         let threads = rayon::current_num_threads().max(1);
         let chunk = t.div_ceil(threads).max(256);
-        let chunks: Vec<_> = (0..t)
-            .step_by(chunk)
-            .map(|s| s..(s + chunk).min(t))
-            .collect();
+        let chunks: Vec<_> = (0..t).step_by(chunk).map(|s| s..(s + chunk).min(t)).collect();
         let parts: Vec<Vec<FrameResult>> = chunks.into_par_iter().map(run_chunk).collect();
         Ok(parts.into_iter().flatten().collect())
     } else {
@@ -758,4 +723,175 @@ pub fn localize_batch<S: Source>(
             )
             .collect())
     }
+}
+
+/// The pose problem of one frame for a composed forward model (a calibrated
+/// rig, `effects::ForwardModel`): the pose is in the model's reference frame
+/// (array pose and marker offset applied by the model). The Jacobian is a
+/// central difference in the 5 tangent coordinates (steps 1e-4 mm and
+/// 1e-6 rad), each column one frame prediction.
+pub struct ModelPoseProblem<'a> {
+    model: &'a crate::effects::ForwardModel,
+    readings: &'a [Vector3<f64>],
+    weights: &'a [Vector3<f64>],
+    t: f64,
+    t0: f64,
+}
+
+impl<'a> ModelPoseProblem<'a> {
+    /// A frame with weights (`1/σ`, 0 for unused components) at time `t`
+    /// (`t0`: the drift's default reference time).
+    pub fn new(
+        model: &'a crate::effects::ForwardModel,
+        readings: &'a [Vector3<f64>],
+        weights: &'a [Vector3<f64>],
+        t: f64,
+        t0: f64,
+    ) -> Self {
+        ModelPoseProblem {
+            model,
+            readings,
+            weights,
+            t,
+            t0,
+        }
+    }
+
+    fn residual(&self, x: &PoseState, buf: &mut [Vector3<f64>], out: &mut [f64]) -> f64 {
+        self.model.predict_frame(&x.position, &x.axis, self.t, self.t0, buf);
+        let mut c = 0.0;
+        for i in 0..buf.len() {
+            let r = weighted_residual(&buf[i], &self.readings[i], &self.weights[i]);
+            for a in 0..3 {
+                out[3 * i + a] = r[a];
+                c += r[a] * r[a];
+            }
+        }
+        c
+    }
+}
+
+impl Problem<Const<5>> for ModelPoseProblem<'_> {
+    type State = PoseState;
+
+    fn dim(&self) -> Const<5> {
+        Const
+    }
+
+    fn cost(&self, x: &PoseState) -> f64 {
+        let n = self.readings.len();
+        let mut buf = vec![Vector3::zeros(); n];
+        let mut r = vec![0.0; 3 * n];
+        self.residual(x, &mut buf, &mut r)
+    }
+
+    fn linearize(&self, x: &PoseState, jtj: &mut SMatrix<f64, 5, 5>, jtr: &mut SVector<f64, 5>) -> f64 {
+        let n = self.readings.len();
+        let mut buf = vec![Vector3::zeros(); n];
+        let mut r0 = vec![0.0; 3 * n];
+        let mut rp = vec![0.0; 3 * n];
+        let mut rm = vec![0.0; 3 * n];
+        let c = self.residual(x, &mut buf, &mut r0);
+        let mut jac = vec![SVector::<f64, 5>::zeros(); 3 * n];
+        for j in 0..5 {
+            let h = if j < 3 { 1e-4 } else { 1e-6 };
+            let mut d = SVector::<f64, 5>::zeros();
+            d[j] = h;
+            let xp = <Self as Problem<Const<5>>>::retract(self, x, &d);
+            let xm = <Self as Problem<Const<5>>>::retract(self, x, &(-d));
+            self.residual(&xp, &mut buf, &mut rp);
+            self.residual(&xm, &mut buf, &mut rm);
+            for k in 0..3 * n {
+                jac[k][j] = (rp[k] - rm[k]) / (2.0 * h);
+            }
+        }
+        jtj.fill(0.0);
+        jtr.fill(0.0);
+        for k in 0..3 * n {
+            *jtj += jac[k] * jac[k].transpose();
+            *jtr += jac[k] * r0[k];
+        }
+        c
+    }
+
+    fn retract(&self, x: &PoseState, d: &SVector<f64, 5>) -> PoseState {
+        let (e1, e2) = tangent_basis(&x.axis);
+        let mut y = *x;
+        y.position += Vector3::new(d[0], d[1], d[2]);
+        y.axis = exp_map(&x.axis, &(e1 * d[3] + e2 * d[4]));
+        y
+    }
+
+    fn state_norm(&self, x: &PoseState) -> f64 {
+        x.position.norm() + 1.0
+    }
+}
+
+/// Localise frames with a composed forward model from given starts (one per
+/// frame), in parallel. `weights` are `1/σ` per component (0: unused);
+/// returns per frame the solution, the weighted χ², the unweighted RMS
+/// residual (uT) over the used components, iterations, termination and the
+/// 5x5 tangent covariance `(JᵀJ)⁻¹`.
+pub fn localize_with_model(
+    model: &crate::effects::ForwardModel,
+    readings: &[Vector3<f64>],
+    weights: &[Vector3<f64>],
+    init: &[PoseState],
+    t: &[f64],
+    lm: &LmOptions,
+) -> Result<Vec<FrameResult>> {
+    let n = model.n_sensors();
+    if readings.len() != init.len() * n || weights.len() != readings.len() || t.len() != init.len() {
+        return Err(Error::Shape {
+            arg: "readings",
+            expected: format!(
+                "({}, {n}, 3) with weights of the same shape and ({},) times",
+                init.len(),
+                init.len()
+            ),
+            got: format!(
+                "{} readings, {} weights, {} times",
+                readings.len(),
+                weights.len(),
+                t.len()
+            ),
+        });
+    }
+    let t0 = t.first().copied().unwrap_or(0.0);
+    Ok((0..init.len())
+        .into_par_iter()
+        .map(|k| {
+            let rd = &readings[k * n..(k + 1) * n];
+            let w = &weights[k * n..(k + 1) * n];
+            let pb = ModelPoseProblem::new(model, rd, w, t[k], t0);
+            let rep = solve::<Const<5>, _>(&pb, init[k], lm);
+            let mut cov = SMatrix::<f64, 9, 9>::zeros();
+            match rep.jtj.try_inverse() {
+                Some(inv) => cov.fixed_view_mut::<5, 5>(0, 0).copy_from(&inv),
+                None => cov.fill(f64::NAN),
+            }
+            let mut buf = vec![Vector3::zeros(); n];
+            model.predict_frame(&rep.x.position, &rep.x.axis, t[k], t0, &mut buf);
+            let mut ss = 0.0;
+            let mut used = 0;
+            for i in 0..n {
+                for a in 0..3 {
+                    if w[i][a] != 0.0 {
+                        ss += (buf[i][a] - rd[i][a]).powi(2);
+                        used += 1;
+                    }
+                }
+            }
+            FrameResult {
+                state: rep.x,
+                cost: rep.cost,
+                rms: (ss / used.max(1) as f64).sqrt(),
+                iterations: rep.iterations,
+                termination: rep.termination,
+                n_used: used,
+                multistart: false,
+                covariance: cov,
+            }
+        })
+        .collect())
 }

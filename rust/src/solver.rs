@@ -41,12 +41,7 @@ where
     fn cost(&self, x: &Self::State) -> f64;
 
     /// Fill `jtj = JᵀJ` and `jtr = Jᵀr` at `x` and return the cost `Σ r²`.
-    fn linearize(
-        &self,
-        x: &Self::State,
-        jtj: &mut OMatrix<f64, D, D>,
-        jtr: &mut OVector<f64, D>,
-    ) -> f64;
+    fn linearize(&self, x: &Self::State, jtj: &mut OMatrix<f64, D, D>, jtr: &mut OVector<f64, D>) -> f64;
 
     /// `x ⊞ δ`: the state reached by the tangent step `δ`.
     fn retract(&self, x: &Self::State, delta: &OVector<f64, D>) -> Self::State;
@@ -77,9 +72,7 @@ impl Termination {
     pub fn converged(self) -> bool {
         matches!(
             self,
-            Termination::CostTolerance
-                | Termination::StepTolerance
-                | Termination::GradientTolerance
+            Termination::CostTolerance | Termination::StepTolerance | Termination::GradientTolerance
         )
     }
 
@@ -107,10 +100,7 @@ impl Termination {
 
     /// Numeric code (index into [`Termination::ALL`]).
     pub fn code(self) -> u8 {
-        Termination::ALL
-            .iter()
-            .position(|&t| t == self)
-            .unwrap_or(0) as u8
+        Termination::ALL.iter().position(|&t| t == self).unwrap_or(0) as u8
     }
 }
 
@@ -172,11 +162,7 @@ where
 }
 
 /// Minimise the problem from `x0`.
-pub fn solve<D: Dim, Pr: Problem<D>>(
-    problem: &Pr,
-    x0: Pr::State,
-    opts: &LmOptions,
-) -> LmReport<Pr::State, D>
+pub fn solve<D: Dim, Pr: Problem<D>>(problem: &Pr, x0: Pr::State, opts: &LmOptions) -> LmReport<Pr::State, D>
 where
     DefaultAllocator: Allocator<D, D> + Allocator<D>,
 {
@@ -195,8 +181,7 @@ where
         termination,
         jtj,
     };
-    if !cost.is_finite() || jtj.iter().any(|v| !v.is_finite()) || jtr.iter().any(|v| !v.is_finite())
-    {
+    if !cost.is_finite() || jtj.iter().any(|v| !v.is_finite()) || jtr.iter().any(|v| !v.is_finite()) {
         return report(x, cost, 0, evaluations, Termination::NonFiniteStart, jtj);
     }
     let mut scale = OVector::<f64, D>::zeros_generic(d, Const::<1>);
@@ -206,24 +191,10 @@ where
     let mut iterations = 0;
     loop {
         if gradient_small(&jtj, &jtr, cost, opts.gtol) {
-            return report(
-                x,
-                cost,
-                iterations,
-                evaluations,
-                Termination::GradientTolerance,
-                jtj,
-            );
+            return report(x, cost, iterations, evaluations, Termination::GradientTolerance, jtj);
         }
         if iterations >= opts.max_iterations {
-            return report(
-                x,
-                cost,
-                iterations,
-                evaluations,
-                Termination::MaxIterations,
-                jtj,
-            );
+            return report(x, cost, iterations, evaluations, Termination::MaxIterations, jtj);
         }
         if mu > 1e32 {
             return report(x, cost, iterations, evaluations, Termination::Stalled, jtj);
@@ -256,9 +227,7 @@ where
         let mut jtr_n = OVector::<f64, D>::zeros_generic(d, Const::<1>);
         let cost_n = problem.linearize(&xn, &mut jtj_n, &mut jtr_n);
         evaluations += 1;
-        let finite = cost_n.is_finite()
-            && jtj_n.iter().all(|v| v.is_finite())
-            && jtr_n.iter().all(|v| v.is_finite());
+        let finite = cost_n.is_finite() && jtj_n.iter().all(|v| v.is_finite()) && jtr_n.iter().all(|v| v.is_finite());
         let actual = cost - cost_n;
         if finite && actual > 0.0 && predicted > 0.0 {
             let rho = actual / predicted;
@@ -272,37 +241,16 @@ where
             mu *= (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
             nu = 2.0;
             if small_cost {
-                return report(
-                    x,
-                    cost,
-                    iterations,
-                    evaluations,
-                    Termination::CostTolerance,
-                    jtj,
-                );
+                return report(x, cost, iterations, evaluations, Termination::CostTolerance, jtj);
             }
             if small_step {
-                return report(
-                    x,
-                    cost,
-                    iterations,
-                    evaluations,
-                    Termination::StepTolerance,
-                    jtj,
-                );
+                return report(x, cost, iterations, evaluations, Termination::StepTolerance, jtj);
             }
         } else {
             // A rejected step: if even a tiny step cannot reduce a finite cost,
             // we are at the minimum to working precision.
             if finite && step <= opts.xtol * (problem.state_norm(&x) + opts.xtol) {
-                return report(
-                    x,
-                    cost,
-                    iterations,
-                    evaluations,
-                    Termination::StepTolerance,
-                    jtj,
-                );
+                return report(x, cost, iterations, evaluations, Termination::StepTolerance, jtj);
             }
             mu *= nu;
             nu *= 2.0;
@@ -327,12 +275,7 @@ where
 
 /// MINPACK's gradient test: the largest cosine between the residual vector and
 /// a column of the Jacobian, `|(Jᵀr)_j| / (‖J_j‖ ‖r‖)`.
-fn gradient_small<D: Dim>(
-    jtj: &OMatrix<f64, D, D>,
-    jtr: &OVector<f64, D>,
-    cost: f64,
-    gtol: f64,
-) -> bool
+fn gradient_small<D: Dim>(jtj: &OMatrix<f64, D, D>, jtr: &OVector<f64, D>, cost: f64, gtol: f64) -> bool
 where
     DefaultAllocator: Allocator<D, D> + Allocator<D>,
 {
@@ -367,12 +310,7 @@ mod tests {
             let r1 = 1.0 - x[0];
             r0 * r0 + r1 * r1
         }
-        fn linearize(
-            &self,
-            x: &Self::State,
-            jtj: &mut SMatrix<f64, 2, 2>,
-            jtr: &mut SVector<f64, 2>,
-        ) -> f64 {
+        fn linearize(&self, x: &Self::State, jtj: &mut SMatrix<f64, 2, 2>, jtr: &mut SVector<f64, 2>) -> f64 {
             let r = SVector::<f64, 2>::new(10.0 * (x[1] - x[0] * x[0]), 1.0 - x[0]);
             let j = SMatrix::<f64, 2, 2>::new(-20.0 * x[0], 10.0, -1.0, 0.0);
             *jtj = j.transpose() * j;
@@ -389,11 +327,7 @@ mod tests {
 
     #[test]
     fn rosenbrock_converges_to_minimum() {
-        let rep = solve(
-            &Rosenbrock,
-            SVector::<f64, 2>::new(-1.2, 1.0),
-            &LmOptions::default(),
-        );
+        let rep = solve(&Rosenbrock, SVector::<f64, 2>::new(-1.2, 1.0), &LmOptions::default());
         assert!(rep.converged(), "{:?}", rep.termination);
         assert!((rep.x[0] - 1.0).abs() < 1e-8 && (rep.x[1] - 1.0).abs() < 1e-8);
         assert!(rep.iterations > 3 && rep.iterations < 100);
@@ -426,12 +360,7 @@ mod tests {
                 (x - 3.0) * (x - 3.0)
             }
         }
-        fn linearize(
-            &self,
-            x: &f64,
-            jtj: &mut SMatrix<f64, 1, 1>,
-            jtr: &mut SVector<f64, 1>,
-        ) -> f64 {
+        fn linearize(&self, x: &f64, jtj: &mut SMatrix<f64, 1, 1>, jtr: &mut SVector<f64, 1>) -> f64 {
             jtj[(0, 0)] = 1.0;
             jtr[0] = if *x > 1.0 { f64::NAN } else { x - 3.0 };
             self.cost(x)
@@ -469,12 +398,7 @@ mod tests {
                 f64::NAN
             }
         }
-        fn linearize(
-            &self,
-            x: &f64,
-            jtj: &mut SMatrix<f64, 1, 1>,
-            jtr: &mut SVector<f64, 1>,
-        ) -> f64 {
+        fn linearize(&self, x: &f64, jtj: &mut SMatrix<f64, 1, 1>, jtr: &mut SVector<f64, 1>) -> f64 {
             jtj[(0, 0)] = 1.0;
             jtr[0] = -1.0;
             self.cost(x)
@@ -497,11 +421,7 @@ mod tests {
 
     #[test]
     fn zero_residual_is_gradient_convergence() {
-        let rep = solve(
-            &Rosenbrock,
-            SVector::<f64, 2>::new(1.0, 1.0),
-            &LmOptions::default(),
-        );
+        let rep = solve(&Rosenbrock, SVector::<f64, 2>::new(1.0, 1.0), &LmOptions::default());
         assert_eq!(rep.termination, Termination::GradientTolerance);
         assert_eq!(rep.iterations, 0);
     }
@@ -560,18 +480,10 @@ mod tests {
             .iter()
             .map(|x| (0..12).map(|j| truth[j] * x.powi(j as i32)).sum())
             .collect();
-        let rep = solve(
-            &Poly { xs, ys },
-            nalgebra::DVector::zeros(12),
-            &LmOptions::default(),
-        );
+        let rep = solve(&Poly { xs, ys }, nalgebra::DVector::zeros(12), &LmOptions::default());
         assert!(rep.converged(), "{:?}", rep.termination);
         for j in 0..12 {
-            assert!(
-                (rep.x[j] - truth[j]).abs() < 1e-6,
-                "coefficient {j}: {}",
-                rep.x[j]
-            );
+            assert!((rep.x[j] - truth[j]).abs() < 1e-6, "coefficient {j}: {}", rep.x[j]);
         }
         assert_eq!(rep.jtj.nrows(), 12);
     }

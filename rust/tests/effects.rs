@@ -59,10 +59,7 @@ fn nominal(p: &[PoseState]) -> Vec<Vector3<f64>> {
 }
 
 fn max_diff(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).norm())
-        .fold(0.0, f64::max)
+    a.iter().zip(b).map(|(x, y)| (x - y).norm()).fold(0.0, f64::max)
 }
 
 #[test]
@@ -115,8 +112,7 @@ fn gradient_is_linear_in_position_and_must_be_traceless_symmetric() {
         assert!((x - y - gm * s).norm() < 1e-9);
     }
     let bad = [[0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.1]];
-    let err = try_model(json!([{"name": "field_gradient", "params": {"gradient_uT_per_mm": bad}}]))
-        .unwrap_err();
+    let err = try_model(json!([{"name": "field_gradient", "params": {"gradient_uT_per_mm": bad}}])).unwrap_err();
     assert!(err.to_string().contains("traceless"), "{err}");
 }
 
@@ -124,9 +120,7 @@ fn gradient_is_linear_in_position_and_must_be_traceless_symmetric() {
 fn gain_and_misalignment_form_the_response_matrix() {
     let p = poses();
     let base = nominal(&p);
-    let gains: Vec<[f64; 3]> = (0..25)
-        .map(|i| [1.0 + 0.01 * i as f64, 0.97, 1.02])
-        .collect();
+    let gains: Vec<[f64; 3]> = (0..25).map(|i| [1.0 + 0.01 * i as f64, 0.97, 1.02]).collect();
     let rot = Rotation3::from_euler_angles(0.01, -0.02, 0.015);
     let mats: Vec<[[f64; 3]; 3]> = (0..25)
         .map(|_| {
@@ -150,8 +144,7 @@ fn gain_and_misalignment_form_the_response_matrix() {
         let want = Matrix3::from_diagonal(&Vector3::from(g)) * rot.matrix() * y;
         assert!((x - want).norm() < 1e-9 * want.norm().max(1.0));
     }
-    let err = try_model(json!([{"name": "sensor_gain", "params": {"gain": [[1.0, 1.0, 1.0]]}}]))
-        .unwrap_err();
+    let err = try_model(json!([{"name": "sensor_gain", "params": {"gain": [[1.0, 1.0, 1.0]]}}])).unwrap_err();
     assert!(err.to_string().contains("25 sensors"), "{err}");
 }
 
@@ -177,14 +170,7 @@ fn sensor_position_moves_the_sensing_points() {
     );
     let lowered: Vec<_> = p
         .iter()
-        .map(|q| {
-            pose(
-                q.position.x,
-                q.position.y,
-                q.position.z - 3.0,
-                q.axis.into(),
-            )
-        })
+        .map(|q| pose(q.position.x, q.position.y, q.position.z - 3.0, q.axis.into()))
         .collect();
     assert!(max_diff(&b, &nominal(&lowered)) < 1e-9);
 }
@@ -195,9 +181,7 @@ fn array_pose_transforms_the_reference_pose() {
     let rv = [2.0, -1.0, 5.0];
     let t = [3.0, -2.0, 1.0];
     let b = predict(
-        &model(
-            json!([{"name": "array_pose", "params": {"rotation_deg": rv, "translation_mm": t}}]),
-        ),
+        &model(json!([{"name": "array_pose", "params": {"rotation_deg": rv, "translation_mm": t}}])),
         &p,
     );
     let r = Rotation3::new(Vector3::from(rv).map(f64::to_radians));
@@ -216,10 +200,7 @@ fn array_pose_transforms_the_reference_pose() {
 fn moment_scale_and_finite_size() {
     let p = poses();
     let base = nominal(&p);
-    let b = predict(
-        &model(json!([{"name": "moment_scale", "params": {"scale": 0.93}}])),
-        &p,
-    );
+    let b = predict(&model(json!([{"name": "moment_scale", "params": {"scale": 0.93}}])), &p);
     for (x, y) in b.iter().zip(&base) {
         assert!((x - y * 0.93).norm() < 1e-9 * y.norm());
     }
@@ -241,32 +222,24 @@ fn moment_scale_and_finite_size() {
             assert!((b[k * 25 + i] - e).norm() < 1e-12 * e.norm());
         }
     }
-    assert!(
-        max_diff(&b, &base) > 0.01,
-        "finite size must change the near field"
-    );
+    assert!(max_diff(&b, &base) > 0.01, "finite size must change the near field");
 }
 
 #[test]
 fn magnetization_tilt_rotates_the_moment() {
     let p = poses();
     let zero = predict(
-        &model(
-            json!([{"name": "magnetization_tilt", "params": {"tilt_deg": 0.0, "axis": [1.0, 0.0, 0.0]}}]),
-        ),
+        &model(json!([{"name": "magnetization_tilt", "params": {"tilt_deg": 0.0, "axis": [1.0, 0.0, 0.0]}}])),
         &p,
     );
     assert!(max_diff(&zero, &nominal(&p)) < 1e-12);
     let b = predict(
-        &model(
-            json!([{"name": "magnetization_tilt", "params": {"tilt_deg": 5.0, "axis": [1.0, 0.0, 0.0]}}]),
-        ),
+        &model(json!([{"name": "magnetization_tilt", "params": {"tilt_deg": 5.0, "axis": [1.0, 0.0, 0.0]}}])),
         &p,
     );
     for (k, ps) in p.iter().enumerate() {
         let (e1, e2) = tangent_basis(&ps.axis);
-        let m_body =
-            Rotation3::from_axis_angle(&Vector3::x_axis(), 5f64.to_radians()) * Vector3::z();
+        let m_body = Rotation3::from_axis_angle(&Vector3::x_axis(), 5f64.to_radians()) * Vector3::z();
         let dir = Matrix3::from_columns(&[e1, e2, ps.axis]) * m_body;
         for (i, s) in sensors().iter().enumerate() {
             let d = dipole_field(&(Vector3::from(*s) - ps.position), &dir, K);
@@ -296,17 +269,13 @@ fn marker_offset_along_the_axis_shifts_the_centre() {
 fn soft_iron_image_matches_the_image_dipole_formula() {
     let p = poses();
     let zero = predict(
-        &model(
-            json!([{"name": "soft_iron_image", "params": {"plane_z_mm": -8.0, "strength": 0.0}}]),
-        ),
+        &model(json!([{"name": "soft_iron_image", "params": {"plane_z_mm": -8.0, "strength": 0.0}}])),
         &p,
     );
     assert!(max_diff(&zero, &nominal(&p)) < 1e-12);
     let (zp, kappa) = (-8.0, 0.6);
     let b = predict(
-        &model(
-            json!([{"name": "soft_iron_image", "params": {"plane_z_mm": zp, "strength": kappa}}]),
-        ),
+        &model(json!([{"name": "soft_iron_image", "params": {"plane_z_mm": zp, "strength": kappa}}])),
         &p,
     );
     for (k, ps) in p.iter().enumerate() {
@@ -317,15 +286,12 @@ fn soft_iron_image_matches_the_image_dipole_formula() {
         let pi = Vector3::new(ps.position.x, ps.position.y, 2.0 * zp - ps.position.z);
         for (i, s) in sensors().iter().enumerate() {
             let s = Vector3::from(*s);
-            let want = dipole_field(&(s - ps.position), &ps.axis, K)
-                + dipole_field(&(s - pi), &mi.normalize(), mi.norm());
+            let want =
+                dipole_field(&(s - ps.position), &ps.axis, K) + dipole_field(&(s - pi), &mi.normalize(), mi.norm());
             assert!((b[k * 25 + i] - want).norm() < 1e-9 * want.norm());
         }
     }
-    assert!(try_model(
-        json!([{"name": "soft_iron_image", "params": {"plane_z_mm": -8.0, "strength": 1.5}}])
-    )
-    .is_err());
+    assert!(try_model(json!([{"name": "soft_iron_image", "params": {"plane_z_mm": -8.0, "strength": 1.5}}])).is_err());
 }
 
 #[test]
@@ -361,22 +327,13 @@ fn faulty_sensor_kinds() {
     let p = poses();
     let base = nominal(&p);
     let cases = [
-        (
-            json!({"sensor": 4, "axis": 1, "kind": "stuck", "value_uT": 12.5}),
-            0,
-        ),
+        (json!({"sensor": 4, "axis": 1, "kind": "stuck", "value_uT": 12.5}), 0),
         (json!({"sensor": 4, "axis": 1, "kind": "dead"}), 1),
         (json!({"sensor": 4, "axis": 1, "kind": "sign_flip"}), 2),
-        (
-            json!({"sensor": 4, "axis": 1, "kind": "swap", "with_axis": 2}),
-            3,
-        ),
+        (json!({"sensor": 4, "axis": 1, "kind": "swap", "with_axis": 2}), 3),
     ];
     for (params, c) in cases {
-        let b = predict(
-            &model(json!([{"name": "faulty_sensor", "params": params}])),
-            &p,
-        );
+        let b = predict(&model(json!([{"name": "faulty_sensor", "params": params}])), &p);
         for k in 0..p.len() {
             let (x, y) = (b[k * 25 + 4], base[k * 25 + 4]);
             match c {
@@ -389,10 +346,9 @@ fn faulty_sensor_kinds() {
             assert_eq!(b[k * 25 + 5], base[k * 25 + 5], "other sensors untouched");
         }
     }
-    assert!(try_model(
-        json!([{"name": "faulty_sensor", "params": {"sensor": 25, "axis": 0, "kind": "dead"}}])
-    )
-    .is_err());
+    assert!(
+        try_model(json!([{"name": "faulty_sensor", "params": {"sensor": 25, "axis": 0, "kind": "dead"}}])).is_err()
+    );
 }
 
 #[test]
@@ -449,9 +405,7 @@ fn continuous_parameters_are_differentiable() {
         ),
         (
             "array_pose",
-            Box::new(
-                |x| json!({"rotation_deg": [x, 0.5, -1.0], "translation_mm": [0.0, 0.0, 0.0]}),
-            ),
+            Box::new(|x| json!({"rotation_deg": [x, 0.5, -1.0], "translation_mm": [0.0, 0.0, 0.0]})),
             1.0,
             1e-2,
         ),
@@ -461,21 +415,13 @@ fn continuous_parameters_are_differentiable() {
             1.0,
             1e-3,
         ),
-        (
-            "moment_scale",
-            Box::new(|x| json!({"scale": x})),
-            1.05,
-            1e-4,
-        ),
+        ("moment_scale", Box::new(|x| json!({"scale": x})), 1.05, 1e-4),
         ("time_lag", Box::new(|x| json!({"lag_s": x})), 0.013, 1e-4),
     ];
     for (name, params, x, h) in cases {
         let d = |h: f64| {
             let (a, b) = (f(name, &params, x + h), f(name, &params, x - h));
-            a.iter()
-                .zip(&b)
-                .map(|(u, v)| (u - v) / (2.0 * h))
-                .collect::<Vec<_>>()
+            a.iter().zip(&b).map(|(u, v)| (u - v) / (2.0 * h)).collect::<Vec<_>>()
         };
         let (d1, d2) = (d(h), d(h / 2.0));
         let scale = d2.iter().map(|v| v.norm()).fold(0.0, f64::max);
@@ -488,13 +434,15 @@ fn continuous_parameters_are_differentiable() {
 fn bad_specs_are_clear_errors() {
     let e = try_model(json!([{"name": "flux_capacitor", "params": {}}])).unwrap_err();
     assert!(e.to_string().contains("malformed model JSON"), "{e}");
-    let e = try_model(json!([{"name": "background_field", "params": {"field_uT": [1.0, 2.0]}}]))
-        .unwrap_err();
+    let e = try_model(json!([{"name": "background_field", "params": {"field_uT": [1.0, 2.0]}}])).unwrap_err();
     assert!(
         e.to_string().contains("field_uT") || e.to_string().contains("length"),
         "{e}"
     );
-    let e = try_model(json!([{"name": "moment_scale", "params": {"scale": 1.0}}, {"name": "moment_scale", "params": {"scale": 1.1}}])).unwrap_err();
+    let e = try_model(
+        json!([{"name": "moment_scale", "params": {"scale": 1.0}}, {"name": "moment_scale", "params": {"scale": 1.1}}]),
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("more than once"), "{e}");
 }
 

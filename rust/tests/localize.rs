@@ -13,11 +13,7 @@ fn sensors() -> Vec<Vector3<f64>> {
     let mut s = Vec::new();
     for iy in 0..5 {
         for ix in 0..5 {
-            s.push(Vector3::new(
-                -80.0 + 40.0 * ix as f64,
-                -80.0 + 40.0 * iy as f64,
-                0.0,
-            ));
+            s.push(Vector3::new(-80.0 + 40.0 * ix as f64, -80.0 + 40.0 * iy as f64, 0.0));
         }
     }
     s
@@ -68,9 +64,7 @@ fn cold_multistart_recovers_random_poses_over_the_workspace() {
     let s = sensors();
     let opts = LocalizeOptions::default();
     let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let truth: Vec<_> = (0..300)
-        .map(|_| random_pose(&mut rng, opts.strength))
-        .collect();
+    let truth: Vec<_> = (0..300).map(|_| random_pose(&mut rng, opts.strength)).collect();
     let readings = simulate(&s, &truth);
     let batch = Batch {
         sensors: &s,
@@ -362,9 +356,7 @@ fn sequential_and_parallel_batches_agree() {
     let s = sensors();
     let opts = LocalizeOptions::default();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let truth: Vec<_> = (0..40)
-        .map(|_| random_pose(&mut rng, opts.strength))
-        .collect();
+    let truth: Vec<_> = (0..40).map(|_| random_pose(&mut rng, opts.strength)).collect();
     let readings = simulate(&s, &truth);
     let batch = Batch {
         sensors: &s,
