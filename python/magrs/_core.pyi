@@ -7,8 +7,8 @@ import numpy.typing as npt
 
 __all__ = [
     "MagrsError",
-    "calibrate",
     "__version__",
+    "calibrate",
     "check_model",
     "field_batch",
     "localize",

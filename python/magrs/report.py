@@ -1,0 +1,140 @@
+"""The human diagnosis report: one self-contained HTML page (figures as
+embedded PNG, no network), written beside ``report.json``."""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+from typing import Any
+
+import numpy as np
+
+
+def _png(fig: Any) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _figures(d: Any) -> dict[str, str]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover - matplotlib is optional
+        return {}
+    f = d.figures
+    data = f.get("data")
+    if data is None:
+        return {}
+    rig = data.rig
+    out = {}
+    before = np.asarray(d.locate["map_sigma"])
+    after = np.asarray(f["after_map"])
+    pos = rig.sensor_positions
+    fig, axes = plt.subplots(2, 3, figsize=(11, 6.5))
+    vmax = max(float(before.max()), 1.0)
+    for row, (m, title) in enumerate(((before, "before"), (after, "after"))):
+        for a in range(3):
+            ax = axes[row, a]
+            sc = ax.scatter(
+                pos[:, 0],
+                pos[:, 1],
+                c=np.log10(np.maximum(m[:, a], 1e-2)),
+                s=260,
+                cmap="magma",
+                vmin=-0.5,
+                vmax=np.log10(vmax),
+            )
+            for i, (x, y) in enumerate(pos[:, :2]):
+                ax.text(
+                    x,
+                    y,
+                    f"{m[i, a]:.0f}" if m[i, a] >= 10 else f"{m[i, a]:.1f}",
+                    ha="center",
+                    va="center",
+                    fontsize=7,
+                    color="w" if m[i, a] < vmax / 3 else "k",
+                )
+            ax.set_title(f"{title}: axis {'xyz'[a]} (RMS residual, noise sigmas)", fontsize=9)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.colorbar(sc, ax=axes, label="log10 sigma")
+    out["maps"] = _png(fig)
+    dist = f["before_z"]["_dist"]
+    mag = f["before_z"]["_mag"]
+    final = f["final_pred"]
+    mag_after = np.sqrt(np.nansum(np.where(data.w > 0, final - data.mean, 0.0) ** 2, axis=2))
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    ax.loglog(dist.ravel(), np.maximum(mag.ravel(), 1e-3), ".", ms=2, alpha=0.4, label="before")
+    ax.loglog(dist.ravel(), np.maximum(mag_after.ravel(), 1e-3), ".", ms=2, alpha=0.4, label="after")
+    ax.axhline(
+        float(np.median(data.sigma)) / np.sqrt(np.median(data.n_rep)),
+        color="k",
+        lw=0.8,
+        ls="--",
+        label="noise of a configuration mean",
+    )
+    ax.set_xlabel("magnet-sensor distance (mm)")
+    ax.set_ylabel("|measured - model| (uT)")
+    ax.legend(fontsize=8)
+    ax.set_title(f"residual vs distance (fall-off exponent {d.locate['falloff_exponent']:.1f})", fontsize=9)
+    out["distance"] = _png(fig)
+    if d.localization:
+        loc = d.localization
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        ax.bar(["before", "after"], [loc["before"]["pos_mm"], loc["after"]["pos_mm"]], color=["#c44", "#4a4"])
+        ax.axhline(loc.get("crb_pos_mm", 0), color="k", ls="--", lw=0.8, label="Cramer-Rao bound")
+        ax.set_ylabel("mean position error (mm)")
+        ax.set_title("held-out localisation", fontsize=9)
+        ax.legend(fontsize=8)
+        out["localization"] = _png(fig)
+    return out
+
+
+def html_report(d: Any) -> str:
+    """The report page for a :class:`magrs.diagnose.Diagnosis`."""
+    figs = _figures(d)
+    rows = "".join(
+        f"<tr><td>{html.escape(e['name'])}</td><td>{e['evidence'].get('delta_bic', 0):.0f}</td>"
+        f"<td>{e['evidence'].get('rms_drop_uT', 0):.3f}</td><td>{html.escape(str(e['sensors'] or 'all'))}</td>"
+        f"<td><code>{html.escape(json.dumps(e['params'])[:300])}</code></td></tr>"
+        for e in d.effects
+    )
+    rej = "".join(f"<li>{html.escape(r['name'])}: {html.escape(r['reason'])}</li>" for r in d.rejected)
+    conf = ", ".join(" vs ".join(p) for p in d.confounded) or "none"
+    un = d.unexplained
+    loc = d.localization
+    loc_html = ""
+    if loc:
+        loc_html = (
+            f"<p>Held-out localisation ({loc['n_frames']} frames of {loc['n_configs']} configurations left out of the fit): "
+            f"position {loc['before']['pos_mm']:.3f} &rarr; {loc['after']['pos_mm']:.3f} mm "
+            f"(Cram&eacute;r&ndash;Rao bound {loc['crb_pos_mm']:.3f} mm), orientation {loc['before']['ori_deg']:.3f} "
+            f"&rarr; {loc['after']['ori_deg']:.3f} deg.</p>"
+        )
+    img = "".join(
+        f'<figure><img src="data:image/png;base64,{b}" alt="{k}"><figcaption>{k}</figcaption></figure>'
+        for k, b in figs.items()
+    )
+    return f"""<!doctype html><html><head><meta charset="utf-8"><title>magrs diagnosis</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}}td,th{{border-bottom:1px solid #ddd;
+padding:4px 8px;text-align:left;vertical-align:top}}code{{font-size:11px}}figure{{display:inline-block;margin:8px}}
+img{{max-width:100%}}.bad{{color:#a00}}</style></head><body>
+<h1>magrs diagnosis</h1>
+<p>Mode: {html.escape(d.mode)}. Noise floor {d.noise_floor_uT:.3f} uT per reading ({html.escape(d.noise_source)}).</p>
+<h2>Where the mismatch lives</h2><p>{html.escape(d.locate["summary"])}. Clipped readings: {d.locate["clipped_readings"]}.</p>
+<h2>Fit</h2><p>RMS {d.before["rms_uT"]:.3f} &rarr; {d.after["rms_uT"]:.3f} uT, chi2/dof {d.before["chi2_per_dof"]:.2f}
+&rarr; {d.after["chi2_per_dof"]:.2f}.</p>{loc_html}
+<h2>Effects found</h2><table><tr><th>effect</th><th>&Delta;BIC</th><th>RMS drop (uT)</th><th>sensors</th><th>parameters</th></tr>
+{rows}</table><p>Confounded (not separable by these data): {html.escape(conf)}.</p>
+<h2>Unexplained</h2><p class="{"bad" if un["significant"] else ""}">{html.escape(un["description"] or "nothing significant left: the residual is consistent with noise")}</p>
+<h2>Candidates not accepted</h2><ul>{rej or "<li>none</li>"}</ul>
+<h2>Figures</h2>{img}</body></html>"""
