@@ -798,8 +798,8 @@ def diagnose(
             say(f"  fitting {c.name} (screening dBIC {score:.0f})")
             try:
                 c2, _theta, jtj = model.fit(trial)
-            except MagrsError as e:
-                rejected.append({"name": c.name, "reason": f"fit failed: {e}"})
+            except MagrsError as err:
+                rejected.append({"name": c.name, "reason": f"fit failed: {err}"})
                 tried.add(c.name)
                 continue
             k = len(c.free)
@@ -879,11 +879,10 @@ def diagnose(
         names_now = [e.name for e in accepted]
         if costly not in names_now or cheap in names_now:
             continue
-        c = next(
-            (c for c in candidates(rig, reference=not blind, dynamic=True, time_span_s=1e9) if c.name == cheap), None
-        )
-        if c is None:
+        alt = [x for x in candidates(rig, reference=not blind, dynamic=True, time_span_s=1e9) if x.name == cheap]
+        if not alt:
             continue
+        c = alt[0]
         trial = [e for e in _copy_effects(accepted) if e.name != costly]
         trial.append(_Effect(c.name, json.loads(json.dumps(c.params)), list(c.free)))
         try:
@@ -1017,6 +1016,8 @@ def _heldout_localization(
     pick = np.concatenate([frames[first + k] for k in range(per_config) if np.all(first + k < len(frames))])
     pick = pick[np.isin(data.group_of_frame[pick], hold)]
     b = rec.B[pick]
+    if rec.pose is None:
+        raise MagrsError("held-out localisation needs reference poses")
     truth = rec.pose[pick]
     res_b = localize(b, rig, model=nominal)
     pe0, oe0 = pose_errors(res_b.pose, truth)
