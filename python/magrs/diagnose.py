@@ -61,12 +61,18 @@ PathLike = Union[str, Path]
 
 CONFOUNDED_PAIRS = (
     ("background_field", "sensor_offset"),
+    ("field_gradient", "sensor_offset"),
     ("sensor_gain", "moment_scale"),
     ("sensor_position", "array_pose"),
 )
 """Pairs of catalogue effects the data cannot tell apart (in part)."""
 
-SIMPLER = (("background_field", "sensor_offset"), ("moment_scale", "sensor_gain"))
+SIMPLER = (
+    (("background_field",), "sensor_offset"),
+    (("field_gradient",), "sensor_offset"),
+    (("background_field", "field_gradient"), "sensor_offset"),
+    (("moment_scale",), "sensor_gain"),
+)
 """(cheap, costly): after selection the cheap effect replaces the costly one
 when it explains the data as well by BIC (a background seen through sensor
 gains looks like per-sensor offsets to a greedy search)."""
@@ -836,9 +842,11 @@ def diagnose(
             drop = (z_old**2).sum(axis=(0, 2)) - (z_new**2).sum(axis=(0, 2))
             dof_s = np.maximum((data.w > 0).sum(axis=(0, 2)), 1)
             after_s = (z_new**2).sum(axis=(0, 2)) / dof_s
-            top = np.argsort(drop)[::-1][:2]
-            concentrated = drop[top].sum() > 0.7 * max(drop.sum(), 1e-300)
-            if c.name not in ("faulty_sensor",) and concentrated and np.all(after_s[top] > 3.0):
+            order = np.argsort(drop)[::-1]
+            share = np.cumsum(drop[order]) / max(drop.sum(), 1e-300)
+            top = order[: int(np.searchsorted(share, 0.7)) + 1]
+            concentrated = len(top) <= max(3, rig.n_sensors // 8)
+            if concentrated and np.any(after_s[top] > 3.0):
                 rejected.append(
                     {
                         "name": c.name,
@@ -875,36 +883,46 @@ def diagnose(
             break
         pool = [c for c in pool if c.name not in tried]
     # simplification: a cheaper effect that explains the data as well replaces its costly confounder
-    for cheap, costly in SIMPLER:
-        names_now = [e.name for e in accepted]
-        if costly not in names_now or cheap in names_now:
-            continue
-        alt = [x for x in candidates(rig, reference=not blind, dynamic=True, time_span_s=1e9) if x.name == cheap]
-        if not alt:
-            continue
-        c = alt[0]
-        trial = [e for e in _copy_effects(accepted) if e.name != costly]
-        trial.append(_Effect(c.name, json.loads(json.dumps(c.params)), list(c.free)))
-        try:
-            c2, _t, _j = model.fit(trial)
-        except MagrsError:
-            continue
-        k_old = next(len(e.free) for e in accepted if e.name == costly)
-        k_new = len(c.free)
-        if (c2 + k_new * ln_m) < (chi2_cur + k_old * ln_m):
-            say(f"  simplified: {costly} -> {cheap}")
+    pool_all = {x.name: x for x in candidates(rig, reference=not blind, dynamic=True, time_span_s=1e9)}
+    for _pass in range(3):
+        best_alt = None
+        for cheap, costly in SIMPLER:
+            names_now = [e.name for e in accepted]
+            if costly not in names_now or any(c in names_now for c in cheap) or not all(c in pool_all for c in cheap):
+                continue
+            trial = [e for e in _copy_effects(accepted) if e.name != costly]
+            for c in cheap:
+                cc = pool_all[c]
+                trial.append(_Effect(cc.name, json.loads(json.dumps(cc.params)), list(cc.free)))
+            try:
+                c2, _t, _j = model.fit(trial)
+            except MagrsError:
+                continue
+            k_old = next(len(e.free) for e in accepted if e.name == costly)
+            k_new = sum(len(pool_all[c].free) for c in cheap)
+            bic_new = c2 + k_new * ln_m
+            if bic_new < chi2_cur + k_old * ln_m and (best_alt is None or bic_new < best_alt[0]):
+                best_alt = (bic_new, c2, trial, cheap, costly, k_old, k_new)
+        if best_alt is not None:
+            _bic, c2, trial, cheap, costly, k_old, k_new = best_alt
+            say(f"  simplified: {costly} -> {' + '.join(cheap)}")
             old = next(e for e in accepted if e.name == costly)
-            trial[-1].evidence = dict(
-                old.evidence,
-                delta_bic=float(old.evidence.get("delta_bic", 0.0) + (chi2_cur - c2) + (k_old - k_new) * ln_m),
-            )
-            trial[-1].params["_uncertainty"] = [float("nan")] * k_new
+            for e in trial[-len(cheap) :]:
+                e.evidence = dict(
+                    old.evidence,
+                    delta_bic=float(old.evidence.get("delta_bic", 0.0) + (chi2_cur - c2) + (k_old - k_new) * ln_m),
+                )
             rejected.append(
-                {"name": costly, "reason": f"replaced by the simpler {cheap}, which explains the data as well"}
+                {
+                    "name": costly,
+                    "reason": f"replaced by the simpler {' + '.join(cheap)}, which explains the data as well",
+                }
             )
             accepted[:] = trial
             n_par += k_new - k_old
             chi2_cur = c2
+        else:
+            break
     final_pred = model.predict(accepted)
     after = stats(chi2_cur, n_par, final_pred)
     # confounded pairs touching an accepted effect

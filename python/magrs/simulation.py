@@ -128,6 +128,13 @@ def simulate(
     if quantize:
         lsb = rig.sensor.lsb_uT
         b = np.round(b / lsb) * lsb
+    if effects and (np.any(np.asarray(sigma) > 0) or quantize):
+        # a saturated sensor outputs its rail value, noise-free: re-clip after the noise
+        for e in effects:
+            if getattr(e, "name", "") == "saturation":
+                lim = float(e.range_uT)
+                idx = list(e.confined_to()) or slice(None)
+                b[:, idx] = np.clip(b[:, idx], -lim, lim)
     if clip:
         r = rig.sensor.range_uT
         b = np.clip(b, -r, r)

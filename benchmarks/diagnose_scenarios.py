@@ -1,0 +1,95 @@
+"""Diagnosis benchmark over concealed-effect scenarios.
+
+    python benchmarks/diagnose_scenarios.py --scenarios 30 [--json out.json]
+
+For each scenario (``magrs.scenarios``: the exact ring alone, several effects,
+saturation, a faulty axis, outside-catalogue effects, random sets) it writes
+the measured-like recording to HDF5 (the diagnosis sees only the file),
+diagnoses it, and scores detection (precision, recall, F1), parameter errors,
+chi2/dof before and after, the honest ``unexplained`` verdict, and held-out
+localisation error before and after against the Cramer-Rao bound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import magrs
+from magrs.diagnose import diagnose
+from magrs.scenarios import make_scenario, param_errors, score
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--scenarios", type=int, default=30)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--json")
+    a = ap.parse_args()
+    rows = []
+    tp = fp = fn = 0
+    with tempfile.TemporaryDirectory() as d:
+        for seed in range(a.first_seed, a.first_seed + a.scenarios):
+            sc = make_scenario(seed)
+            path = Path(d) / f"rec{seed}.h5"
+            magrs.write_recording(path, sc.data.recording)
+            t0 = time.perf_counter()
+            rep = diagnose(magrs.read_recording(path)).to_json()
+            dt = time.perf_counter() - t0
+            s = score(sc, rep)
+            tp, fp, fn = tp + s["tp"], fp + s["fp"], fn + s["fn"]
+            loc = rep.get("localization") or {}
+            row = {
+                "seed": seed,
+                "kind": sc.kind,
+                "truth": sorted(sc.truth_names),
+                "found": [e["name"] for e in rep["effects"]],
+                **s,
+                "chi2_before": rep["before"]["chi2_per_dof"],
+                "chi2_after": rep["after"]["chi2_per_dof"],
+                "pos_before_mm": loc.get("before", {}).get("pos_mm"),
+                "pos_after_mm": loc.get("after", {}).get("pos_mm"),
+                "crb_mm": loc.get("crb_pos_mm"),
+                "param_errors": param_errors(sc, rep),
+                "seconds": dt,
+            }
+            rows.append(row)
+            print(
+                f"seed {seed:3d} {sc.kind[:38]:<38} chi2/dof {row['chi2_before']:10.1f} -> {row['chi2_after']:6.2f} "
+                f"fp {s['fp_names'] or '-'} fn {s['fn_names'] or '-'} unexplained ok {s['unexplained_ok']} "
+                f"pos {row['pos_before_mm'] or 0:.2f}->{row['pos_after_mm'] or 0:.3f} mm (CRB {row['crb_mm'] or 0:.3f}) "
+                f"{dt:.1f} s",
+                flush=True,
+            )
+    prec = tp / max(tp + fp, 1)
+    rec = tp / max(tp + fn, 1)
+    f1 = 2 * prec * rec / max(prec + rec, 1e-12)
+    ratio = [r["pos_after_mm"] / r["crb_mm"] for r in rows if r["pos_after_mm"] and r["crb_mm"]]
+    inside = [r for r in rows if not r["kind"].startswith("outside")]
+    print()
+    print(f"scenarios: {len(rows)}; detection precision {prec:.3f}, recall {rec:.3f}, F1 {f1:.3f} (target >= 0.9)")
+    print(f"unexplained verdict correct: {sum(r['unexplained_ok'] for r in rows)}/{len(rows)}")
+    print(
+        f"chi2/dof after (catalogue-only scenarios): median {np.median([r['chi2_after'] for r in inside]):.3f}, "
+        f"max {max(r['chi2_after'] for r in inside):.3f}"
+    )
+    print(
+        f"held-out position error: before {np.mean([r['pos_before_mm'] for r in rows if r['pos_before_mm']]):.3f} mm, "
+        f"after {np.mean([r['pos_after_mm'] for r in rows if r['pos_after_mm']]):.3f} mm; "
+        f"after / Cramer-Rao bound: mean {np.mean(ratio):.2f} (target <= 2)"
+    )
+    print(
+        f"diagnosis time per 14,400-frame recording: mean {np.mean([r['seconds'] for r in rows]):.1f} s, "
+        f"max {max(r['seconds'] for r in rows):.1f} s (target <= 120 s)"
+    )
+    if a.json:
+        Path(a.json).write_text(json.dumps({"rows": rows, "precision": prec, "recall": rec, "f1": f1}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

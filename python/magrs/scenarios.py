@@ -1,0 +1,197 @@
+"""Concealed-effect scenarios for proving the diagnosis (tests and the
+benchmark): a measured-like recording holding effects the diagnosis is not
+told about, and a truth to score it against.
+
+The hard cases come in a fixed cycle over the seed (``seed % 10``):
+0 the exact ring and nothing else (only finite size is missing); 1 several
+catalogue effects at once; 2 a saturated near field (clipping below the
+nominal range); 3 one faulty sensor axis; 4-6 an effect outside the
+catalogue (4 a cubic non-linearity of two sensors, 5 an induced dipole of a
+steel screw near the array, 6 cross-talk between two neighbouring sensors),
+which must come out as ``unexplained`` at the right sensors; 7-9 a random
+set of 1-4 catalogue effects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import numpy as np
+
+from . import effects as fx
+from .datasets import MeasuredLike, measured_like
+from .rig import Rig
+from .simulation import simulate
+
+OUTSIDE = ("sensor_nonlinearity", "induced_dipole", "crosstalk")
+"""Effects outside the catalogue, used to test honest leftovers."""
+
+
+@dataclass
+class Scenario:
+    seed: int
+    kind: str
+    effects: list[fx.Effect]
+    outside: Optional[dict[str, Any]]
+    data: MeasuredLike
+
+    @property
+    def truth_names(self) -> set[str]:
+        """Catalogue names the recording holds (finite size always: the exact
+        ring; saturation when readings are clipped)."""
+        names = {e.name for e in self.effects} | {"finite_magnet_size"}
+        rec = self.data.recording
+        if np.nanmax(np.abs(rec.B)) >= rec.rig.sensor.range_uT - 1e-9:
+            names.add("saturation")
+        return names
+
+
+def _outside(kind: str, rig: Rig, rng: np.random.Generator) -> dict[str, Any]:
+    pos = rig.sensor_positions
+    if kind == "sensor_nonlinearity":
+        s = sorted(rng.choice(rig.n_sensors, 2, replace=False).tolist())
+        return {"kind": kind, "sensors": s, "coeff": 0.06, "b_ref_uT": 1000.0}
+    if kind == "induced_dipole":
+        i = int(rng.integers(0, rig.n_sensors))
+        centre = pos[i] + np.array([rng.uniform(-8, 8), rng.uniform(-8, 8), rng.uniform(12, 18)])
+        near = np.flatnonzero(np.linalg.norm(pos - centre, axis=1) < 45.0).tolist()
+        return {"kind": kind, "centre_mm": centre.tolist(), "radius_mm": 6.0, "sensors": near}
+    if kind == "crosstalk":
+        i = int(rng.integers(0, rig.n_sensors))
+        d = np.linalg.norm(pos - pos[i], axis=1)
+        d[i] = np.inf
+        j = int(np.argmin(d))
+        return {"kind": kind, "sensors": [i], "from_sensor": j, "fraction": 0.04}
+    raise ValueError(kind)
+
+
+def apply_outside(o: dict[str, Any], rig: Rig, poses: np.ndarray, clean: np.ndarray) -> np.ndarray:
+    """The extra readings (T, N, 3) an outside-catalogue effect adds."""
+    extra = np.zeros_like(clean)
+    if o["kind"] == "sensor_nonlinearity":
+        for s in o["sensors"]:
+            b = clean[:, s]
+            extra[:, s] = o["coeff"] * b**3 / o["b_ref_uT"] ** 2
+    elif o["kind"] == "induced_dipole":
+        c = np.asarray(o["centre_mm"])
+        # the screw magnetised by the magnet's field at its centre: a highly
+        # permeable sphere of radius a carries the dipole k = a^3 B0
+        probe = Rig(sensor_positions=c[None], magnet=rig.magnet)
+        b0 = simulate(probe, poses, model="exact")[:, 0]  # (T, 3)
+        k = o["radius_mm"] ** 3 * np.linalg.norm(b0, axis=1)
+        u = b0 / np.linalg.norm(b0, axis=1, keepdims=True)
+        r = rig.sensor_positions[None] - c[None, None]
+        rn = np.linalg.norm(r, axis=2, keepdims=True)
+        ur = np.sum(u[:, None] * r, axis=2, keepdims=True)
+        extra = k[:, None, None] * (3 * ur * r / rn**5 - u[:, None] / rn**3)
+    elif o["kind"] == "crosstalk":
+        for s in o["sensors"]:
+            extra[:, s] = o["fraction"] * clean[:, o["from_sensor"]]
+    return extra
+
+
+def make_scenario(seed: int, rig: Optional[Rig] = None, *, n_configs: int = 288, repeats: int = 50) -> Scenario:
+    """The scenario of ``seed`` (see the module docs for the cycle of kinds)."""
+    rig = rig or Rig.default()
+    rng = np.random.default_rng(10_000 + seed)
+    kind_id = seed % 10
+    outside = None
+    if kind_id == 0:
+        kind, effects = "exact ring only", []
+    elif kind_id == 1:
+        kind, effects = "several effects", fx.random_effects(rig, rng, n_effects=int(rng.integers(3, 5)))
+    elif kind_id == 2:
+        kind = "saturated near field"
+        effects = [fx.Saturation(float(rng.uniform(300, 500)))] + fx.random_effects(rig, rng, n_effects=1)
+    elif kind_id == 3:
+        kind = "faulty sensor axis"
+        effects = [fx.draw_effect("faulty_sensor", rig, rng)]
+        if rng.random() < 0.5:
+            effects += fx.random_effects(
+                rig, rng, n_effects=1, names=["background_field", "sensor_offset", "moment_scale"]
+            )
+    elif kind_id in (4, 5, 6):
+        okind = OUTSIDE[kind_id - 4]
+        kind = f"outside the catalogue: {okind}"
+        effects = fx.random_effects(rig, rng, n_effects=1, names=["background_field", "moment_scale", "sensor_gain"])
+        outside = _outside(okind, rig, rng)
+    else:
+        kind, effects = "random catalogue effects", fx.random_effects(rig, rng)
+    # a faulty sensor drawn at random may land on a clipped sensor; keep scenarios well posed
+    data = measured_like(rig, effects, seed=seed, n_configs=n_configs, repeats=repeats)
+    if outside is not None:
+        for rec in (data.recording, data.test):
+            clean = simulate(rig, rec.pose, model="exact", effects=effects, t=rec.t)
+            b = rec.B + apply_outside(outside, rig, rec.pose, clean)
+            lsb, r = rig.sensor.lsb_uT, rig.sensor.range_uT
+            rec.B = np.clip(np.round(b / lsb) * lsb, -r, r)
+        data.truth["outside"] = outside
+    return Scenario(seed, kind, effects, outside, data)
+
+
+def score(sc: Scenario, report: dict[str, Any]) -> dict[str, Any]:
+    """Precision/recall ingredients of a diagnosis report against the truth.
+
+    A claimed effect is a true positive when the recording holds it, or when
+    it is reported confounded with a held effect that was not itself
+    claimed; a held effect is found when claimed or reported through such a
+    confounded partner. Outside-catalogue scenarios also need ``unexplained``
+    to be significant at (at least one of) the right sensors.
+    """
+    truth = sc.truth_names
+    claimed = {e["name"] for e in report["effects"]}
+    pairs = [set(p) for p in report.get("confounded", [])]
+
+    def partner_ok(a: str, pool: set[str], exclude: set[str]) -> bool:
+        return any(a in p and (p - {a}) & pool and not ((p - {a}) & exclude) for p in pairs)
+
+    tp = {c for c in claimed if c in truth or partner_ok(c, truth - claimed, set())}
+    fp = claimed - tp
+    found = {t for t in truth if t in claimed or partner_ok(t, claimed - truth, set())}
+    fn = truth - found
+    out: dict[str, Any] = {"tp": len(tp), "fp": len(fp), "fn": len(fn), "fp_names": sorted(fp), "fn_names": sorted(fn)}
+    if sc.outside is not None:
+        un = report["unexplained"]
+        want = set(sc.outside["sensors"])
+        out["unexplained_ok"] = bool(un["significant"]) and bool(want & set(un["sensors"]))
+    else:
+        out["unexplained_ok"] = not report["unexplained"]["significant"]
+    return out
+
+
+def param_errors(sc: Scenario, report: dict[str, Any]) -> dict[str, float]:
+    """Errors of the fitted parameters of effects found, in the units of their names."""
+    fitted = {e["name"]: e["params"] for e in report["effects"]}
+    errs: dict[str, float] = {}
+    for e in sc.effects:
+        p = e.params()
+        f = fitted.get(e.name)
+        if f is None:
+            continue
+        if e.name == "background_field":
+            errs[e.name + "_uT"] = float(np.linalg.norm(np.subtract(f["field_uT"], p["field_uT"])))
+        elif e.name == "moment_scale":
+            errs[e.name] = abs(f["scale"] - p["scale"])
+        elif e.name == "sensor_gain":
+            errs[e.name] = float(np.median(np.abs(np.subtract(f["gain"], p["gain"]))))
+        elif e.name == "sensor_offset":
+            errs[e.name + "_uT"] = float(np.median(np.abs(np.subtract(f["offset_uT"], p["offset_uT"]))))
+        elif e.name == "array_pose":
+            errs[e.name + "_rot_deg"] = float(np.linalg.norm(np.subtract(f["rotation_deg"], p["rotation_deg"])))
+            errs[e.name + "_shift_mm"] = float(np.linalg.norm(np.subtract(f["translation_mm"], p["translation_mm"])))
+        elif e.name == "marker_offset":
+            errs[e.name + "_mm"] = float(np.linalg.norm(np.subtract(f["offset_mm"], p["offset_mm"])))
+        elif e.name == "magnetization_tilt":
+            errs[e.name + "_deg"] = abs(f["tilt_deg"] - p["tilt_deg"])
+        elif e.name == "soft_iron_image":
+            errs[e.name + "_strength"] = abs(f["strength"] - p["strength"])
+        elif e.name == "sensor_position":
+            errs[e.name + "_mm"] = float(np.median(np.linalg.norm(np.subtract(f["delta_mm"], p["delta_mm"]), axis=1)))
+        elif e.name == "field_gradient":
+            errs[e.name + "_uT_per_mm"] = float(
+                np.abs(np.subtract(f["gradient_uT_per_mm"], p["gradient_uT_per_mm"])).max()
+            )
+        elif e.name == "sensor_misalignment":
+            errs[e.name] = float(np.median(np.abs(np.subtract(f["matrix"], p["matrix"]))))
+    return errs
