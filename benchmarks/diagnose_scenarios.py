@@ -62,7 +62,8 @@ def main() -> None:
             print(
                 f"seed {seed:3d} {sc.kind[:38]:<38} chi2/dof {row['chi2_before']:10.1f} -> {row['chi2_after']:6.2f} "
                 f"fp {s['fp_names'] or '-'} fn {s['fn_names'] or '-'} unexplained ok {s['unexplained_ok']} "
-                f"pos {row['pos_before_mm'] or 0:.2f}->{row['pos_after_mm'] or 0:.3f} mm (CRB {row['crb_mm'] or 0:.3f}) "
+                f"pos {row['pos_before_mm'] or 0:.2f}->{row['pos_after_mm'] or 0:.3f} mm "
+                f"(CRB {row['crb_mm'] or 0:.3f}) "
                 f"{dt:.1f} s",
                 flush=True,
             )

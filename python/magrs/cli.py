@@ -20,6 +20,7 @@ from .errors import MagrsError
 from .io import read_recording, write_poses
 from .localization import localize, pose_errors
 from .rig import Rig
+from .serial_cli import add_serial_commands
 from .simulation import MODELS
 
 
@@ -279,6 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     rg = sub.add_parser("rig", help="print or write the paper's default rig as TOML")
     rg.add_argument("--out", help="file to write")
     rg.set_defaults(func=cmd_rig)
+    add_serial_commands(sub)
     return p
 
 

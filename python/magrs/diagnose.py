@@ -891,8 +891,8 @@ def diagnose(
             if costly not in names_now or any(c in names_now for c in cheap) or not all(c in pool_all for c in cheap):
                 continue
             trial = [e for e in _copy_effects(accepted) if e.name != costly]
-            for c in cheap:
-                cc = pool_all[c]
+            for cname in cheap:
+                cc = pool_all[cname]
                 trial.append(_Effect(cc.name, json.loads(json.dumps(cc.params)), list(cc.free)))
             try:
                 c2, _t, _j = model.fit(trial)

@@ -122,6 +122,7 @@ def make_scenario(seed: int, rig: Optional[Rig] = None, *, n_configs: int = 288,
     data = measured_like(rig, effects, seed=seed, n_configs=n_configs, repeats=repeats)
     if outside is not None:
         for rec in (data.recording, data.test):
+            assert rec.pose is not None  # measured_like always writes reference poses
             clean = simulate(rig, rec.pose, model="exact", effects=effects, t=rec.t)
             b = rec.B + apply_outside(outside, rig, rec.pose, clean)
             lsb, r = rig.sensor.lsb_uT, rig.sensor.range_uT

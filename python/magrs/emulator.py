@@ -1,0 +1,715 @@
+"""A microcontroller emulator: simulated sensor frames on the wire, with faults.
+
+:class:`Emulator` plays the firmware of a magnetometer array: it moves a
+magnet along a trajectory, computes the readings with :func:`magrs.simulate`
+(plus the sensor noise), quantises them to counts with the rig's LSB, clips
+them to the range with overflow flags, and streams binary v1 packets
+(FORMAT.md section 2) or text v1 lines (``docs/serial.md``) paced on a
+deadline schedule. It backs ``magrs emulate``.
+
+Fault injection is designed so that every injected fault is exactly one
+counted event of :class:`magrs.serial.Counters` (the mapping is in
+``docs/serial.md``): at most one corruption per packet, never on the first
+packet (nor on the last one when the frame count is known), garbage only
+between packets and terminated by its own delimiter. :class:`EmulatorReport`
+says what was injected and which counters a reader that heard the whole
+stream must show (:meth:`EmulatorReport.expected_counters`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import select
+import signal
+import sys
+import threading
+import time
+import tty
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from typing import IO, Any, Callable, Optional
+
+import numpy as np
+
+from .errors import MagrsError
+from .rig import Rig
+from .serial import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED, cobs_encode, packet_payload
+from .simulation import simulate
+
+TRAJECTORIES = ("circle", "random-walk", "static")
+"""Trajectories of :class:`Emulator`."""
+
+CIRCLE_RADIUS_MM = 82.5
+"""Radius of the ``circle`` trajectory (the seed paper's), mm."""
+CIRCLE_Z_MM = 100.0
+"""Height of the ``circle`` trajectory, mm."""
+
+
+@dataclass
+class Faults:
+    """Fault injection rates (probabilities per packet).
+
+    Attributes
+    ----------
+    bit_flips : float
+        Flip one bit of the packet after its first 4 bytes (binary: seq..crc,
+        always a CRC failure) or of the line body after its first character
+        (text: always a checksum failure).
+    drop_bytes : float
+        Binary: remove ``1 + L // 254`` bytes (L = packet length; one byte
+        below 254) of the COBS-encoded packet after its first 5 bytes (always
+        a framing error: the decoded length falls short). Text: remove one
+        body byte after the first (a checksum failure).
+    truncate : float
+        Cut the packet short (binary: keep 1..L encoded bytes, a framing
+        error) or the line before its checksum (text: a checksum failure).
+    garbage : float
+        After the packet, a burst of 1-300 (one in ten: 2100-4000) random
+        bytes ending in its own delimiter (binary: never ``0x00`` inside,
+        never decodable as magic ``MG``; text: first byte >= 0x80, no
+        newline inside): always one framing error.
+    seq_jump : float
+        Advance ``seq`` by 1-100 extra before the packet (that many lost frames).
+    seed : int, optional
+        Random source of the injection (independent of the readings' seed).
+    """
+
+    bit_flips: float = 0.0
+    drop_bytes: float = 0.0
+    truncate: float = 0.0
+    garbage: float = 0.0
+    seq_jump: float = 0.0
+    seed: Optional[int] = None
+
+    def validate(self) -> None:
+        for k in ("bit_flips", "drop_bytes", "truncate", "garbage", "seq_jump"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise MagrsError(f"faults.{k}: a probability in [0, 1], got {v!r}")
+        if self.bit_flips + self.drop_bytes + self.truncate > 1.0:
+            raise MagrsError(
+                "faults: bit_flips + drop_bytes + truncate must be <= 1 (at most one corruption per packet), "
+                f"got {self.bit_flips + self.drop_bytes + self.truncate:g}"
+            )
+
+    @property
+    def any(self) -> bool:
+        return any((self.bit_flips, self.drop_bytes, self.truncate, self.garbage, self.seq_jump))
+
+
+@dataclass
+class EmittedFrame:
+    """One frame as the emulated firmware produced it (before any fault).
+
+    Attributes
+    ----------
+    index : int
+        Frame number since the start (0, 1, ...).
+    seq, t_us : int
+        Wire values (u32).
+    counts : ndarray of int16, shape (N, 3)
+    status : ndarray of uint8, shape (N,)
+    pose : ndarray, shape (6,)
+        True magnet pose (mm, unit axis).
+    """
+
+    index: int
+    seq: int
+    t_us: int
+    counts: np.ndarray
+    status: np.ndarray
+    pose: np.ndarray
+
+
+@dataclass
+class EmulatorReport:
+    """What the emulator sent and injected.
+
+    ``intact_seqs`` lists the seq of every packet delivered uncorrupted, in order.
+    """
+
+    protocol: str = "binary"
+    packets: int = 0
+    intact: int = 0
+    bytes: int = 0
+    bit_flips: int = 0
+    drop_bytes: int = 0
+    truncated: int = 0
+    garbage_bursts: int = 0
+    garbage_bytes: int = 0
+    seq_jumps: int = 0
+    jumped_seqs: int = 0
+    unheard: int = 0
+    saturated: int = 0
+    skipped: int = 0
+    late_rebases: int = 0
+    elapsed_s: float = 0.0
+    intact_seqs: list[int] = field(default_factory=list)
+
+    @property
+    def rate_hz(self) -> float:
+        """Achieved packet rate (written or unheard) over the run, Hz."""
+        n = self.packets + self.unheard
+        return (n - 1) / self.elapsed_s if self.elapsed_s > 0 and n > 1 else math.nan
+
+    def expected_counters(self) -> dict[str, int]:
+        """The :class:`magrs.serial.Counters` values of a reader that read
+        everything written, from the first byte."""
+        lost = gaps = 0
+        s = self.intact_seqs
+        for a, b in zip(s, s[1:]):
+            d = (b - a) % (1 << 32)
+            if d > 1:
+                lost += d - 1
+                gaps += 1
+        if self.protocol == "binary":
+            crc, framing = self.bit_flips, self.drop_bytes + self.truncated + self.garbage_bursts
+        else:
+            crc, framing = self.bit_flips + self.drop_bytes + self.truncated, self.garbage_bursts
+        return {
+            "bytes": self.bytes,
+            "frames": self.intact,
+            "crc_failures": crc,
+            "framing_errors": framing,
+            "lost_frames": lost,
+            "sequence_gaps": gaps,
+            "seq_resets": 0,
+            "saturated": self.saturated,
+            "skipped": self.skipped,
+            "sync_discards": 0,
+        }
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        del d["intact_seqs"]
+        d["rate_hz"] = self.rate_hz
+        d["expected_counters"] = self.expected_counters()
+        return d
+
+
+class Emulator:
+    """Emulated microcontroller firmware streaming a magnetometer array.
+
+    Parameters
+    ----------
+    rig : Rig
+        Sensor positions, magnet, noise, LSB and range.
+    trajectory : str
+        ``"circle"`` (radius 82.5 mm at z = 100 mm, axis up, one turn per
+        ``period_s``), ``"random-walk"`` (smooth random motion inside the
+        workspace, wandering axis) or ``"static"`` (centre of the array at
+        z = 100 mm, axis up).
+    rate_hz : float
+        Frame rate.
+    seed : int, optional
+        Random source of the trajectory, the noise and skipped sensors.
+    protocol : str
+        ``"binary"`` or ``"text"``.
+    model : str
+        Source model passed to :func:`magrs.simulate`.
+    noise_uT : float, optional
+        Noise sigma (default: ``rig.sensor.noise_uT``; 0: noise-free).
+    faults : Faults, optional
+    skip : float
+        Probability that a sensor reading is marked skipped.
+    seq_start, t_start_us : int
+        First ``seq`` and clock value (test the u32 wrap).
+    clock_ppm : float
+        MCU clock rate error: ``t_us`` runs ``1 + clock_ppm·1e-6`` times host time.
+    period_s : float
+        Period of the ``circle`` trajectory, s.
+    """
+
+    def __init__(
+        self,
+        rig: Rig,
+        *,
+        trajectory: str = "circle",
+        rate_hz: float = 200.0,
+        seed: Optional[int] = 0,
+        protocol: str = "binary",
+        model: str = "dipole",
+        noise_uT: Optional[float] = None,
+        faults: Optional[Faults] = None,
+        skip: float = 0.0,
+        seq_start: int = 0,
+        t_start_us: int = 0,
+        clock_ppm: float = 0.0,
+        period_s: float = 4.0,
+    ) -> None:
+        if trajectory not in TRAJECTORIES:
+            raise MagrsError(f"trajectory: expected one of {', '.join(TRAJECTORIES)}, got {trajectory!r}")
+        if protocol not in ("binary", "text"):
+            raise MagrsError(f"protocol: expected 'binary' or 'text', got {protocol!r}")
+        if not (math.isfinite(rate_hz) and 0 < rate_hz <= 100_000):
+            raise MagrsError(f"rate_hz: must be in (0, 100000], got {rate_hz!r}")
+        if not 0.0 <= skip <= 1.0:
+            raise MagrsError(f"skip: a probability in [0, 1], got {skip!r}")
+        if rig.n_sensors > 255:
+            raise MagrsError(f"rig: the wire protocol carries at most 255 sensors, this rig has {rig.n_sensors}")
+        if not period_s > 0:
+            raise MagrsError(f"period_s: must be > 0, got {period_s!r}")
+        self.rig = rig
+        self.trajectory = trajectory
+        self.rate_hz = float(rate_hz)
+        self.protocol = protocol
+        self.model = model
+        self.noise_uT = rig.sensor.noise_uT if noise_uT is None else float(noise_uT)
+        if not (math.isfinite(self.noise_uT) and self.noise_uT >= 0):
+            raise MagrsError(f"noise_uT: must be finite and >= 0, got {noise_uT!r}")
+        self.faults = faults or Faults()
+        self.faults.validate()
+        self.skip = float(skip)
+        self.seq_start = int(seq_start) % (1 << 32)
+        self.t_start_us = int(t_start_us) % (1 << 32)
+        self.clock_ppm = float(clock_ppm)
+        self.period_s = float(period_s)
+        self.lsb_uT = float(rig.sensor.lsb_uT)
+        self.range_counts = round(rig.sensor.range_uT / self.lsb_uT)
+        if self.range_counts > 32767:
+            raise MagrsError(
+                f"rig: range {rig.sensor.range_uT} uT is {self.range_counts} counts of {self.lsb_uT} uT, beyond int16"
+            )
+        self._rng = np.random.default_rng(seed)
+        self._frng = np.random.default_rng(self.faults.seed)
+        self.report = EmulatorReport(protocol=protocol)
+        # trajectory state
+        self._walk_pos = np.array([0.0, 0.0, 100.0])
+        self._walk_vel = np.zeros(3)
+        self._walk_axis = np.array([0.0, 0.0, 1.0])
+        self._seq_extra = 0
+        # the simulation needs the magnet's body for exact models later: pass the model name through
+        simulate(rig, np.array([[0.0, 0.0, 100.0, 0.0, 0.0, 1.0]]), model=model)
+
+    # ------------------------------------------------------------ readings
+    def _poses(self, k0: int, n: int) -> np.ndarray:
+        t = (k0 + np.arange(n)) / self.rate_hz
+        if self.trajectory == "circle":
+            w = 2 * np.pi * t / self.period_s
+            pos = np.column_stack([CIRCLE_RADIUS_MM * np.cos(w), CIRCLE_RADIUS_MM * np.sin(w), np.full(n, CIRCLE_Z_MM)])
+            return np.hstack([pos, np.tile([0.0, 0.0, 1.0], (n, 1))])
+        if self.trajectory == "static":
+            return np.tile([0.0, 0.0, 100.0, 0.0, 0.0, 1.0], (n, 1))
+        # random walk: an Ornstein-Uhlenbeck velocity (~60 mm/s), reflected at the workspace walls
+        lo, hi = self.rig.workspace.as_array()
+        dt = 1.0 / self.rate_hz
+        out = np.empty((n, 6))
+        for i in range(n):
+            self._walk_vel += -2.0 * self._walk_vel * dt + 60.0 * 2.0 * math.sqrt(dt) * self._rng.normal(size=3)
+            p = self._walk_pos + self._walk_vel * dt
+            for a in range(3):
+                if p[a] < lo[a] or p[a] > hi[a]:
+                    self._walk_vel[a] = -self._walk_vel[a]
+                    p[a] = min(max(p[a], lo[a]), hi[a])
+            self._walk_pos = p
+            ax = self._walk_axis + 0.5 * math.sqrt(dt) * self._rng.normal(size=3)
+            if ax[2] < 0.2:  # keep the north pole roughly up, like a hand-held magnet
+                ax[2] = 0.2
+            self._walk_axis = ax / np.linalg.norm(ax)
+            out[i, :3] = p
+            out[i, 3:] = self._walk_axis
+        return out
+
+    def frames(self) -> Iterator[EmittedFrame]:
+        """The endless stream of frames (without faults, except seq jumps)."""
+        n = self.rig.n_sensors
+        k = 0
+        chunk = max(1, min(1024, int(self.rate_hz)))
+        rc = self.range_counts
+        while True:
+            poses = self._poses(k, chunk)
+            b = simulate(self.rig, poses, model=self.model, noise=self.noise_uT, rng=self._rng)
+            counts = np.rint(b / self.lsb_uT)
+            over = np.abs(counts) >= rc
+            counts = np.clip(counts, -rc, rc).astype(np.int16)
+            status = np.where(over.any(axis=2), STATUS_READY | STATUS_OVERFLOW, STATUS_READY).astype(np.uint8)
+            if self.skip > 0:
+                sk = self._rng.random((chunk, n)) < self.skip
+                status[sk] = STATUS_SKIPPED
+                counts[sk] = 0
+            for i in range(chunk):
+                idx = k + i
+                t_us = self.t_start_us + round(idx / self.rate_hz * 1e6 * (1.0 + self.clock_ppm * 1e-6))
+                yield EmittedFrame(
+                    index=idx,
+                    seq=(self.seq_start + idx + self._seq_extra) % (1 << 32),
+                    t_us=t_us % (1 << 32),
+                    counts=counts[i],
+                    status=status[i],
+                    pose=poses[i],
+                )
+            k += chunk
+
+    # ---------------------------------------------------------------- wire
+    def header(self) -> bytes:
+        """The text protocol's header line."""
+        return f"# magrs text v1 n_sensors={self.rig.n_sensors} lsb_uT={self.lsb_uT!r} checksum=xor8\r\n".encode()
+
+    def _text_line(self, f: EmittedFrame) -> tuple[bytes, bytes]:
+        parts = [str(f.seq), str(f.t_us)]
+        for i in range(f.counts.shape[0]):
+            if f.status[i] & STATUS_SKIPPED:
+                parts += ["", "", ""]
+            else:
+                parts += [str(int(v)) for v in f.counts[i]]
+        body = ",".join(parts).encode()
+        x = 0
+        for c in body:
+            x ^= c
+        return body, f"*{x:02X}\r\n".encode()
+
+    def wire(self, f: EmittedFrame, *, protect: bool = False) -> bytes:
+        """The bytes of one frame on the wire, with at most one corruption and
+        possibly a garbage burst after it; updates :attr:`report`.
+
+        Parameters
+        ----------
+        f : EmittedFrame
+        protect : bool
+            Inject nothing into this frame (the first and the last).
+        """
+        fl = self.faults
+        r = self.report
+        rng = self._frng
+        u = rng.random() if fl.any and not protect else 2.0
+        kind = None
+        if u < fl.bit_flips:
+            kind = "bit_flip"
+        elif u < fl.bit_flips + fl.drop_bytes:
+            kind = "drop_bytes"
+        elif u < fl.bit_flips + fl.drop_bytes + fl.truncate:
+            kind = "truncate"
+        if self.protocol == "binary":
+            payload = packet_payload(f.seq, f.t_us, self.lsb_uT, f.counts, f.status)
+            if kind == "bit_flip":
+                buf = bytearray(payload)
+                i = int(rng.integers(4, len(buf)))
+                buf[i] ^= 1 << int(rng.integers(0, 8))
+                out = cobs_encode(bytes(buf)) + b"\x00"
+            else:
+                enc = cobs_encode(payload)
+                if kind == "drop_bytes":
+                    k = 1 + len(payload) // 254
+                    drop = set(rng.choice(np.arange(5, len(enc)), size=k, replace=False).tolist())
+                    enc = bytes(b for j, b in enumerate(enc) if j not in drop)
+                elif kind == "truncate":
+                    enc = enc[: int(rng.integers(1, len(payload) + 1))]
+                out = enc + b"\x00"
+        else:
+            body, tail = self._text_line(f)
+            if kind == "bit_flip":
+                buf = bytearray(body)
+                buf[int(rng.integers(1, len(buf)))] ^= 1 << int(rng.integers(0, 8))
+                out = bytes(buf) + tail
+            elif kind == "drop_bytes":
+                j = int(rng.integers(1, len(body)))
+                out = body[:j] + body[j + 1 :] + tail
+            elif kind == "truncate":
+                out = body[: int(rng.integers(1, len(body)))] + b"\r\n"
+            else:
+                out = body + tail
+        if kind == "bit_flip":
+            r.bit_flips += 1
+        elif kind == "drop_bytes":
+            r.drop_bytes += 1
+        elif kind == "truncate":
+            r.truncated += 1
+        else:
+            r.intact += 1
+            r.intact_seqs.append(f.seq)
+            r.saturated += int(((f.status & STATUS_OVERFLOW) != 0).sum())
+            r.skipped += int(((f.status & STATUS_SKIPPED) != 0).sum())
+        if not protect and fl.garbage and rng.random() < fl.garbage:
+            out += self._garbage()
+        r.packets += 1
+        return out
+
+    def _garbage(self) -> bytes:
+        rng = self._frng
+        n = int(rng.integers(2100, 4001)) if rng.random() < 0.1 else int(rng.integers(1, 301))
+        g = bytearray(rng.integers(1, 256, size=n, dtype=np.uint8).tobytes())
+        if self.protocol == "binary":
+            if n >= 3 and g[0] >= 3 and g[1:3] == b"MG":
+                g[1] = 0x01  # never decodable as the magic
+            g += b"\x00"
+        else:
+            g = bytearray(b if b != 0x0A else 0x0B for b in g)
+            g[0] = int(rng.integers(0x80, 0x100))
+            g += b"\n"
+        self.report.garbage_bursts += 1
+        self.report.garbage_bytes += len(g)
+        return bytes(g)
+
+    def packets(self, n: int) -> list[tuple[EmittedFrame, bytes]]:
+        """``n`` frames with their wire bytes, unpaced (what :meth:`stream` would write)."""
+        data: list[bytes] = []
+        emitted: list[EmittedFrame] = []
+        self.stream(data.append, frames=n, realtime=False, on_frame=lambda f, _ok: emitted.append(f))
+        return list(zip(emitted, data))
+
+    def _maybe_jump(self, last: bool) -> None:
+        fl = self.faults
+        if fl.seq_jump and not last and self._frng.random() < fl.seq_jump:
+            k = int(self._frng.integers(1, 101))
+            self._seq_extra += k
+            self.report.seq_jumps += 1
+            self.report.jumped_seqs += k
+
+    # -------------------------------------------------------------- stream
+    def stream(
+        self,
+        write: Callable[[bytes], Any],
+        *,
+        frames: Optional[int] = None,
+        seconds: Optional[float] = None,
+        realtime: bool = True,
+        stop: Optional[threading.Event] = None,
+        connected: Optional[Callable[[], bool]] = None,
+        on_frame: Optional[Callable[[EmittedFrame, bool], None]] = None,
+        fault_log: Optional[IO[str]] = None,
+    ) -> EmulatorReport:
+        """Stream frames through ``write`` on a deadline schedule.
+
+        Parameters
+        ----------
+        write : callable
+            Called with each frame's bytes (a blocking write).
+        frames, seconds : optional
+            Stop after this many frames / this long (s); default: until ``stop``.
+        realtime : bool
+            Pace at ``rate_hz`` (frame k due at ``t0 + k / rate_hz``; more than
+            1 s behind, the schedule is re-based instead of bursting). ``False``:
+            as fast as ``write`` takes them.
+        stop : threading.Event, optional
+            Set it to end the stream.
+        connected : callable, optional
+            While it returns ``False`` nobody listens: frames are generated
+            (``seq`` advances) but not written, counted as ``unheard``.
+        on_frame : callable, optional
+            Called with each (:class:`EmittedFrame`, intact) after writing.
+        fault_log : text stream, optional
+            One JSON line per injected fault.
+
+        Returns
+        -------
+        EmulatorReport
+        """
+        if frames is not None and frames < 1:
+            raise MagrsError(f"frames: must be >= 1, got {frames}")
+        if seconds is not None and not seconds > 0:
+            raise MagrsError(f"seconds: must be > 0, got {seconds!r}")
+        if frames is None and seconds is not None:
+            frames = max(1, round(seconds * self.rate_hz))
+        ev = stop or threading.Event()
+        r = self.report
+        it = self.frames()
+        period = 1.0 / self.rate_hz
+        t0 = time.perf_counter()
+        k = 0
+        first_heard = True  # the first frame a (re)connected reader hears is never corrupted
+        while not ev.is_set() and (frames is None or k < frames):
+            if realtime:
+                due = t0 + k * period
+                now = time.perf_counter()
+                if now < due:
+                    ev.wait(due - now)
+                    if ev.is_set():
+                        break
+                elif now - due > 1.0:
+                    t0 = now - k * period
+                    r.late_rebases += 1
+            last = frames is not None and k == frames - 1
+            if k > 0:
+                self._maybe_jump(last)
+            f = next(it)
+            k += 1
+            if connected is not None and not connected():
+                r.unheard += 1
+                first_heard = True
+                continue
+            before = (r.bit_flips, r.drop_bytes, r.truncated, r.garbage_bursts)
+            data = self.wire(f, protect=first_heard or last)
+            if self.protocol == "text" and (first_heard or f.index % max(1, round(self.rate_hz)) == 0):
+                data = self.header() + data  # first, then once a second for late listeners
+            first_heard = False
+            intact = (r.bit_flips, r.drop_bytes, r.truncated) == before[:3]
+            if fault_log is not None:
+                after = (r.bit_flips, r.drop_bytes, r.truncated, r.garbage_bursts)
+                for name, a, b in zip(("bit_flip", "drop_bytes", "truncate", "garbage"), before, after):
+                    if b > a:
+                        fault_log.write(json.dumps({"seq": f.seq, "index": f.index, "fault": name}) + "\n")
+                fault_log.flush()
+            write(data)
+            r.bytes += len(data)
+            if on_frame is not None:
+                on_frame(f, intact)
+        r.elapsed_s = time.perf_counter() - t0
+        return r
+
+
+# ------------------------------------------------------------------- ports
+class PtyPort:
+    """The master side of a new pseudo-terminal; its slave path is :attr:`name`.
+
+    The slave is put in raw mode and closed here, so :meth:`connected` tells
+    whether a reader holds it open (the master sees ``POLLHUP`` otherwise).
+    """
+
+    def __init__(self) -> None:
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self.name = os.ttyname(slave)
+        os.close(slave)
+        self._poll = select.poll()
+        self._poll.register(self.master, select.POLLHUP)
+
+    def connected(self) -> bool:
+        """A reader has the slave open."""
+        return not any(ev & select.POLLHUP for _, ev in self._poll.poll(0))
+
+    def wait_connected(self, stop: threading.Event, settle_s: float = 0.1) -> bool:
+        """Block until a reader opens the slave (then ``settle_s`` more, for its
+        input flush on open); ``False`` if stopped first."""
+        while not stop.is_set():
+            if self.connected():
+                stop.wait(settle_s)
+                return not stop.is_set()
+            stop.wait(0.02)
+        return False
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self.master, view)
+            except BlockingIOError:  # pragma: no cover - the master is blocking
+                continue
+            view = view[n:]
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            os.close(self.master)
+
+
+def wire_bytes_per_frame(rig: Rig, protocol: str) -> int:
+    """Typical bytes per frame on the wire (binary: exact; text: an estimate)."""
+    n = rig.n_sensors
+    if protocol == "binary":
+        size = 18 + 7 * n
+        return size + 1 + size // 254 + 1
+    return 24 + 3 * n * 6
+
+
+def run_emulator(args: Any, out: IO[str] = sys.stdout, err: IO[str] = sys.stderr) -> int:
+    """``magrs emulate`` (``args`` from its argparse parser)."""
+    rig = Rig.load(args.rig) if args.rig else Rig.default()
+    faults = Faults(
+        bit_flips=args.bit_flips,
+        drop_bytes=args.drop_bytes,
+        truncate=args.truncate,
+        garbage=args.garbage,
+        seq_jump=args.seq_jump,
+        seed=args.fault_seed if args.fault_seed is not None else (None if args.seed is None else args.seed + 1),
+    )
+    emu = Emulator(
+        rig,
+        trajectory=args.trajectory,
+        rate_hz=args.rate,
+        seed=args.seed,
+        protocol=args.protocol,
+        model=args.model,
+        noise_uT=args.noise,
+        faults=faults,
+        skip=args.skip,
+        seq_start=args.seq_start,
+        t_start_us=args.t_start_us,
+        clock_ppm=args.clock_ppm,
+        period_s=args.period,
+    )
+    need = wire_bytes_per_frame(rig, args.protocol) * 10 * args.rate
+    if need > args.baud:
+        print(
+            f"magrs emulate: warning: {args.rate:g} Hz of {args.protocol} frames needs about {need:.0f} baud, "
+            f"more than --baud {args.baud}: a real UART would fall behind",
+            file=err,
+        )
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    log = open(args.fault_log, "w") if args.fault_log else None
+    port: Any = None
+    pty: Optional[PtyPort] = None
+    try:
+        if args.port:
+            import serial
+
+            try:
+                port = serial.serial_for_url(args.port, baudrate=args.baud, write_timeout=5.0)
+            except (serial.SerialException, OSError, ValueError) as e:
+                raise MagrsError(f"cannot open {args.port} ({e})") from None
+            print(f"PORT {args.port}", file=out, flush=True)
+            write: Callable[[bytes], Any] = port.write
+            connected = None
+        else:
+            pty = PtyPort()
+            print(f"PORT {pty.name}", file=out, flush=True)
+            write = pty.write
+            connected = pty.connected
+            if not args.no_wait and not pty.wait_connected(stop):
+                return 0
+        try:
+            rep = emu.stream(
+                write,
+                frames=args.frames,
+                seconds=args.seconds,
+                stop=stop,
+                connected=connected,
+                fault_log=log,
+            )
+        except OSError as e:
+            raise MagrsError(f"writing to {args.port or (pty.name if pty else '?')} failed ({e})") from None
+        if pty is not None and not stop.is_set():
+            # let the reader drain what is buffered before the pseudo-terminal goes away
+            t_end = time.perf_counter() + args.linger
+            while time.perf_counter() < t_end and pty.connected() and not stop.is_set():
+                stop.wait(0.02)
+        summary = rep.as_dict()
+        if log is not None:
+            log.write(json.dumps({"summary": summary}) + "\n")
+        print(
+            f"magrs emulate: {rep.packets} packets ({rep.intact} intact, {rep.unheard} unheard) at "
+            f"{rep.rate_hz:.2f} Hz; injected bit_flips={rep.bit_flips} drop_bytes={rep.drop_bytes} "
+            f"truncated={rep.truncated} garbage={rep.garbage_bursts} seq_jumps={rep.seq_jumps}",
+            file=err,
+            flush=True,
+        )
+        return 0
+    finally:
+        if log is not None:
+            log.close()
+        if port is not None:
+            with contextlib.suppress(Exception):
+                port.flush()
+                port.close()
+        if pty is not None:
+            pty.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+__all__ = [
+    "TRAJECTORIES",
+    "EmittedFrame",
+    "Emulator",
+    "EmulatorReport",
+    "Faults",
+    "PtyPort",
+    "run_emulator",
+    "wire_bytes_per_frame",
+]

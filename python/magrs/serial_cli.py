@@ -1,0 +1,185 @@
+"""The hardware-in-the-loop commands of the ``magrs`` CLI.
+
+magrs emulate [PORT] [--trajectory circle|random-walk|static] [--rate HZ] ...
+magrs record PORT --out REC.h5 [--frames N | --seconds S] [--rig RIG.toml] [--reconnect]
+magrs track PORT [--model M] [--out POSES.h5|.csv] [--json] [--view]
+
+:func:`add_serial_commands` adds them to the parser of :mod:`magrs.cli`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from .errors import MagrsError
+from .rig import Rig
+
+EXIT_PORT = 3
+"""Exit status when the port was lost or stalled (the recording is still valid)."""
+EXIT_SIGNAL = 130
+"""Exit status after Ctrl-C / SIGTERM (the recording is still valid)."""
+
+
+def _rig(args: argparse.Namespace) -> Rig:
+    return Rig.load(args.rig) if args.rig else Rig.default()
+
+
+def _exit_status(res: Any, cmd: str) -> int:
+    if res.reason == "port":
+        print(f"magrs {cmd}: error: {res.error}", file=sys.stderr)
+        return EXIT_PORT
+    if res.reason in ("SIGINT", "SIGTERM"):
+        return EXIT_SIGNAL
+    return 0
+
+
+def _print_counters(res: Any, stats_json: Any) -> None:
+    c = res.counters
+    print(f"  counters: {c.summary()}")
+    if res.clock.get("offset_s") == res.clock.get("offset_s"):  # not NaN
+        print(f"  clock: host - mcu offset {res.clock['offset_s']:.6f} s, drift {res.clock['drift_ppm']:.1f} ppm")
+    if stats_json:
+        Path(stats_json).write_text(json.dumps(res.as_dict(), indent=2))
+        print(f"  wrote {stats_json}")
+
+
+def cmd_emulate(args: argparse.Namespace) -> int:
+    from .emulator import run_emulator
+
+    return run_emulator(args)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from .serial import record
+
+    rig = _rig(args)
+    res = record(
+        args.port,
+        args.out,
+        rig,
+        frames=args.frames,
+        seconds=args.seconds,
+        protocol=args.protocol,
+        baudrate=args.baud,
+        stall_timeout=args.stall_timeout,
+        reconnect=args.reconnect,
+        reconnect_timeout=args.reconnect_timeout,
+    )
+    how = {"SIGINT": "stopped by Ctrl-C", "SIGTERM": "stopped by SIGTERM", "port": "stopped: port lost"}
+    ended = how.get(res.reason, "done")
+    print(f"{args.out}: recorded {res.frames} frames ({ended}; protocol {res.protocol or 'unknown'})")
+    _print_counters(res, args.stats_json)
+    return _exit_status(res, "record")
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    from .serial import latency_stats, track
+
+    if args.pirnet or args.lut:
+        raise MagrsError(
+            "--pirnet/--lut: PIRNet tracking is not available yet (it comes with a later release); use --model"
+        )
+    rig = _rig(args)
+    display = None
+    if not args.no_display:
+        if sys.stderr.isatty():
+            display = sys.stderr
+        elif sys.stdout.isatty() and not args.json:
+            display = sys.stdout
+    res = track(
+        args.port,
+        rig,
+        model=args.model,
+        frames=args.frames,
+        seconds=args.seconds,
+        protocol=args.protocol,
+        baudrate=args.baud,
+        stall_timeout=args.stall_timeout,
+        reconnect=args.reconnect,
+        reconnect_timeout=args.reconnect_timeout,
+        out=args.out,
+        json_out=sys.stdout if args.json else None,
+        display=display,
+        view=args.view,
+    )
+    info = sys.stderr if args.json else sys.stdout
+    lat = latency_stats(res.latency_us)
+    msg = f"magrs track: {res.frames} frames tracked ({res.reason})"
+    if lat.get("n"):
+        msg += f"; latency us mean {lat['mean']:.0f} p50 {lat['p50']:.0f} p99 {lat['p99']:.0f} max {lat['max']:.0f}"
+    print(msg, file=info)
+    print(f"  counters: {res.counters.summary()}", file=info)
+    if args.out:
+        print(f"  wrote {args.out}", file=info)
+    if args.stats_json:
+        Path(args.stats_json).write_text(json.dumps(res.as_dict(), indent=2))
+    return _exit_status(res, "track")
+
+
+def _port_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("port", help="serial port: /dev/ttyUSB0, /dev/pts/N, socket://host:port, ... (pyserial URL)")
+    p.add_argument("--rig", help="rig TOML (default: the paper's 5x5 rig); its sensor count must match the device")
+    p.add_argument("--protocol", choices=("auto", "binary", "text"), default="auto", help="wire protocol")
+    p.add_argument("--baud", type=int, default=921600, help="line speed (default 921600)")
+    lim = p.add_mutually_exclusive_group()
+    lim.add_argument("--frames", type=int, help="stop after N frames")
+    lim.add_argument("--seconds", type=float, help="stop after S seconds")
+    p.add_argument("--stall-timeout", type=float, default=5.0, help="no data for this long (s) is a stall (default 5)")
+    p.add_argument("--reconnect", action="store_true", help="re-open the port after a loss or stall, with backoff")
+    p.add_argument("--reconnect-timeout", type=float, help="give up reconnecting after this long (s)")
+    p.add_argument("--stats-json", help="also write the counters as JSON")
+
+
+def add_serial_commands(sub: Any) -> None:
+    """Add ``emulate``, ``record`` and ``track`` to the CLI's subparsers."""
+    em = sub.add_parser("emulate", help="emulate the microcontroller: stream simulated frames into a port")
+    em.add_argument("port", nargs="?", help="where to stream (pyserial URL or device); default: a new pseudo-terminal")
+    em.add_argument("--trajectory", choices=("circle", "random-walk", "static"), default="circle")
+    em.add_argument("--period", type=float, default=4.0, help="circle period, s")
+    em.add_argument("--rate", type=float, default=200.0, help="frames per second (default 200)")
+    em.add_argument("--baud", type=int, default=921600)
+    lim = em.add_mutually_exclusive_group()
+    lim.add_argument("--frames", type=int, help="stop after N frames")
+    lim.add_argument("--seconds", type=float, help="stop after S seconds")
+    em.add_argument("--seed", type=int, default=0, help="seed of the trajectory and noise")
+    em.add_argument("--protocol", choices=("binary", "text"), default="binary")
+    em.add_argument("--model", default="dipole", help="source model for the readings (default dipole)")
+    em.add_argument("--rig", help="rig TOML (default: the paper's rig)")
+    em.add_argument("--noise", type=float, help="noise sigma, uT (default: the rig's)")
+    em.add_argument("--skip", type=float, default=0.0, help="probability that a sensor reading is skipped")
+    em.add_argument("--bit-flips", type=float, default=0.0, metavar="P", help="per packet: flip one bit")
+    em.add_argument("--drop-bytes", type=float, default=0.0, metavar="P", help="per packet: drop bytes")
+    em.add_argument("--truncate", type=float, default=0.0, metavar="P", help="per packet: cut it short")
+    em.add_argument("--garbage", type=float, default=0.0, metavar="P", help="per packet: a garbage burst after it")
+    em.add_argument("--seq-jump", type=float, default=0.0, metavar="P", help="per packet: skip 1-100 seq numbers")
+    em.add_argument("--fault-seed", type=int, help="seed of the fault injection (default: --seed + 1)")
+    em.add_argument("--fault-log", help="write every injected fault as JSON lines, then a summary line")
+    em.add_argument("--seq-start", type=int, default=0, help="first seq (u32)")
+    em.add_argument("--t-start-us", type=int, default=0, help="first MCU clock value, us (u32)")
+    em.add_argument("--clock-ppm", type=float, default=0.0, help="MCU clock rate error, ppm")
+    em.add_argument("--no-wait", action="store_true", help="pseudo-terminal: stream before a reader opens it")
+    em.add_argument("--linger", type=float, default=2.0, help="pseudo-terminal: keep it open this long at the end")
+    em.set_defaults(func=cmd_emulate)
+
+    rc = sub.add_parser("record", help="record frames from a serial port into a recording (HDF5)")
+    _port_options(rc)
+    rc.add_argument("--out", required=True, help="recording to write (HDF5, FORMAT.md section 1)")
+    rc.set_defaults(func=cmd_record)
+
+    tr = sub.add_parser("track", help="live magnet poses from a serial port")
+    _port_options(tr)
+    tr.add_argument("--model", default="dipole", help="source model (default dipole)")
+    tr.add_argument("--pirnet", help="PIRNet checkpoint (not available yet)")
+    tr.add_argument("--lut", help="PIRNet lookup table (not available yet)")
+    tr.add_argument("--out", help="poses to write: .csv (incremental) or HDF5 (FORMAT.md section 4)")
+    tr.add_argument("--json", action="store_true", help="one JSON object per frame on stdout")
+    tr.add_argument("--view", action="store_true", help="live 3D view (matplotlib)")
+    tr.add_argument("--no-display", action="store_true", help="no live status line on the terminal")
+    tr.set_defaults(func=cmd_track)
+
+
+__all__ = ["add_serial_commands"]
