@@ -14,7 +14,7 @@ the north pole. Every bad-input error is a :class:`MagrsError` (a ``ValueError``
 
 from __future__ import annotations
 
-from . import effects
+from . import datasets, diagnose, effects
 from ._core import __version__
 from .errors import FormatError, MagrsError
 from .io import (
@@ -44,6 +44,8 @@ __all__ = [
     "SensorModel",
     "Workspace",
     "__version__",
+    "datasets",
+    "diagnose",
     "effects",
     "localize",
     "pose_errors",

@@ -33,10 +33,8 @@ def _progress(total: int, desc: str):  # type: ignore[no-untyped-def]
 def cmd_localize(args: argparse.Namespace) -> int:
     if args.model not in MODELS:
         if args.model.endswith(".json") or Path(args.model).exists():
-            raise MagrsError(
-                f"--model {args.model}: calibrated model files (magrs diagnose's model.json) are not supported yet"
-            )
-        raise MagrsError(f"--model: unknown model {args.model!r} (available: {', '.join(MODELS)})")
+            return _localize_calibrated(args)
+        raise MagrsError(f"--model: unknown model {args.model!r} (available: {', '.join(MODELS)} or a model.json)")
     rec = read_recording(args.recording)
     rig = Rig.load(args.rig) if args.rig else rec.rig
     if rig.n_sensors != rec.rig.n_sensors:
@@ -95,6 +93,93 @@ def cmd_localize(args: argparse.Namespace) -> int:
                 f"mean orientation error {oe.mean():.3f} deg ({known.sum()} frames)"
             )
     print(f"  wrote {args.out}")
+    return 0
+
+
+def _localize_calibrated(args: argparse.Namespace) -> int:
+    """``magrs localize REC.h5 --model DIR/model.json``: the calibrated forward model of ``magrs diagnose``."""
+    from .diagnose import load_model, localize_with_model
+
+    doc = load_model(args.model)
+    rec = read_recording(args.recording)
+    n = len(doc["spec"]["sensor_positions_mm"])
+    if n != rec.rig.n_sensors:
+        raise MagrsError(f"--model: {n} sensors but the recording has {rec.rig.n_sensors}")
+    t0 = time.perf_counter()
+    t_total = rec.n_frames
+    poses = np.full((t_total, 6), np.nan)
+    resid = np.full(t_total, np.nan)
+    conv = np.zeros(t_total, dtype=bool)
+    cov = np.full((t_total, 6, 6), np.nan)
+    chunk = max(1, int(args.chunk))
+    with _progress(t_total, "localize") as bar:
+        for s in range(0, t_total, chunk):
+            e = min(t_total, s + chunk)
+            out = localize_with_model(doc, rec.B[s:e], rec.t[s:e])
+            poses[s:e], resid[s:e], conv[s:e], cov[s:e] = (
+                out["pose"],
+                out["residual_uT"],
+                out["converged"],
+                out["covariance"],
+            )
+            bar.update(e - s)
+    dt = time.perf_counter() - t0
+    frame = "reference frame" if doc.get("reference_frame") else "array frame"
+    names = ", ".join(e["name"] for e in doc["spec"]["effects"]) or "nominal"
+    write_poses(args.out, poses, resid, conv, covariance=cov, model=f"calibrated ({names}); poses in the {frame}")
+    print(
+        f"{args.recording}: {t_total} frames with the calibrated model ({names}), {conv.sum()} converged, "
+        f"{dt / max(t_total, 1) * 1e6:.0f} us/frame; poses in the {frame}"
+    )
+    if rec.pose is not None:
+        known = ~np.any(np.isnan(rec.pose), axis=1) & ~np.any(np.isnan(poses), axis=1)
+        if known.any():
+            pe, oe = pose_errors(poses[known], rec.pose[known])
+            print(
+                f"  against the reference poses: mean position error {pe.mean():.3f} mm, "
+                f"mean orientation error {oe.mean():.3f} deg ({known.sum()} frames)"
+            )
+    print(f"  wrote {args.out}")
+    return 0
+
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    from .diagnose import diagnose
+
+    rec = read_recording(args.recording)
+    rig = Rig.load(args.rig) if args.rig else None
+    sim = read_recording(args.sim).B if args.sim else None
+    t0 = time.perf_counter()
+    d = diagnose(
+        rec,
+        rig=rig,
+        sim=sim,
+        blind=args.blind,
+        nominal=args.nominal,
+        progress=(lambda s: print(s, file=sys.stderr)) if not args.quiet else None,
+    )
+    paths = d.write(args.out)
+    print(f"{args.recording}: diagnosed in {time.perf_counter() - t0:.1f} s ({d.mode})")
+    print(f"  noise floor {d.noise_floor_uT:.3f} uT ({d.noise_source})")
+    print(f"  where: {d.locate['summary']}")
+    print(
+        f"  fit: RMS {d.before['rms_uT']:.3f} -> {d.after['rms_uT']:.3f} uT, "
+        f"chi2/dof {d.before['chi2_per_dof']:.1f} -> {d.after['chi2_per_dof']:.2f}"
+    )
+    for e in d.effects:
+        where = f" (sensors {e['sensors']})" if e["sensors"] else ""
+        print(f"  found {e['name']}{where}: dBIC {e['evidence'].get('delta_bic', 0):.0f}")
+    for p in d.confounded:
+        print(f"  confounded: {' vs '.join(p)} (the data cannot tell them apart)")
+    if d.unexplained["significant"]:
+        print(f"  unexplained: {d.unexplained['description']}")
+    if d.localization:
+        lo = d.localization
+        print(
+            f"  held-out localisation: {lo['before']['pos_mm']:.3f} -> {lo['after']['pos_mm']:.3f} mm, "
+            f"{lo['before']['ori_deg']:.3f} -> {lo['after']['ori_deg']:.3f} deg (CRB {lo['crb_pos_mm']:.3f} mm)"
+        )
+    print(f"  wrote {paths['report']}, {paths['html']}, {paths['model']}")
     return 0
 
 
@@ -211,7 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument(
         "--model",
         default="dipole",
-        help="source model: dipole (default), octupole or exact (the recording's magnet body)",
+        help="source model: dipole (default), octupole, exact (the recording's magnet body), "
+        "or a calibrated model.json written by magrs diagnose",
     )
     lo.add_argument("--track", action="store_true", help="warm-start each frame from the previous one")
     lo.add_argument("--fit-strength", action="store_true", help="estimate the magnet strength per frame")
@@ -276,6 +362,19 @@ def build_parser() -> argparse.ArgumentParser:
     ic.add_argument("--units", default="uT", help="units of the readings: uT (default), mT, G, nT")
     ic.add_argument("--counts", action="store_true", help="readings are raw counts (scaled by the rig's lsb_uT)")
     ic.set_defaults(func=cmd_import_csv)
+
+    dg = sub.add_parser(
+        "diagnose",
+        help="locate the sim-vs-real mismatch, name the physics left out, model it, show the fit improve",
+    )
+    dg.add_argument("recording", help="recording (HDF5), with reference poses unless --blind")
+    dg.add_argument("--out", required=True, help="output folder: report.json, report.html, model.json")
+    dg.add_argument("--rig", help="nominal rig TOML (default: the rig stored in the recording)")
+    dg.add_argument("--sim", help="your own simulated readings at the same poses (a recording file)")
+    dg.add_argument("--nominal", default="dipole", choices=["dipole", "octupole", "exact"], help="nominal source model")
+    dg.add_argument("--blind", action="store_true", help="no reference poses: estimate them with the nominal model")
+    dg.add_argument("--quiet", action="store_true", help="no progress messages")
+    dg.set_defaults(func=cmd_diagnose)
 
     rg = sub.add_parser("rig", help="print or write the paper's default rig as TOML")
     rg.add_argument("--out", help="file to write")

@@ -62,10 +62,11 @@ def _figures(d: Any) -> dict[str, str]:
                     fontsize=7,
                     color="w" if m[i, a] < vmax / 3 else "k",
                 )
-            ax.set_title(f"{title}: axis {'xyz'[a]} (RMS residual, noise sigmas)", fontsize=9)
+            ax.set_title(f"{title}, axis {'xyz'[a]}", fontsize=10)
             ax.set_aspect("equal")
             ax.set_xticks([])
             ax.set_yticks([])
+    fig.suptitle("RMS residual per sensor, in noise sigmas (array seen from above)", fontsize=11)
     fig.colorbar(sc, ax=axes, label="log10 sigma")
     out["maps"] = _png(fig)
     dist = f["before_z"]["_dist"]
