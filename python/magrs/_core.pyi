@@ -1,11 +1,12 @@
 # Hand-written stubs of the compiled core; checked against the module by
 # `python -m mypy.stubtest magrs._core` in CI.
-from typing import Any, Optional
+from typing import Any, Optional, final
 
 import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "LookupTable",
     "MagrsError",
     "__version__",
     "calibrate",
@@ -13,9 +14,11 @@ __all__ = [
     "field_batch",
     "localize",
     "localize_model",
+    "lut_corrections",
     "model_jacobian",
     "num_threads",
     "simulate_model",
+    "slerp",
     "termination_names",
 ]
 __version__: str
@@ -111,3 +114,42 @@ def check_model(model_json: str) -> int:
 
 def termination_names() -> list[str]: ...
 def num_threads() -> int: ...
+
+# ---- PIRNet lookup-table compensation (rust/src/lut.rs) ----
+@final
+class LookupTable:
+    """Pose-correction table (see magrs.lut): grid axes (mm), orientation slots
+    (O, 3), node-major corrections (nx·ny·nz·O, 3) in mm and rad."""
+
+    def __new__(
+        cls,
+        x_mm: npt.NDArray[np.float64],
+        y_mm: npt.NDArray[np.float64],
+        z_mm: npt.NDArray[np.float64],
+        orientations: npt.NDArray[np.float64],
+        dpos_mm: npt.NDArray[np.float64],
+        rotvec_rad: npt.NDArray[np.float64],
+        *,
+        k_orient: int = 4,
+        max_angle_rad: float = ...,
+    ) -> LookupTable: ...
+    @property
+    def n_nodes(self) -> int: ...
+    def apply(
+        self, estimates: npt.NDArray[np.float64], *, iterations: int = 3, threads: Optional[int] = None
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+        """Corrected poses (T, 6) and outside flags (T,) for estimates (T, 6)."""
+    def interpolate(
+        self, queries: npt.NDArray[np.float64]
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+        """One step at queries (T, 6): position correction (T, 3), corrected axis (T, 3), flags (T,)."""
+
+def lut_corrections(
+    truth: npt.NDArray[np.float64], estimate: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """p_true − p_est (M, 3) mm and the est → true axis rotation vector (M, 3) rad."""
+
+def slerp(
+    a: npt.NDArray[np.float64], b: npt.NDArray[np.float64], t: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """Spherical linear interpolation (eq. 13) of unit vectors a, b (T, 3) at t (T,)."""

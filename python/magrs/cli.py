@@ -19,6 +19,7 @@ import numpy as np
 from .errors import MagrsError
 from .io import read_recording, write_poses
 from .localization import localize, pose_errors
+from .pirnet_cli import add_pirnet_commands, localize_with_pirnet
 from .rig import Rig
 from .serial_cli import add_serial_commands
 from .simulation import MODELS
@@ -31,6 +32,8 @@ def _progress(total: int, desc: str):  # type: ignore[no-untyped-def]
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
+    if getattr(args, "pirnet", None) or getattr(args, "lut", None):  # PIRNet / lookup table: pirnet_cli.py
+        return localize_with_pirnet(args)
     if args.model not in MODELS:
         if args.model.endswith(".json") or Path(args.model).exists():
             return _localize_calibrated(args)
@@ -380,6 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     rg.add_argument("--out", help="file to write")
     rg.set_defaults(func=cmd_rig)
     add_serial_commands(sub)
+    add_pirnet_commands(sub)
     return p
 
 

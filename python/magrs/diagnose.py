@@ -653,6 +653,7 @@ def diagnose(
     holdout_fraction: float = 0.2,
     max_groups: int = 2000,
     progress: Optional[Callable[[str], None]] = None,
+    _blind_pass: bool = False,
 ) -> Diagnosis:
     """Diagnose a recording against the nominal model (see the module docs).
 
@@ -681,20 +682,21 @@ def diagnose(
     if rig.n_sensors != rec.rig.n_sensors:
         raise MagrsError(f"rig: {rig.n_sensors} sensors but the recording has {rec.rig.n_sensors}")
     mode = "supervised (reference poses held fixed)"
-    if blind or rec.pose is None:
-        say("blind mode: estimating poses with the nominal localiser")
-        est = localize(rec.B, rig, model=nominal, fit_background=True)
-        rec = Recording(
-            rig=rec.rig,
-            t=rec.t,
-            B=rec.B,
-            pose=est.pose,
-            config=rec.config,
-            background=rec.background,
-            source=rec.source,
-            description=rec.description,
+    if (blind or rec.pose is None) and not _blind_pass:
+        return _diagnose_blind(
+            rec,
+            rig,
+            nominal=nominal,
+            sim=sim,
+            bic_min=bic_min,
+            chi2_target=chi2_target,
+            max_effects=max_effects,
+            folds=folds,
+            max_groups=max_groups,
+            say=say,
         )
-        mode = "blind (poses from the nominal localiser, then held fixed)"
+    if _blind_pass:
+        mode = "blind (poses estimated jointly by alternation, no reference poses)"
         blind = True
     data_all = _prepare(rec, rig, max_groups)
     g_all = len(data_all.poses)
@@ -1017,6 +1019,57 @@ def diagnose(
             "final_pred": final_pred,
         },
     )
+
+
+def _group_means(rec: Recording) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-configuration mean readings, mean times and the group of each frame."""
+    ids = rec.config if rec.config is not None else np.arange(rec.n_frames)
+    _, inv = np.unique(ids, return_inverse=True)
+    g = int(inv.max()) + 1
+    ok = np.isfinite(rec.B)
+    s = np.zeros((g,) + rec.B.shape[1:])
+    c = np.zeros_like(s)
+    np.add.at(s, inv, np.where(ok, rec.B, 0.0))
+    np.add.at(c, inv, ok.astype(float))
+    with np.errstate(invalid="ignore"):
+        mean = s / c
+    t = np.bincount(inv, weights=rec.t, minlength=g) / np.bincount(inv, minlength=g)
+    return mean, t, inv
+
+
+def _diagnose_blind(
+    rec: Recording, rig: Rig, *, say: Callable[[str], None], iterations: int = 3, **kw: Any
+) -> Diagnosis:
+    """Blind mode: no reference poses. Poses and model are estimated jointly by
+    alternation: poses from the nominal localiser (with a background), then
+    repeatedly a diagnosis with the poses held fixed and a re-localisation of
+    every configuration with the calibrated model. Frame effects (array pose,
+    marker offset, magnetisation tilt, time lag) are not identifiable without
+    reference poses and are not tested."""
+    mean, t, inv = _group_means(rec)
+    say("blind mode: poses from the nominal localiser")
+    poses = localize(mean, rig, model=kw.get("nominal", "dipole"), fit_background=True).pose
+    d: Optional[Diagnosis] = None
+    for it in range(iterations):
+        cur = Recording(
+            rig=rec.rig,
+            t=rec.t,
+            B=rec.B,
+            pose=poses[inv],
+            config=rec.config,
+            background=rec.background,
+            source=rec.source,
+            description=rec.description,
+        )
+        d = diagnose(
+            cur, rig=rig, holdout_fraction=0.0, _blind_pass=True, progress=say, **{k: v for k, v in kw.items()}
+        )
+        say(f"blind iteration {it + 1}: chi2/dof {d.after['chi2_per_dof']:.2f}")
+        if d.after["chi2_per_dof"] <= kw.get("chi2_target", 1.15):
+            break
+        poses = localize_with_model(d.model, mean, t, init=poses)["pose"]
+    assert d is not None
+    return d
 
 
 def _heldout_localization(

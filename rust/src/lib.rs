@@ -15,6 +15,7 @@ pub mod exact;
 pub use error::{Error, Result};
 pub mod fields;
 pub mod localize;
+pub mod lut;
 pub mod solver;
 
 #[cfg(feature = "python")]

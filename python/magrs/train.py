@@ -1,0 +1,394 @@
+"""Training of PIRNet (the seed paper's two-phase strategy, section II-B 3).
+
+1. **Pretrain** on the simulated set (:func:`magrs.datasets.paper_simulated_set`:
+   58,320 noisy point-dipole samples): ``B_real`` is the noisy reading, so
+   the network learns the dipole prior (``ΔB ≈ 0``) and its input scales.
+2. **Fine-tune** on a measured recording with reference poses, split by
+   static configuration (``/frames/config``; the paper's 288 configurations
+   of 50 frames give 230 for training = 11,500 frames and 58 = 2,900 for
+   validation, no configuration in both): ``B_real`` is the reading minus
+   the mean magnet-removed background, ``B_sim = magrs.simulate(rig, pose)``.
+
+Loss (eq. 11), in normalised units: ``(1 − λ) mean_w[(B_sim + ΔB − B_real)²] / s²
++ λ mean[(L ∇·ΔB)²] / s²`` with ``s`` the output scale, ``L`` = 10 mm, the
+data term over unsaturated, finite components only and the divergence from
+six shifted arrays (:func:`magrs.pirnet.divergence`) on a sub-batch.
+
+Early stopping on the validation RMS (uT), the best weights kept; seeds for
+torch and NumPy; a wall-clock budget (default 270 s on one CPU thread: on a
+shared machine torch's OpenMP threads stall each other, one thread is faster).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, Optional
+
+import numpy as np
+
+from .errors import MagrsError
+from .io import Recording
+from .pirnet import Normalization, PIRNet, PIRNetConfig, divergence, grid_of, require_torch
+from .rig import Rig
+from .simulation import simulate
+
+DIV_LENGTH_MM = 10.0
+"""Length that makes the divergence dimensionless in the loss (mm)."""
+
+
+@dataclass
+class TrainConfig:
+    """Training settings.
+
+    Attributes
+    ----------
+    pretrain_epochs, finetune_epochs : int
+        Epoch caps of the two phases.
+    batch_size : int
+    lr_pretrain, lr_finetune : float
+        Adam learning rates (cosine decay within each phase).
+    lam : float
+        ``λ`` of eq. 11 (weight of the divergence term).
+    div_batch : int
+        Samples of each batch used for the divergence term.
+    patience : int
+        Early stopping: epochs without a better validation RMS.
+    val_fraction : float
+        Share of configurations held out for validation.
+    seed : int
+    threads : int
+        torch CPU threads.
+    max_seconds : float
+        Wall-clock budget of both phases together (s).
+    pretrain_share : float
+        Share of the budget the pretraining may use.
+    """
+
+    pretrain_epochs: int = 2
+    finetune_epochs: int = 60
+    batch_size: int = 256
+    lr_pretrain: float = 2e-3
+    lr_finetune: float = 2e-3
+    lam: float = 0.02
+    div_batch: int = 32
+    patience: int = 8
+    val_fraction: float = 0.2
+    seed: int = 0
+    threads: int = 1
+    max_seconds: float = 270.0
+    pretrain_share: float = 0.3
+
+
+@dataclass
+class PairSet:
+    """Training pairs: poses (M, 6), ``B_sim`` and ``B_real`` (M, N, 3) uT,
+    a mask of usable components (M, N, 3) and configuration ids (M,)."""
+
+    poses: np.ndarray
+    b_sim: np.ndarray
+    b_real: np.ndarray
+    mask: np.ndarray
+    config: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.poses.shape[0])
+
+    def subset(self, idx: np.ndarray) -> PairSet:
+        return PairSet(self.poses[idx], self.b_sim[idx], self.b_real[idx], self.mask[idx], self.config[idx])
+
+
+@dataclass
+class History:
+    """Per-epoch record of a training run."""
+
+    phase: list[str] = field(default_factory=list)
+    train_loss: list[float] = field(default_factory=list)
+    val_rms_uT: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+    best_val_rms_uT: float = float("nan")
+    baseline_val_rms_uT: float = float("nan")
+    n_train: int = 0
+    n_val: int = 0
+    n_train_configs: int = 0
+    n_val_configs: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def background_of(rec: Recording) -> Optional[np.ndarray]:
+    """Mean magnet-removed reading (N, 3) uT of a recording, or None."""
+    if rec.background is None or len(rec.background) == 0:
+        return None
+    bg = np.nanmean(rec.background, axis=0)
+    return None if not np.all(np.isfinite(bg)) else bg
+
+
+def pairs_from_recording(rec: Recording, background: Optional[np.ndarray] = None) -> PairSet:
+    """Pairs from a measured recording with reference poses: ``B_real`` is the
+    reading minus ``background``, ``B_sim`` the dipole at the reference pose."""
+    if rec.pose is None:
+        raise MagrsError("recording: PIRNet training needs reference poses (/frames/pose)")
+    known = np.all(np.isfinite(rec.pose), axis=1)
+    if known.sum() == 0:
+        raise MagrsError("recording: no frame has a reference pose")
+    poses = rec.pose[known]
+    b = rec.B[known]
+    r = rec.rig.sensor.range_uT
+    mask = np.isfinite(b) & (np.abs(np.nan_to_num(b)) < r)
+    b_real = np.nan_to_num(b - (0.0 if background is None else background))
+    config = rec.config[known] if rec.config is not None else np.arange(len(poses), dtype=np.int64)
+    return PairSet(poses, simulate(rec.rig, poses), b_real, mask, np.asarray(config, dtype=np.int64))
+
+
+def pairs_from_simulated(rig: Rig, poses: np.ndarray, b: np.ndarray) -> PairSet:
+    """Pairs from a simulated set: ``B_real`` = its (noisy) readings."""
+    r = rig.sensor.range_uT
+    mask = np.isfinite(b) & (np.abs(np.nan_to_num(b)) < r)
+    return PairSet(poses, simulate(rig, poses), np.nan_to_num(b), mask, np.arange(len(poses), dtype=np.int64))
+
+
+def split_by_config(config: np.ndarray, val_fraction: float = 0.2, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices (train, val) with whole configurations on one side only.
+
+    ``round(val_fraction × n_configs)`` configurations (at least one when there
+    are two or more) go to validation, drawn with ``seed``."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise MagrsError(f"val_fraction: must be in [0, 1), got {val_fraction}")
+    ids = np.unique(config)
+    n_val = round(val_fraction * len(ids))
+    if len(ids) >= 2 and val_fraction > 0:
+        n_val = min(max(n_val, 1), len(ids) - 1)
+    rng = np.random.default_rng(seed)
+    val_ids = rng.choice(ids, size=n_val, replace=False) if n_val else np.array([], dtype=ids.dtype)
+    is_val = np.isin(config, val_ids)
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def _tensors(ps: PairSet) -> tuple[Any, ...]:
+    torch = require_torch()
+    f = torch.float32
+    return (
+        torch.tensor(ps.poses, dtype=f),
+        torch.tensor(ps.b_sim, dtype=f),
+        torch.tensor(ps.b_real, dtype=f),
+        torch.tensor(ps.mask, dtype=f),
+    )
+
+
+def _loss(model: PIRNet, batch: tuple[Any, ...], lam: float, div_batch: int) -> Any:
+    """Eq. 11 on one batch (normalised units)."""
+    p, bs, br, m = batch
+    s = model.norm.delta_scale_uT
+    d = model.delta_t(bs, p)
+    data = (((bs + d - br) / s) ** 2 * m).sum() / m.sum().clamp(min=1.0)
+    if lam <= 0:
+        return data
+    sh = model.delta_shifted_t(p[:div_batch]) / s  # (b, 6, 3, R, C)
+    div = divergence(sh, model.config.div_step_mm) * DIV_LENGTH_MM
+    return (1.0 - lam) * data + lam * (div**2).mean()
+
+
+def _val_rms(model: PIRNet, t: tuple[Any, ...], batch: int = 4096) -> float:
+    """RMS (uT) of ``B_sim + ΔB − B_real`` over the usable components."""
+    torch = require_torch()
+    p, bs, br, m = t
+    num, den = 0.0, 0.0
+    with torch.no_grad():
+        for i in range(0, len(p), batch):
+            sl = slice(i, i + batch)
+            r = (bs[sl] + model.delta_t(bs[sl], p[sl]) - br[sl]) * m[sl]
+            num += float((r**2).sum())
+            den += float(m[sl].sum())
+    return float(np.sqrt(num / max(den, 1.0)))
+
+
+def _phase(
+    model: PIRNet,
+    name: str,
+    train: tuple[Any, ...],
+    val: tuple[Any, ...],
+    *,
+    epochs: int,
+    lr: float,
+    cfg: TrainConfig,
+    deadline: float,
+    hist: History,
+    progress: bool,
+    log: Callable[[str], None],
+) -> None:
+    torch = require_torch()
+    from tqdm import tqdm
+
+    n = len(train[0])
+    if n == 0:
+        return
+    steps_per_epoch = max(1, (n + cfg.batch_size - 1) // cfg.batch_size)
+    opt = torch.optim.Adam(model.net.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs * steps_per_epoch), eta_min=lr * 0.02)
+    gen = torch.Generator().manual_seed(cfg.seed + (0 if name == "pretrain" else 1))
+    best = _val_rms(model, val) if len(val[0]) else float("inf")
+    best_state = copy.deepcopy(model.net.state_dict())
+    bad = 0
+    for ep in range(epochs):
+        if time.perf_counter() > deadline:
+            log(f"  {name}: time budget reached after {ep} epochs")
+            break
+        model.net.train()
+        perm = torch.randperm(n, generator=gen)
+        tot = 0.0
+        bar = tqdm(
+            range(steps_per_epoch), desc=f"{name} {ep + 1}/{epochs}", unit="batch", disable=not progress, leave=False
+        )
+        for k in bar:
+            idx = perm[k * cfg.batch_size : (k + 1) * cfg.batch_size]
+            loss = _loss(model, tuple(x[idx] for x in train), cfg.lam, cfg.div_batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            tot += float(loss.detach())
+            if k % 10 == 0:
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+            if time.perf_counter() > deadline:
+                break
+        bar.close()
+        model.net.eval()
+        v = _val_rms(model, val) if len(val[0]) else float("nan")
+        hist.phase.append(name)
+        hist.train_loss.append(tot / steps_per_epoch)
+        hist.val_rms_uT.append(v)
+        if progress:
+            log(f"  {name} epoch {ep + 1}: loss {tot / steps_per_epoch:.4f}, validation RMS {v:.3f} uT")
+        if v < best - 1e-4:
+            best, bad = v, 0
+            best_state = copy.deepcopy(model.net.state_dict())
+        else:
+            bad += 1
+            if bad >= cfg.patience:
+                log(f"  {name}: early stop after {ep + 1} epochs (best validation RMS {best:.3f} uT)")
+                break
+    model.net.load_state_dict(best_state)
+    model.net.eval()
+
+
+def train_pirnet(
+    real: Recording,
+    sim: Optional[tuple[np.ndarray, np.ndarray]] = None,
+    *,
+    model_config: Optional[PIRNetConfig] = None,
+    config: Optional[TrainConfig] = None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> tuple[PIRNet, History]:
+    """Pretrain on a simulated set, fine-tune on a measured recording.
+
+    Parameters
+    ----------
+    real : Recording
+        Measured recording with reference poses (and ideally ``/frames/config``
+        and a background block). Its rig (with ``grid_shape``) is the model's.
+    sim : (poses (M, 6), readings (M, N, 3)), optional
+        The simulated set; default: :func:`magrs.datasets.paper_simulated_set`
+        for the recording's rig (58,320 samples).
+    model_config : PIRNetConfig, optional
+        Architecture (rows/cols are taken from the rig).
+    config : TrainConfig, optional
+    progress : bool
+        tqdm bars and per-epoch lines.
+    log : callable
+        Where progress lines go.
+
+    Returns
+    -------
+    (PIRNet, History)
+    """
+    torch = require_torch()
+    cfg = config or TrainConfig()
+    rig = real.rig
+    rows, cols = grid_of(rig)
+    mc = copy.deepcopy(model_config) if model_config is not None else PIRNetConfig()
+    mc.rows, mc.cols = rows, cols
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(max(1, int(cfg.threads)))  # 1: OpenMP threads stall on a busy machine
+    torch.set_flush_denormal(True)
+    t0 = time.perf_counter()
+    if sim is None:
+        from .datasets import paper_simulated_set
+
+        sim = paper_simulated_set(rig, seed=cfg.seed)
+    bg = background_of(real)
+    rp = pairs_from_recording(real, bg)
+    tr_idx, va_idx = split_by_config(rp.config, cfg.val_fraction, cfg.seed)
+    rtr, rva = rp.subset(tr_idx), rp.subset(va_idx)
+    sp = pairs_from_simulated(rig, np.asarray(sim[0], dtype=np.float64), np.asarray(sim[1], dtype=np.float64))
+    rng = np.random.default_rng(cfg.seed)
+    perm = rng.permutation(len(sp))
+    n_sv = max(1, len(sp) // 20)
+    s_va, s_tr = sp.subset(perm[:n_sv]), sp.subset(perm[n_sv:])
+    # normalisation: input scale from the simulated readings, output scale from the real residual
+    b_scale = float(np.sqrt(np.mean(np.where(sp.mask, sp.b_sim, 0.0) ** 2)))
+    res = (rtr.b_real - rtr.b_sim)[rtr.mask]
+    d_scale = float(np.sqrt(np.mean(res**2))) if res.size else 1.0
+    norm = Normalization.for_rig(rig, b_scale, max(d_scale, 1e-3))
+    model = PIRNet(mc, rig, norm, background_uT=bg)
+    hist = History(
+        n_train=len(rtr),
+        n_val=len(rva),
+        n_train_configs=len(np.unique(rtr.config)),
+        n_val_configs=len(np.unique(rva.config)),
+    )
+    va_t = _tensors(rva) if len(rva) else _tensors(rtr)
+    hist.baseline_val_rms_uT = float(np.sqrt(np.mean(((rva.b_real - rva.b_sim)[rva.mask]) ** 2))) if len(rva) else 0.0
+    log(
+        f"PIRNet {rows}x{cols}, {model.n_parameters()} parameters; simulated set {len(sp)} samples; "
+        f"real {len(rtr)} train / {len(rva)} val frames "
+        f"({hist.n_train_configs} / {hist.n_val_configs} configurations); "
+        f"dipole-only validation RMS {hist.baseline_val_rms_uT:.3f} uT"
+    )
+    budget = float(cfg.max_seconds) - (time.perf_counter() - t0)
+    t1 = time.perf_counter()
+    _phase(
+        model,
+        "pretrain",
+        _tensors(s_tr),
+        _tensors(s_va),
+        epochs=cfg.pretrain_epochs,
+        lr=cfg.lr_pretrain,
+        cfg=cfg,
+        deadline=t1 + budget * cfg.pretrain_share,
+        hist=hist,
+        progress=progress,
+        log=log,
+    )
+    _phase(
+        model,
+        "finetune",
+        _tensors(rtr),
+        va_t,
+        epochs=cfg.finetune_epochs,
+        lr=cfg.lr_finetune,
+        cfg=cfg,
+        deadline=t1 + budget,
+        hist=hist,
+        progress=progress,
+        log=log,
+    )
+    hist.seconds = time.perf_counter() - t0
+    hist.best_val_rms_uT = _val_rms(model, va_t)
+    model.info = {
+        "trained_s": hist.seconds,
+        "val_rms_uT": hist.best_val_rms_uT,
+        "dipole_val_rms_uT": hist.baseline_val_rms_uT,
+        "n_train_frames": hist.n_train,
+        "n_val_frames": hist.n_val,
+        "train_config": asdict(cfg),
+    }
+    log(
+        f"trained in {hist.seconds:.0f} s: validation RMS {hist.best_val_rms_uT:.3f} uT "
+        f"(dipole alone {hist.baseline_val_rms_uT:.3f} uT)"
+    )
+    return model, hist
