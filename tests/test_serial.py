@@ -671,11 +671,43 @@ def test_track_command_json_and_poses_file(tmp_path):
     assert "latency us" in p.stderr
 
 
-def test_track_command_clear_errors():
+def test_track_with_a_calibrated_model_from_diagnose(tmp_path):
+    """An exact-ring rig tracked through the pseudo-terminal with the model.json
+    that magrs diagnose calibrated (finite magnet size): closer to the truth
+    than the dipole."""
+    from magrs.datasets import measured_like
+    from magrs.diagnose import diagnose
+
+    rig = magrs.Rig.default()
+    m = measured_like(rig, [], seed=1, repeats=5)
+    diagnose(m.recording).write(tmp_path / "diag")
+    model = tmp_path / "diag" / "model.json"
+    poses = {}
+    for name, extra in (("dipole", []), ("calibrated", ["--model", str(model)])):
+        out = tmp_path / f"{name}.h5"
+        with emulator("--rate", "200", "--trajectory", "circle", "--model", "exact", "--seed", "3") as (_emu, port):
+            p = subprocess.run(
+                magrs_cmd("track", port, "--frames", "100", "--out", str(out), *extra),
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+        assert p.returncode == 0, p.stderr
+        poses[name] = magrs.read_poses(out).pose
+    # the circle of the emulator: radius 82.5 mm at z = 100 mm
+    err = {
+        k: np.abs(np.hypot(v[:, 0], v[:, 1]) - 82.5).mean() + np.abs(v[:, 2] - 100.0).mean() for k, v in poses.items()
+    }
+    assert err["calibrated"] < 0.5 * err["dipole"], err
+
+
+def test_track_command_clear_errors(tmp_path):
     p = subprocess.run(
-        magrs_cmd("track", "loop://", "--pirnet", "c.pt", "--lut", "l.h5"), capture_output=True, text=True
+        magrs_cmd("track", "loop://", "--pirnet", "c.pt", "--lut", str(tmp_path / "l.npz")),
+        capture_output=True,
+        text=True,
     )
-    assert p.returncode == 2 and "not available yet" in p.stderr and "Traceback" not in p.stderr
+    assert p.returncode == 2 and "l.npz" in p.stderr and "Traceback" not in p.stderr
     p = subprocess.run(
         magrs_cmd("track", "loop://", "--view", "--frames", "1"),
         capture_output=True,

@@ -1117,7 +1117,12 @@ def load_model(path: PathLike) -> dict[str, Any]:
 
 
 def localize_with_model(
-    model_doc: dict[str, Any], readings: np.ndarray, t: np.ndarray, *, init: Optional[np.ndarray] = None
+    model_doc: dict[str, Any],
+    readings: np.ndarray,
+    t: np.ndarray,
+    *,
+    init: Optional[np.ndarray] = None,
+    init_in_array_frame: bool = True,
 ) -> dict[str, np.ndarray]:
     """Localise frames with a calibrated model; poses come back in the
     reference frame when the model knows it (array pose, marker offset).

@@ -1341,7 +1341,16 @@ class Tracker:
         Frames with fewer usable components (finite, unsaturated) get a NaN pose.
     """
 
-    def __init__(self, rig: Rig, model: str = "dipole", min_components: int = 5) -> None:
+    def __init__(
+        self,
+        rig: Rig,
+        model: str = "dipole",
+        min_components: int = 5,
+        *,
+        lut: Any = None,
+        pirnet: Any = None,
+        calibrated: Optional[dict[str, Any]] = None,
+    ) -> None:
         from .simulation import MODELS
 
         if model not in MODELS:
@@ -1350,6 +1359,15 @@ class Tracker:
         self.model = model
         self.min_components = int(min_components)
         self.prev: Optional[np.ndarray] = None
+        self.lut = lut
+        self.pirnet = pirnet
+        self.calibrated = calibrated
+        # the paper's pipeline works on background-subtracted readings (stored with the table or model)
+        bg = getattr(lut, "background_uT", None)
+        if bg is None:
+            bg = getattr(pirnet, "background_uT", None)
+        self.background = None if bg is None else np.asarray(bg, dtype=np.float64)
+        self._dipole_prev: Optional[np.ndarray] = None
 
     def step(self, frame: Frame) -> TrackedPose:
         """Solve one frame; the latency is measured up to the return."""
@@ -1360,11 +1378,34 @@ class Tracker:
         if usable < self.min_components:
             pose = np.full(6, np.nan)
             resid, conv = math.nan, False
-            self.prev = None
+            self.prev = self._dipole_prev = None
+        elif self.calibrated is not None:
+            from .diagnose import localize_with_model
+
+            out = localize_with_model(
+                self.calibrated,
+                b,
+                np.array([frame.t]),
+                init=None if self.prev is None else self.prev[None],
+                init_in_array_frame=self.prev is None,
+            )
+            pose = out["pose"][0]
+            resid, conv = float(out["residual_uT"][0]), bool(out["converged"][0])
+            self.prev = pose if np.all(np.isfinite(pose)) and conv else None
         else:
-            res = localize(b, self.rig, init=self.prev, model=self.model, threads=1)
-            pose = res.pose[0]
+            if self.background is not None:
+                b = b - self.background
+            res = localize(b, self.rig, init=self._dipole_prev, model=self.model, threads=1)
+            est = res.pose[0]
             resid, conv = float(res.residual_uT[0]), bool(res.converged[0])
+            self._dipole_prev = est if np.all(np.isfinite(est)) else None
+            pose = est
+            if self.lut is not None:
+                pose = self.lut.apply(est[None], threads=1)[0][0]
+            elif self.pirnet is not None:
+                from .pirnet import localize_direct
+
+                pose = localize_direct(self.pirnet, b[None], est[None])["pose"][0]
             self.prev = pose if np.all(np.isfinite(pose)) else None
         lat = (time.perf_counter() - frame.t_arrival) * 1e6
         return TrackedPose(
@@ -1519,6 +1560,9 @@ def track(
     view: bool = False,
     on_pose: Optional[Callable[[TrackedPose, Frame], None]] = None,
     reader: Optional[SerialReader] = None,
+    lut: Any = None,
+    pirnet: Any = None,
+    calibrated: Optional[dict[str, Any]] = None,
 ) -> RunResult:
     """Live poses from a port: warm-started LM per frame.
 
@@ -1528,6 +1572,12 @@ def track(
         See :func:`record`.
     model : str
         Source model.
+    lut, pirnet : optional
+        The paper's pipeline: a :class:`magrs.lut.LookupTable` applied to the
+        dipole estimate, or (without a table) LM on a loaded PIRNet model.
+    calibrated : dict, optional
+        A calibrated model (``magrs diagnose``'s model.json, loaded by
+        :func:`magrs.diagnose.load_model`); poses then come in its reference frame.
     out : path, optional
         Poses to write: ``.csv`` (incremental) or HDF5 (FORMAT.md section 4,
         written when the loop ends, also on Ctrl-C or port loss).
@@ -1548,7 +1598,7 @@ def track(
         With ``latency_us`` per frame.
     """
     _check_limits(frames, seconds)
-    tracker = Tracker(rig, model)
+    tracker = Tracker(rig, model, lut=lut, pirnet=pirnet, calibrated=calibrated)
     viewer = _View(rig) if view else None
     rd = reader or SerialReader(
         port,

@@ -79,11 +79,29 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_track(args: argparse.Namespace) -> int:
     from .serial import latency_stats, track
 
-    if args.pirnet or args.lut:
-        raise MagrsError(
-            "--pirnet/--lut: PIRNet tracking is not available yet (it comes with a later release); use --model"
-        )
     rig = _rig(args)
+    lut = pirnet = calibrated = None
+    model = args.model
+    if args.lut:
+        from .lut import LookupTable
+
+        if not Path(args.lut).exists():
+            raise MagrsError(f"--lut {args.lut}: no such file")
+        lut = LookupTable.load(args.lut)
+    if args.pirnet and lut is None:
+        from .pirnet import load_pirnet
+
+        if not Path(args.pirnet).exists():
+            raise MagrsError(f"--pirnet {args.pirnet}: no such file")
+        pirnet = load_pirnet(args.pirnet)
+    if model.endswith(".json"):
+        from .diagnose import load_model
+
+        calibrated = load_model(model)
+        model = "dipole"
+    for other, name in ((lut, "--lut"), (pirnet, "--pirnet")):
+        if other is not None and other.rig.n_sensors != rig.n_sensors:
+            raise MagrsError(f"{name}: made for {other.rig.n_sensors} sensors, the rig has {rig.n_sensors}")
     display = None
     if not args.no_display:
         if sys.stderr.isatty():
@@ -93,7 +111,10 @@ def cmd_track(args: argparse.Namespace) -> int:
     res = track(
         args.port,
         rig,
-        model=args.model,
+        model=model,
+        lut=lut,
+        pirnet=pirnet,
+        calibrated=calibrated,
         frames=args.frames,
         seconds=args.seconds,
         protocol=args.protocol,
@@ -172,9 +193,13 @@ def add_serial_commands(sub: Any) -> None:
 
     tr = sub.add_parser("track", help="live magnet poses from a serial port")
     _port_options(tr)
-    tr.add_argument("--model", default="dipole", help="source model (default dipole)")
-    tr.add_argument("--pirnet", help="PIRNet checkpoint (not available yet)")
-    tr.add_argument("--lut", help="PIRNet lookup table (not available yet)")
+    tr.add_argument(
+        "--model",
+        default="dipole",
+        help="source model: dipole (default), octupole, exact, or a calibrated model.json from magrs diagnose",
+    )
+    tr.add_argument("--pirnet", help="PIRNet model (magrs train); alone: LM on the PIRNet-corrected model")
+    tr.add_argument("--lut", help="lookup table (magrs build-lut) applied to the dipole estimate")
     tr.add_argument("--out", help="poses to write: .csv (incremental) or HDF5 (FORMAT.md section 4)")
     tr.add_argument("--json", action="store_true", help="one JSON object per frame on stdout")
     tr.add_argument("--view", action="store_true", help="live 3D view (matplotlib)")
