@@ -701,6 +701,31 @@ def test_track_with_a_calibrated_model_from_diagnose(tmp_path):
     assert err["calibrated"] < 0.5 * err["dipole"], err
 
 
+def test_track_with_the_lookup_table(tmp_path):
+    """The paper's table compensation applied live: a table built from the exact
+    ring corrects the dipole estimates of the emulator's exact-ring readings."""
+    from magrs.lut import build_lut
+
+    rig = magrs.Rig.default()
+    lut = build_lut(lambda p: magrs.simulate(rig, p, model="exact"), rig, n_orientations=60)
+    lut.background_uT = np.zeros((25, 3))
+    lut.save(tmp_path / "lut.npz")
+    err = {}
+    for name, extra in (("dipole", []), ("lut", ["--lut", str(tmp_path / "lut.npz")])):
+        out = tmp_path / f"{name}.h5"
+        with emulator("--rate", "200", "--trajectory", "circle", "--model", "exact", "--seed", "3") as (_emu, port):
+            p = subprocess.run(
+                magrs_cmd("track", port, "--frames", "100", "--out", str(out), *extra),
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+        assert p.returncode == 0, p.stderr
+        v = magrs.read_poses(out).pose
+        err[name] = np.abs(np.hypot(v[:, 0], v[:, 1]) - 82.5).mean() + np.abs(v[:, 2] - 100.0).mean()
+    assert err["lut"] < 0.5 * err["dipole"], err
+
+
 def test_track_command_clear_errors(tmp_path):
     p = subprocess.run(
         magrs_cmd("track", "loop://", "--pirnet", "c.pt", "--lut", str(tmp_path / "l.npz")),
