@@ -25,6 +25,19 @@ from .serial_cli import add_serial_commands
 from .simulation import MODELS
 
 
+def report_against_reference(reference: Optional[np.ndarray], poses: np.ndarray) -> None:
+    """Print the mean errors of ``poses`` against a recording's reference poses (where both are known)."""
+    if reference is None:
+        return
+    known = np.all(np.isfinite(reference), axis=1) & np.all(np.isfinite(poses), axis=1)
+    if known.any():
+        pe, oe = pose_errors(poses[known], reference[known])
+        print(
+            f"  against the reference poses: mean position error {pe.mean():.3f} mm, "
+            f"mean orientation error {oe.mean():.3f} deg ({known.sum()} frames)"
+        )
+
+
 def _progress(total: int, desc: str):  # type: ignore[no-untyped-def]
     from tqdm import tqdm
 
@@ -87,14 +100,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
         f"  median residual {np.nanmedian(resid):.3f} uT, {dt / max(t_total, 1) * 1e6:.1f} us/frame "
         f"({'tracking' if args.track else 'multi-start'})"
     )
-    if rec.pose is not None:
-        known = ~np.any(np.isnan(rec.pose), axis=1) & ~np.any(np.isnan(poses), axis=1)
-        if known.any():
-            pe, oe = pose_errors(poses[known], rec.pose[known])
-            print(
-                f"  against the reference poses: mean position error {pe.mean():.3f} mm, "
-                f"mean orientation error {oe.mean():.3f} deg ({known.sum()} frames)"
-            )
+    report_against_reference(rec.pose, poses)
     print(f"  wrote {args.out}")
     return 0
 
@@ -134,14 +140,7 @@ def _localize_calibrated(args: argparse.Namespace) -> int:
         f"{args.recording}: {t_total} frames with the calibrated model ({names}), {conv.sum()} converged, "
         f"{dt / max(t_total, 1) * 1e6:.0f} us/frame; poses in the {frame}"
     )
-    if rec.pose is not None:
-        known = ~np.any(np.isnan(rec.pose), axis=1) & ~np.any(np.isnan(poses), axis=1)
-        if known.any():
-            pe, oe = pose_errors(poses[known], rec.pose[known])
-            print(
-                f"  against the reference poses: mean position error {pe.mean():.3f} mm, "
-                f"mean orientation error {oe.mean():.3f} deg ({known.sum()} frames)"
-            )
+    report_against_reference(rec.pose, poses)
     print(f"  wrote {args.out}")
     return 0
 

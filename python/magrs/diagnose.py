@@ -175,14 +175,11 @@ def candidates(rig: Rig, *, reference: bool, dynamic: bool, time_span_s: float) 
     return keep
 
 
-def _rotation(rv_deg: np.ndarray) -> np.ndarray:
-    rv = np.radians(np.asarray(rv_deg, dtype=float))
-    th = float(np.linalg.norm(rv))
-    if th == 0.0:
-        return np.eye(3)
-    k = rv / th
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+def _rotation(rv_deg: Any) -> np.ndarray:
+    """Rotation matrix of a rotation vector in degrees."""
+    from .effects import _rotation as rotation_rad
+
+    return rotation_rad(np.radians(np.asarray(rv_deg, dtype=float)))
 
 
 def report_params(name: str, p: dict[str, Any]) -> dict[str, Any]:

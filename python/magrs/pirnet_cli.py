@@ -463,14 +463,9 @@ def localize_with_pirnet(args: argparse.Namespace) -> int:
         f"{args.recording}: {rec.n_frames} frames ({label}; background: {bg_used}), {outside.sum()} outside the table"
     )
     print(f"  {dt / max(rec.n_frames, 1) * 1e6:.1f} us/frame")
-    if rec.pose is not None:
-        known = _known(rec) & np.all(np.isfinite(pose), axis=1)
-        if known.any():
-            pe, oe = pose_errors(pose[known], rec.pose[known])
-            print(
-                f"  against the reference poses: mean position error {pe.mean():.3f} mm, "
-                f"mean orientation error {oe.mean():.3f} deg ({known.sum()} frames)"
-            )
+    from .cli import report_against_reference
+
+    report_against_reference(rec.pose, pose)
     print(f"  wrote {args.out}")
     return 0
 

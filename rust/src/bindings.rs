@@ -22,7 +22,7 @@ use crate::calibrate::{CalibrationData, CalibrationProblem};
 use crate::effects::ForwardModel;
 use crate::error::Error;
 use crate::fields::{AnySource, Body, BodySource, Dipole, Source};
-use crate::localize::{localize_batch, localize_with_model, Batch, LocalizeOptions, PoseState, Unknowns};
+use crate::localize::{localize_batch, localize_with_model, Batch, FrameResult, LocalizeOptions, PoseState, Unknowns};
 use crate::solver::{LmOptions, Termination};
 
 create_exception!(
@@ -413,45 +413,8 @@ fn localize_model<'py>(
         ..LmOptions::default()
     };
     let res = py.allow_threads(|| guarded("localize_model", || localize_with_model(&model, &r, &w, &x0, &t, &lm)))?;
-    let k = res.len();
-    let mut pose = Array2::<f64>::zeros((k, 6));
-    let mut cov = Array3::<f64>::zeros((k, 6, 6));
-    for (i, fr) in res.iter().enumerate() {
-        for a in 0..3 {
-            pose[[i, a]] = fr.state.position[a];
-            pose[[i, 3 + a]] = fr.state.axis[a];
-        }
-        let c6 = fr.covariance6();
-        for a in 0..6 {
-            for b in 0..6 {
-                cov[[i, a, b]] = c6[(a, b)];
-            }
-        }
-    }
-    let d = PyDict::new(py);
-    d.set_item("pose", pose.into_pyarray(py))?;
-    d.set_item(
-        "residual_uT",
-        Array1::from_iter(res.iter().map(|f| f.rms)).into_pyarray(py),
-    )?;
-    d.set_item("chi2", Array1::from_iter(res.iter().map(|f| f.cost)).into_pyarray(py))?;
-    d.set_item(
-        "converged",
-        Array1::from_iter(res.iter().map(|f| f.converged())).into_pyarray(py),
-    )?;
-    d.set_item(
-        "iterations",
-        Array1::from_iter(res.iter().map(|f| f.iterations as i64)).into_pyarray(py),
-    )?;
-    d.set_item(
-        "termination",
-        Array1::from_iter(res.iter().map(|f| f.termination.code())).into_pyarray(py),
-    )?;
-    d.set_item(
-        "n_used",
-        Array1::from_iter(res.iter().map(|f| f.n_used as i64)).into_pyarray(py),
-    )?;
-    d.set_item("covariance", cov.into_pyarray(py))?;
+    let d = results_dict(py, &res)?;
+    d.set_item("chi2", d.get_item("cost")?)?;
     Ok(d)
 }
 
@@ -560,6 +523,11 @@ fn localize<'py>(
             }
         })
     })?;
+    results_dict(py, &res)
+}
+
+/// Per-frame results as a dict of NumPy arrays (the keys `magrs.Localization` reads).
+fn results_dict<'py>(py: Python<'py>, res: &[FrameResult]) -> PyResult<Bound<'py, PyDict>> {
     let t = res.len();
     let mut pose = Array2::<f64>::zeros((t, 6));
     let mut bg = Array2::<f64>::zeros((t, 3));
@@ -583,18 +551,13 @@ fn localize<'py>(
             }
         }
     }
+    let col = |f: &dyn Fn(&FrameResult) -> f64| Array1::from_iter(res.iter().map(f));
     let d = PyDict::new(py);
     d.set_item("pose", pose.into_pyarray(py))?;
-    d.set_item(
-        "strength",
-        Array1::from_iter(res.iter().map(|f| f.state.strength)).into_pyarray(py),
-    )?;
+    d.set_item("strength", col(&|f| f.state.strength).into_pyarray(py))?;
     d.set_item("background_uT", bg.into_pyarray(py))?;
-    d.set_item(
-        "residual_uT",
-        Array1::from_iter(res.iter().map(|f| f.rms)).into_pyarray(py),
-    )?;
-    d.set_item("cost", Array1::from_iter(res.iter().map(|f| f.cost)).into_pyarray(py))?;
+    d.set_item("residual_uT", col(&|f| f.rms).into_pyarray(py))?;
+    d.set_item("cost", col(&|f| f.cost).into_pyarray(py))?;
     d.set_item(
         "converged",
         Array1::from_iter(res.iter().map(|f| f.converged())).into_pyarray(py),
