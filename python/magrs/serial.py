@@ -310,6 +310,8 @@ class _Decoder:
         self.counters = counters
         self._lenient = True  # first segment after (re)open: failures are sync discards
         self.locked = False  # produced a frame or a header (used by auto-detection)
+        self._buf = bytearray()
+        self._discarding = False
 
     def _fail(self, kind: str) -> None:
         if self._lenient:
@@ -322,10 +324,38 @@ class _Decoder:
 
     def resync(self) -> None:
         """Forget any partial segment (after a reconnect): the next one may be joined mid-way."""
-        raise NotImplementedError
+        self._buf.clear()
+        self._discarding = False
+        self._lenient = True
 
     def feed(self, data: bytes, t_arrival: float) -> list[Packet]:
         raise NotImplementedError
+
+    def _split(self, data: bytes, delim: bytes, limit: int, on_segment: Callable[[bytes], None]) -> None:
+        """Hand each complete segment of the stream (between delimiters) to
+        ``on_segment``, in order; the buffer is bounded: a run longer than
+        ``limit`` bytes is one framing error and is skipped up to the next
+        delimiter."""
+        start = 0
+        n = len(data)
+        while start < n:
+            z = data.find(delim, start)
+            end = n if z < 0 else z
+            if not self._discarding:
+                self._buf += data[start:end]
+                if len(self._buf) > limit:
+                    self._fail("framing")  # runaway: one framing error, skip to the next delimiter
+                    self._buf.clear()
+                    self._discarding = True
+            if z < 0:
+                break
+            if self._discarding:
+                self._discarding = False
+            else:
+                seg = bytes(self._buf)
+                self._buf.clear()
+                on_segment(seg)
+            start = z + 1
 
 
 class BinaryDecoder(_Decoder):
@@ -345,42 +375,22 @@ class BinaryDecoder(_Decoder):
         if max_segment < packet_size(1) + 1:
             raise MagrsError(f"max_segment: must be >= {packet_size(1) + 1} bytes, got {max_segment}")
         self.max_segment = int(max_segment)
-        self._buf = bytearray()
-        self._discarding = False
-
-    def resync(self) -> None:
-        self._buf.clear()
-        self._discarding = False
-        self._lenient = True
 
     def feed(self, data: bytes, t_arrival: float = 0.0) -> list[Packet]:
         """Consume bytes; return the packets completed by them (never raises on bad data)."""
         out: list[Packet] = []
-        start = 0
-        n = len(data)
-        while start < n:
-            z = data.find(0, start)
-            end = n if z < 0 else z
-            if not self._discarding:
-                self._buf += data[start:end]
-                if len(self._buf) > self.max_segment:
-                    self._fail("framing")  # runaway: one framing error, skip to the next delimiter
-                    self._buf.clear()
-                    self._discarding = True
-            if z < 0:
-                break
-            if self._discarding:
-                self._discarding = False
-            elif self._buf:
-                seg = bytes(self._buf)
-                self._buf.clear()
-                try:
-                    out.append(decode_packet(seg, t_arrival))
-                    self._lenient = False
-                    self.locked = True
-                except PacketError as e:
-                    self._fail(e.kind)
-            start = z + 1
+
+        def segment(seg: bytes) -> None:
+            if not seg:
+                return  # consecutive delimiters
+            try:
+                out.append(decode_packet(seg, t_arrival))
+                self._lenient = False
+                self.locked = True
+            except PacketError as e:
+                self._fail(e.kind)
+
+        self._split(data, b"\x00", self.max_segment, segment)
         return out
 
 
@@ -414,39 +424,17 @@ class TextDecoder(_Decoder):
         self.n_sensors = n_sensors
         self.checksum_required = False
         self.max_line = int(max_line)
-        self._buf = bytearray()
-        self._discarding = False
-
-    def resync(self) -> None:
-        self._buf.clear()
-        self._discarding = False
-        self._lenient = True
 
     def feed(self, data: bytes, t_arrival: float = 0.0) -> list[Packet]:
         """Consume bytes; return the frames completed by them (never raises on bad data)."""
         out: list[Packet] = []
-        start = 0
-        n = len(data)
-        while start < n:
-            z = data.find(b"\n", start)
-            end = n if z < 0 else z
-            if not self._discarding:
-                self._buf += data[start:end]
-                if len(self._buf) > self.max_line:
-                    self._fail("framing")
-                    self._buf.clear()
-                    self._discarding = True
-            if z < 0:
-                break
-            if self._discarding:
-                self._discarding = False
-            else:
-                line = bytes(self._buf)
-                self._buf.clear()
-                pkt = self._line(line, t_arrival)
-                if pkt is not None:
-                    out.append(pkt)
-            start = z + 1
+
+        def segment(line: bytes) -> None:
+            pkt = self._line(line, t_arrival)
+            if pkt is not None:
+                out.append(pkt)
+
+        self._split(data, b"\n", self.max_line, segment)
         return out
 
     def _header(self, text: str) -> None:
