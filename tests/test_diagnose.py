@@ -118,8 +118,10 @@ def test_blind_mode_without_reference_poses(tmp_path):
     if bg is not None:
         assert np.linalg.norm(np.subtract(bg, [25.0, -8.0, 31.0])) < 1.0
     assert not names & {"array_pose", "marker_offset", "magnetization_tilt"}  # not testable blind
+    # the exact ring's finite size moves the poses too: found by re-solving them
+    assert "finite_magnet_size" in names
     assert d.mode.startswith("blind")
-    assert d.after["chi2_per_dof"] < 0.01 * d.before["chi2_per_dof"]
+    assert d.after["chi2_per_dof"] < 2.0 < d.before["chi2_per_dof"]
     # without reference poses the diagnosis goes blind by itself
     assert diagnose(rec).mode.startswith("blind")
 

@@ -43,6 +43,7 @@ Method (everything judged against the measured noise floor):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -782,9 +783,25 @@ def diagnose(
                 continue
             trial = _copy_effects(accepted) + [_Effect(c.name, json.loads(json.dumps(c.params)), list(c.free))]
             k = len(c.free)
+            new_poses = None
             try:
                 if k == 0:
                     c2 = model.chi2(trial)
+                    if blind:
+                        # no reference poses: a new source model moves the poses too; re-solve them
+                        new_poses = _core.localize_model(
+                            json.dumps(model.spec(trial)),
+                            np.nan_to_num(data.mean),
+                            data.w,
+                            data.poses,
+                            data.t,
+                            init_in_array_frame=False,
+                        )["pose"]
+                        c2_moved = _Model(rig, nominal, dataclasses.replace(data, poses=new_poses)).chi2(trial)
+                        if c2_moved < c2:
+                            c2 = c2_moved
+                        else:
+                            new_poses = None
                 else:
                     r, j = model.jacobian(trial, only=len(trial) - 1)
                     a = j.T @ j
@@ -794,13 +811,16 @@ def diagnose(
                     c2 = float(res @ res)
             except (MagrsError, np.linalg.LinAlgError):
                 continue
-            scores.append((chi2_cur - c2 - k * ln_m, c, trial))
+            scores.append((chi2_cur - c2 - k * ln_m, c, trial, new_poses))
         scores.sort(key=lambda s: -s[0])
         progress_made = False
-        for score, c, trial in scores[:3]:
+        for score, c, trial, new_poses in scores[:3]:
             if score < bic_min:
                 break
             say(f"  fitting {c.name} (screening dBIC {score:.0f})")
+            if new_poses is not None:
+                data = dataclasses.replace(data, poses=new_poses)
+                model.data = data
             try:
                 c2, _theta, jtj = model.fit(trial)
             except MagrsError as err:
@@ -1046,7 +1066,7 @@ def _diagnose_blind(
     mean, t, inv = _group_means(rec)
     say("blind mode: poses from the nominal localiser")
     poses = localize(mean, rig, model=kw.get("nominal", "dipole"), fit_background=True).pose
-    d: Optional[Diagnosis] = None
+    best: Optional[Diagnosis] = None
     for it in range(iterations):
         cur = Recording(
             rig=rec.rig,
@@ -1058,15 +1078,16 @@ def _diagnose_blind(
             source=rec.source,
             description=rec.description,
         )
-        d = diagnose(
-            cur, rig=rig, holdout_fraction=0.0, _blind_pass=True, progress=say, **{k: v for k, v in kw.items()}
-        )
+        d = diagnose(cur, rig=rig, holdout_fraction=0.0, _blind_pass=True, progress=say, **kw)
         say(f"blind iteration {it + 1}: chi2/dof {d.after['chi2_per_dof']:.2f}")
+        if best is not None and d.after["chi2_per_dof"] >= best.after["chi2_per_dof"]:
+            break  # the alternation stopped improving: keep the best
+        best = d
         if d.after["chi2_per_dof"] <= kw.get("chi2_target", 1.15):
             break
-        poses = localize_with_model(d.model, mean, t, init=poses)["pose"]
-    assert d is not None
-    return d
+        poses = localize_with_model(d.model, mean, t, init=poses, init_in_array_frame=False)["pose"]
+    assert best is not None
+    return best
 
 
 def _heldout_localization(
