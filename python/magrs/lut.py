@@ -295,7 +295,9 @@ def build_lut(
     truth = np.hstack([np.repeat(pos, len(ori), axis=0), np.tile(ori, (len(pos), 1))])
     est = np.full_like(truth, np.nan)
     r = rig.sensor.range_uT
-    for s in tqdm(range(0, len(truth), chunk), desc="build-lut", unit="chunk", disable=not progress, leave=False):
+    for s in tqdm(
+        range(0, len(truth), chunk), desc="build-lut", unit="chunk", disable=None if progress else True, leave=False
+    ):
         e = min(len(truth), s + chunk)
         b = np.asarray(forward(truth[s:e]), dtype=np.float64)
         if b.shape != (e - s, rig.n_sensors, 3):

@@ -241,7 +241,11 @@ def _phase(
         perm = torch.randperm(n, generator=gen)
         tot = 0.0
         bar = tqdm(
-            range(steps_per_epoch), desc=f"{name} {ep + 1}/{epochs}", unit="batch", disable=not progress, leave=False
+            range(steps_per_epoch),
+            desc=f"{name} {ep + 1}/{epochs}",
+            unit="batch",
+            disable=None if progress else True,
+            leave=False,
         )
         for k in bar:
             idx = perm[k * cfg.batch_size : (k + 1) * cfg.batch_size]
