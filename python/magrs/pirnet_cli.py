@@ -76,6 +76,7 @@ def evaluate(
     dynamic: Optional[Recording] = None,
     out_dir: Optional[Path] = None,
     speed_frames: int = 1000,
+    physics: Optional[dict[str, Any]] = None,
     log: Log = print,
 ) -> dict[str, Any]:
     """Table I on a test recording with reference poses, plus the dynamic
@@ -94,6 +95,10 @@ def evaluate(
         Where the PNG figures and ``table1.json`` go.
     speed_frames : int
         Frames of the per-frame timing experiment.
+    physics : dict, optional
+        A calibrated model (``magrs diagnose``'s model.json, loaded): adds the
+        row "calibrated physics", LM on the calibrated forward model of the
+        raw readings (it models the background itself).
     log : callable
 
     Returns
@@ -117,6 +122,16 @@ def evaluate(
     crb = base.position_std_mm
     pe_b, oe_b = pose_errors(base.pose, truth)
     rows.append(_row("LM on dipole model (baseline)", pe_b, oe_b, t_base, len(b), crb))
+
+    if physics is not None:
+        from .diagnose import localize_with_model
+
+        t0 = time.perf_counter()
+        cal = localize_with_model(physics, test.B[ok], test.t[ok], init=base.pose)
+        t_cal = time.perf_counter() - t0
+        pe_c, oe_c = pose_errors(cal["pose"], truth)
+        crb_c = np.sqrt(np.trace(cal["covariance"][:, :3, :3], axis1=1, axis2=2))
+        rows.append(_row("Calibrated physics (diagnose)", pe_c, oe_c, t_base + t_cal, len(b), crb_c))
 
     t0 = time.perf_counter()
     corr, outside = lut.apply(base.pose, threads=1)
@@ -480,8 +495,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         model = load_pirnet(args.pirnet)
         require_torch().set_num_threads(1)
     dyn = read_recording(args.dynamic) if args.dynamic else None
+    physics = None
+    if args.model:
+        from .diagnose import load_model
+
+        physics = load_model(args.model)
     out = Path(args.out_dir)
-    res = evaluate(test, lut, model, dynamic=dyn, out_dir=out, log=_err)
+    res = evaluate(test, lut, model, dynamic=dyn, out_dir=out, physics=physics, log=_err)
     print(format_table(res))
     print(f"figures and table1.json in {out}/")
     return 0
@@ -526,9 +546,19 @@ def run_demo(out_dir: Path, *, seconds: float = 270.0, seed: int = DEMO_SEED, lo
     lut = _build(model, 20.0, 144, True)
     lut.save(out_dir / "lut.npz")
     log(f"      {int(np.prod(lut.shape))} nodes in {time.perf_counter() - t0:.1f} s")
-    log("[5/5] evaluating (Table I, dynamic circle, speed)")
+    log("[5/5] diagnosing the measured recording (magrs diagnose), then evaluating (Table I, dynamic circle, speed)")
+    from .diagnose import diagnose
+
+    t0 = time.perf_counter()
+    diag = diagnose(m.recording)
+    diag.write(out_dir / "diagnosis")
+    log(
+        f"      found {', '.join(e['name'] for e in diag.effects)} in {time.perf_counter() - t0:.1f} s "
+        f"(chi2/dof {diag.before['chi2_per_dof']:.0f} -> {diag.after['chi2_per_dof']:.2f}); report in diagnosis/"
+    )
     torch.set_num_threads(1)
-    res = evaluate(m.test, lut, model, dynamic=dyn, out_dir=out_dir, log=log)
+    res = evaluate(m.test, lut, model, dynamic=dyn, out_dir=out_dir, physics=diag.model, log=log)
+    res["diagnosis"] = {"effects": [e["name"] for e in diag.effects], "after": diag.after}
     res["train"] = {
         "seconds": hist.seconds,
         "val_rms_uT": hist.best_val_rms_uT,
@@ -578,6 +608,7 @@ def add_pirnet_commands(sub: Any) -> None:
     ev.add_argument("--pirnet", help="model (.pt) for the direct variant")
     ev.add_argument("--dynamic", help="tracked trajectory recording with reference poses (III-D)")
     ev.add_argument("--out-dir", default="magrs-evaluate", help="where figures and table1.json go")
+    ev.add_argument("--model", help="also the calibrated physics of magrs diagnose (DIR/model.json)")
     ev.set_defaults(func=cmd_evaluate)
 
     de = sub.add_parser("demo", help="the whole method end to end on a simulated measured-like rig")
