@@ -671,6 +671,22 @@ def test_track_command_json_and_poses_file(tmp_path):
     assert "latency us" in p.stderr
 
 
+def _circle_error(tmp_path, name, extra):
+    """Mean radial + height error (mm) of ``magrs track`` (with ``extra`` options) on
+    100 frames of the emulator's exact-ring circle (radius 82.5 mm at z = 100 mm)."""
+    out = tmp_path / f"{name}.h5"
+    with emulator("--rate", "200", "--trajectory", "circle", "--model", "exact", "--seed", "3") as (_emu, port):
+        p = subprocess.run(
+            magrs_cmd("track", port, "--frames", "100", "--out", str(out), *extra),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert p.returncode == 0, p.stderr
+    v = magrs.read_poses(out).pose
+    return np.abs(np.hypot(v[:, 0], v[:, 1]) - 82.5).mean() + np.abs(v[:, 2] - 100.0).mean()
+
+
 def test_track_with_a_calibrated_model_from_diagnose(tmp_path):
     """An exact-ring rig tracked through the pseudo-terminal with the model.json
     that magrs diagnose calibrated (finite magnet size): closer to the truth
@@ -682,21 +698,9 @@ def test_track_with_a_calibrated_model_from_diagnose(tmp_path):
     m = measured_like(rig, [], seed=1, repeats=5)
     diagnose(m.recording).write(tmp_path / "diag")
     model = tmp_path / "diag" / "model.json"
-    poses = {}
-    for name, extra in (("dipole", []), ("calibrated", ["--model", str(model)])):
-        out = tmp_path / f"{name}.h5"
-        with emulator("--rate", "200", "--trajectory", "circle", "--model", "exact", "--seed", "3") as (_emu, port):
-            p = subprocess.run(
-                magrs_cmd("track", port, "--frames", "100", "--out", str(out), *extra),
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
-        assert p.returncode == 0, p.stderr
-        poses[name] = magrs.read_poses(out).pose
-    # the circle of the emulator: radius 82.5 mm at z = 100 mm
     err = {
-        k: np.abs(np.hypot(v[:, 0], v[:, 1]) - 82.5).mean() + np.abs(v[:, 2] - 100.0).mean() for k, v in poses.items()
+        name: _circle_error(tmp_path, name, extra)
+        for name, extra in (("dipole", []), ("calibrated", ["--model", str(model)]))
     }
     assert err["calibrated"] < 0.5 * err["dipole"], err
 
@@ -710,19 +714,10 @@ def test_track_with_the_lookup_table(tmp_path):
     lut = build_lut(lambda p: magrs.simulate(rig, p, model="exact"), rig, n_orientations=60)
     lut.background_uT = np.zeros((25, 3))
     lut.save(tmp_path / "lut.npz")
-    err = {}
-    for name, extra in (("dipole", []), ("lut", ["--lut", str(tmp_path / "lut.npz")])):
-        out = tmp_path / f"{name}.h5"
-        with emulator("--rate", "200", "--trajectory", "circle", "--model", "exact", "--seed", "3") as (_emu, port):
-            p = subprocess.run(
-                magrs_cmd("track", port, "--frames", "100", "--out", str(out), *extra),
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
-        assert p.returncode == 0, p.stderr
-        v = magrs.read_poses(out).pose
-        err[name] = np.abs(np.hypot(v[:, 0], v[:, 1]) - 82.5).mean() + np.abs(v[:, 2] - 100.0).mean()
+    err = {
+        name: _circle_error(tmp_path, name, extra)
+        for name, extra in (("dipole", []), ("lut", ["--lut", str(tmp_path / "lut.npz")]))
+    }
     assert err["lut"] < 0.5 * err["dipole"], err
 
 

@@ -1199,15 +1199,8 @@ def record(
     from .io import RecordingWriter
 
     _check_limits(frames, seconds)
-    rd = reader or SerialReader(
-        port,
-        baudrate=baudrate,
-        protocol=protocol,
-        rig=rig,
-        stall_timeout=stall_timeout,
-        reconnect=reconnect,
-        reconnect_timeout=reconnect_timeout,
-    )
+    reader_kw = _reader_options(protocol, baudrate, rig, stall_timeout, reconnect, reconnect_timeout)
+    rd = reader or SerialReader(port, **reader_kw)
     pend_t: list[float] = []
     pend_b: list[np.ndarray] = []
     last = [time.perf_counter()]
@@ -1264,6 +1257,25 @@ def _annotate(path: Union[str, Path], res: RunResult) -> None:
 
     with contextlib.suppress(Exception), h5py.File(path, "a") as f:
         f.attrs["acquisition"] = json.dumps(res.as_dict())
+
+
+def _reader_options(
+    protocol: str,
+    baudrate: int,
+    rig: Rig,
+    stall_timeout: Optional[float],
+    reconnect: bool,
+    reconnect_timeout: Optional[float],
+) -> dict[str, Any]:
+    """The :class:`SerialReader` options shared by :func:`record` and :func:`track`."""
+    return {
+        "baudrate": baudrate,
+        "protocol": protocol,
+        "rig": rig,
+        "stall_timeout": stall_timeout,
+        "reconnect": reconnect,
+        "reconnect_timeout": reconnect_timeout,
+    }
 
 
 def _check_limits(frames: Optional[int], seconds: Optional[float]) -> None:
@@ -1588,15 +1600,8 @@ def track(
     _check_limits(frames, seconds)
     tracker = Tracker(rig, model, lut=lut, pirnet=pirnet, calibrated=calibrated)
     viewer = _View(rig) if view else None
-    rd = reader or SerialReader(
-        port,
-        baudrate=baudrate,
-        protocol=protocol,
-        rig=rig,
-        stall_timeout=stall_timeout,
-        reconnect=reconnect,
-        reconnect_timeout=reconnect_timeout,
-    )
+    reader_kw = _reader_options(protocol, baudrate, rig, stall_timeout, reconnect, reconnect_timeout)
+    rd = reader or SerialReader(port, **reader_kw)
     sink = _PoseSink(out, model)
     disp = _Display(display) if display is not None else None
     lat: list[float] = []

@@ -2,7 +2,7 @@
 //! 40 mm pitch, workspace x, y in [-80, 80] mm, z in [60, 140] mm).
 
 use magrs_core::fields::{dipole_field, Dipole};
-use magrs_core::localize::{localize_batch, Batch, LocalizeOptions, PoseState, Unknowns};
+use magrs_core::localize::{localize_batch, Batch, FrameResult, LocalizeOptions, PoseState, Unknowns};
 use magrs_core::solver::Termination;
 use magrs_core::Error;
 use nalgebra::Vector3;
@@ -54,6 +54,11 @@ fn simulate(sensors: &[Vector3<f64>], poses: &[PoseState]) -> Vec<Vector3<f64>> 
         .collect()
 }
 
+/// Cold multi-start on every frame, in parallel.
+fn solve_cold(s: &[Vector3<f64>], readings: &[Vector3<f64>], opts: &LocalizeOptions) -> Vec<FrameResult> {
+    localize_batch(&Dipole, &Batch { sensors: s, readings }, None, false, true, opts).unwrap()
+}
+
 fn angle_deg(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
     // atan2 of |a x b| and a.b: accurate for tiny angles
     a.cross(b).norm().atan2(a.dot(b)).to_degrees()
@@ -102,18 +107,7 @@ fn strength_and_background_are_estimated() {
         })
         .collect();
     let readings = simulate(&s, &truth);
-    let res = localize_batch(
-        &Dipole,
-        &Batch {
-            sensors: &s,
-            readings: &readings,
-        },
-        None,
-        false,
-        true,
-        &opts,
-    )
-    .unwrap();
+    let res = solve_cold(&s, &readings, &opts);
     for (r, t) in res.iter().zip(&truth) {
         assert!(r.converged());
         assert!(
@@ -197,18 +191,7 @@ fn missing_and_saturated_readings_are_solved_around() {
     }
     readings[3] = Vector3::repeat(f64::NAN);
     readings[17].x = f64::NAN;
-    let res = localize_batch(
-        &Dipole,
-        &Batch {
-            sensors: &s,
-            readings: &readings,
-        },
-        None,
-        false,
-        true,
-        &opts,
-    )
-    .unwrap();
+    let res = solve_cold(&s, &readings, &opts);
     assert!(
         (res[0].state.position - truth.position).norm() < 1e-6,
         "{:?} clipped {clipped}",
@@ -228,18 +211,7 @@ fn covariance_is_the_cramer_rao_bound_and_has_rank_five() {
         background: Vector3::zeros(),
     };
     let readings = simulate(&s, &[truth]);
-    let res = localize_batch(
-        &Dipole,
-        &Batch {
-            sensors: &s,
-            readings: &readings,
-        },
-        None,
-        false,
-        true,
-        &opts,
-    )
-    .unwrap();
+    let res = solve_cold(&s, &readings, &opts);
     let c6 = res[0].covariance6();
     // symmetric, positive on the diagonal, no variance along the axis itself
     assert!((c6 - c6.transpose()).norm() < 1e-12 * c6.norm());
@@ -253,18 +225,7 @@ fn covariance_is_the_cramer_rao_bound_and_has_rank_five() {
     // sigma scales the covariance quadratically
     let mut o2 = opts;
     o2.sigma = 0.6;
-    let res2 = localize_batch(
-        &Dipole,
-        &Batch {
-            sensors: &s,
-            readings: &readings,
-        },
-        None,
-        false,
-        true,
-        &o2,
-    )
-    .unwrap();
+    let res2 = solve_cold(&s, &readings, &o2);
     assert!((res2[0].covariance6()[(2, 2)] / c6[(2, 2)] - 4.0).abs() < 1e-9);
 }
 
@@ -333,18 +294,7 @@ fn a_frame_of_nan_strength_never_reports_convergence() {
     let readings: Vec<_> = (0..25)
         .map(|i| Vector3::repeat(if i % 2 == 0 { 1e300 } else { -1e300 }))
         .collect();
-    let res = localize_batch(
-        &Dipole,
-        &Batch {
-            sensors: &s,
-            readings: &readings,
-        },
-        None,
-        false,
-        true,
-        &opts,
-    )
-    .unwrap();
+    let res = solve_cold(&s, &readings, &opts);
     if !res[0].cost.is_finite() {
         assert!(!res[0].converged());
         assert_ne!(res[0].termination, Termination::CostTolerance);
