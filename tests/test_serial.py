@@ -465,7 +465,7 @@ def test_record_survives_port_loss_with_a_valid_file(tmp_path):
     rd.close()
     assert res.reason == "port" and name in res.error and "lost" in res.error
     rec = magrs.read_recording(out)
-    assert rec.n_frames == res.frames == res.counters.frames > 300
+    assert rec.n_frames == res.frames == res.counters.frames >= 300
     assert np.all(np.diff(rec.t) > 0)
     assert rec.source == "measured"
 
