@@ -20,7 +20,13 @@ File (``.npz``, :meth:`LookupTable.save`): ``format`` = ``"magrs-lut"``,
 ``version`` = 1, grid axes ``x_mm`` (nx,), ``y_mm`` (ny,), ``z_mm`` (nz,),
 ``orientations`` (O, 3), ``dpos_mm`` and ``rotvec_rad`` (nx, ny, nz, O, 3),
 ``estimates`` (nx, ny, nz, O, 6), ``rig`` (the rig as JSON), ``model``
-(free text), ``k_orient``, ``max_angle_rad``.
+(free text), ``k_orient``, ``max_angle_rad``; optional ``background_uT``
+(N, 3) and ``base_model`` (the calibrated ``model.json`` as a JSON string,
+for a physics + PIRNet table: it is applied to that model's LM estimates,
+in its reference frame, on raw readings).
+
+A table for physics + PIRNet is built with ``localizer=`` the calibrated-model
+LM (:func:`magrs.diagnose.localize_with_model`) instead of the dipole LM.
 """
 
 from __future__ import annotations
@@ -44,6 +50,8 @@ LUT_VERSION = 1
 
 Forward = Callable[[np.ndarray], np.ndarray]
 """A forward model: poses (P, 6) -> readings (P, N, 3) uT."""
+Localizer = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+"""A localiser: (readings (P, N, 3) uT, starting poses (P, 6)) -> (poses (P, 6), converged (P,))."""
 
 
 def _coverage_angle(orientations: np.ndarray) -> float:
@@ -82,6 +90,9 @@ class LookupTable:
     background_uT : ndarray, shape (N, 3), optional
         Magnet-removed readings to subtract from recordings without a
         background block of their own (from the PIRNet model's training recording).
+    base_model : str, optional
+        For a physics + PIRNet table: the calibrated model (``model.json`` as
+        JSON) whose LM estimates the table corrects; None for the dipole LM.
     """
 
     x_mm: np.ndarray
@@ -96,6 +107,7 @@ class LookupTable:
     max_angle_rad: float = float("inf")
     model: str = ""
     background_uT: Optional[np.ndarray] = None
+    base_model: Optional[str] = None
     _core_table: Any = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -165,6 +177,8 @@ class LookupTable:
         extra: dict[str, Any] = {} if self.estimates is None else {"estimates": self.estimates}
         if self.background_uT is not None:
             extra["background_uT"] = np.asarray(self.background_uT, dtype=np.float64)
+        if self.base_model is not None:
+            extra["base_model"] = np.array(self.base_model)
         with open(path, "wb") as f:
             np.savez_compressed(
                 f,
@@ -213,6 +227,7 @@ class LookupTable:
                 max_angle_rad=float(z["max_angle_rad"]) if "max_angle_rad" in z.files else float("inf"),
                 model=str(z["model"]) if "model" in z.files else "",
                 background_uT=z["background_uT"] if "background_uT" in z.files else None,
+                base_model=str(z["base_model"]) if "base_model" in z.files else None,
             )
 
 
@@ -246,6 +261,8 @@ def build_lut(
     background_uT: Optional[np.ndarray] = None,
     chunk: int = 16384,
     progress: bool = False,
+    localizer: Optional[Localizer] = None,
+    base_model: Optional[str] = None,
 ) -> LookupTable:
     """Build a correction table from a forward model.
 
@@ -278,6 +295,13 @@ def build_lut(
         Nodes per forward/localize call.
     progress : bool
         Show a tqdm progress bar.
+    localizer : callable, optional
+        ``(readings (P, N, 3), init (P, 6)) -> (poses (P, 6), converged (P,))``:
+        the localiser whose estimates the table corrects (default: the Rust
+        dipole LM started at the true pose). With a localiser, components at
+        or beyond the sensor range are set to NaN (left out) when ``clip``.
+    base_model : str, optional
+        Stored with the table (see :class:`LookupTable`).
 
     Returns
     -------
@@ -302,6 +326,13 @@ def build_lut(
         b = np.asarray(forward(truth[s:e]), dtype=np.float64)
         if b.shape != (e - s, rig.n_sensors, 3):
             raise MagrsError(f"forward: expected readings of shape {(e - s, rig.n_sensors, 3)}, got {b.shape}")
+        if localizer is not None:
+            if clip:
+                b = np.where(np.abs(b) >= r, np.nan, b)
+            pose, conv = localizer(b, truth[s:e])
+            ok = np.asarray(conv, dtype=bool) & np.all(np.isfinite(pose), axis=1)
+            est[s:e][ok] = np.asarray(pose)[ok]
+            continue
         if clip:
             b = np.clip(b, -r, r)
         res = localize(b, rig, init=truth[s:e], restart_rms_uT=1e9)
@@ -324,4 +355,5 @@ def build_lut(
         max_angle_rad=_coverage_angle(ori),
         model=model + (f" ({int(bad.sum())} nodes without a converged estimate)" if bad.any() else ""),
         background_uT=background_uT,
+        base_model=base_model,
     )

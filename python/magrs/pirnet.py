@@ -22,12 +22,22 @@ differences over ``h`` are accurate to ~0.4 % for real field differences,
 where differences over the 40 mm pitch are not (~40 %). Sensor-response
 errors (gains, offsets) are not fields, so the constraint is soft (``λ``).
 
+Base model (what ``B_sim`` is): the point dipole (the paper's choice and the
+default), or a calibrated forward model (``model.json`` of ``magrs
+diagnose``, :class:`CalibratedBase`). With the calibrated base PIRNet learns
+only what the calibrated physics leaves ("physics + PIRNet"). That base works
+on **raw** readings: the calibrated model holds its own background terms
+(``background_field``, ``sensor_offset``, ...), so nothing is subtracted
+first, and its poses are in the model's reference frame. The shifted arrays
+of the divergence term shift ``sensor_positions_mm`` of the spec.
+
 torch is optional (``pip install 'magrs[ml]'``); this module imports it
 lazily, so ``import magrs`` works without it.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Optional, Union
@@ -41,7 +51,11 @@ Tensor = Any
 """A ``torch.Tensor`` (torch is imported lazily, so annotations use this alias)."""
 
 MODEL_FORMAT = "magrs-pirnet"
-MODEL_VERSION = 1
+MODEL_VERSION = 2
+"""Version written for a model with a calibrated base (it adds ``base_model``,
+the ``model.json`` document as a JSON string). A dipole-base model is still
+written as version 1, byte-compatible with older readers; both load."""
+SUPPORTED_VERSIONS = (1, 2)
 
 
 def require_torch() -> Any:
@@ -250,6 +264,118 @@ SHIFTS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 
 """Directions of the six shifted arrays of :func:`divergence`."""
 
 
+class CalibratedBase:
+    """A calibrated forward model (``magrs diagnose``'s ``model.json``) as PIRNet's ``B_sim``.
+
+    Parameters
+    ----------
+    model_doc : dict
+        The loaded ``model.json`` (:func:`magrs.diagnose.load_model`):
+        ``spec`` (the forward-model JSON spec), ``rig``, ``noise_uT``,
+        ``masked_axes``, ``clip_uT``, ``reference_frame``.
+    rig : Rig, optional
+        The rig the PIRNet is bound to; its sensor count and nominal
+        positions must match the model's, else a :class:`MagrsError`.
+
+    Notes
+    -----
+    The field is that of **raw** readings (the model's background terms
+    included) for poses in the model's reference frame (the frame of the
+    recording's reference poses when ``reference_frame`` is true).
+    """
+
+    def __init__(self, model_doc: dict[str, Any], rig: Optional[Rig] = None) -> None:
+        from . import _core
+
+        if not isinstance(model_doc, dict) or "spec" not in model_doc or "rig" not in model_doc:
+            raise MagrsError("base model: expected a magrs-model document (model.json) with 'spec' and 'rig'")
+        self.doc: dict[str, Any] = json.loads(json.dumps(model_doc))  # a private, JSON-clean copy
+        self.spec_json = json.dumps(self.doc["spec"])
+        n = _core.check_model(self.spec_json)
+        self.rig = Rig.from_dict(self.doc["rig"])
+        if rig is not None:
+            if n != rig.n_sensors or self.rig.n_sensors != rig.n_sensors:
+                raise MagrsError(
+                    f"base model: the calibrated model has {n} sensors, the rig has {rig.n_sensors} "
+                    "(was model.json diagnosed on another rig?)"
+                )
+            if not np.allclose(self.rig.sensor_positions, rig.sensor_positions, atol=1e-6):
+                raise MagrsError(
+                    "base model: the calibrated model's nominal sensor positions differ from the rig's "
+                    "(was model.json diagnosed on another rig?)"
+                )
+        self.n_sensors = n
+        self._shifted: dict[float, list[str]] = {}
+
+    @property
+    def reference_frame(self) -> bool:
+        """Poses are in the reference-pose frame (the model holds ``array_pose``/``marker_offset``)."""
+        return bool(self.doc.get("reference_frame", False))
+
+    def field(self, poses: Any, t: Any = None, *, spec_json: Optional[str] = None) -> np.ndarray:
+        """Raw readings (P, N, 3) uT of the calibrated model at poses (P, 6) and times (P,) s (default 0)."""
+        from . import _core
+
+        p = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 6))
+        tt = np.zeros(len(p)) if t is None else np.ascontiguousarray(np.asarray(t, dtype=np.float64).reshape(-1))
+        if len(tt) != len(p):
+            raise MagrsError(f"t: expected {len(p)} times, got {len(tt)}")
+        return _core.simulate_model(self.spec_json if spec_json is None else spec_json, p, tt)
+
+    def shifted_specs(self, step_mm: float) -> list[str]:
+        """The spec with ``sensor_positions_mm`` shifted by ``h·d`` for the six
+        directions of :data:`SHIFTS` (JSON strings, cached per ``h``)."""
+        h = float(step_mm)
+        if h not in self._shifted:
+            pos = np.asarray(self.doc["spec"]["sensor_positions_mm"], dtype=np.float64)
+            out = []
+            for d in SHIFTS:
+                spec = dict(self.doc["spec"])
+                spec["sensor_positions_mm"] = (pos + d * h).tolist()
+                out.append(json.dumps(spec))
+            self._shifted[h] = out
+        return self._shifted[h]
+
+    def weights(self, readings: np.ndarray) -> np.ndarray:
+        """LM weights (T, N, 3) 1/uT for raw readings, as :func:`magrs.diagnose.localize_with_model`
+        sets them: ``1/σ`` per sensor, 0 at masked (faulty) axes, clipped and missing components."""
+        b = np.asarray(readings, dtype=np.float64)
+        sigma = np.asarray(self.doc.get("noise_uT", self.rig.sensor.noise_uT), dtype=float)
+        return np.broadcast_to(1.0 / sigma, b.shape) * self.usable(b)  # sigma: scalar or (N, 3)
+
+    def localize(
+        self, readings: Any, init: Any, t: Any = None, *, init_in_array_frame: bool = False
+    ) -> dict[str, np.ndarray]:
+        """The calibrated-model LM (Rust ``localize_model``) on raw readings
+        (T, N, 3) uT from starts ``init`` (T, 6), in the reference frame unless
+        ``init_in_array_frame``; weights as :meth:`weights`. Returns the core's
+        dict (``pose`` (T, 6) in the reference frame, ``converged``, ...)."""
+        from . import _core
+
+        b = np.asarray(readings, dtype=np.float64).reshape(-1, self.n_sensors, 3)
+        tt = np.zeros(len(b)) if t is None else np.asarray(t, dtype=np.float64).reshape(-1)
+        return _core.localize_model(
+            self.spec_json,
+            np.ascontiguousarray(np.nan_to_num(b)),
+            np.ascontiguousarray(self.weights(b)),
+            np.ascontiguousarray(np.asarray(init, dtype=np.float64).reshape(-1, 6)),
+            np.ascontiguousarray(tt),
+            init_in_array_frame=init_in_array_frame,
+        )
+
+    def usable(self, readings: np.ndarray) -> np.ndarray:
+        """Mask (T, N, 3) of components the calibrated model can be compared with:
+        finite, below the clip level (or the sensor range) and not on a masked axis."""
+        b = np.asarray(readings, dtype=np.float64)
+        ok = np.isfinite(b)
+        clip = self.doc.get("clip_uT")
+        lim = (float(clip) - self.rig.sensor.lsb_uT * 0.51) if clip else self.rig.sensor.range_uT
+        ok &= np.abs(np.nan_to_num(b)) < lim
+        for i, a in self.doc.get("masked_axes", []):
+            ok[..., int(i), int(a)] = False
+        return ok
+
+
 class PIRNet:
     """A PIRNet bound to its rig and normalisation: physical units in and out.
 
@@ -264,6 +390,12 @@ class PIRNet:
         from recordings that carry no background block of their own).
     state_dict : dict, optional
         Weights (from a saved model).
+    info : dict, optional
+        Free-form training record stored with the model.
+    base : CalibratedBase or dict, optional
+        What ``B_sim`` is: None for the point dipole (the default), else a
+        calibrated model (a :class:`CalibratedBase` or the ``model.json``
+        document); its rig must match ``rig``.
     """
 
     def __init__(
@@ -275,6 +407,7 @@ class PIRNet:
         background_uT: Optional[np.ndarray] = None,
         state_dict: Optional[dict[str, Any]] = None,
         info: Optional[dict[str, Any]] = None,
+        base: Union[CalibratedBase, dict[str, Any], None] = None,
     ) -> None:
         torch = require_torch()
         rows, cols = grid_of(rig)
@@ -283,6 +416,11 @@ class PIRNet:
         self.config, self.rig, self.norm = config, rig, norm
         self.background_uT = None if background_uT is None else np.asarray(background_uT, dtype=np.float64)
         self.info: dict[str, Any] = dict(info or {})
+        self.base: Optional[CalibratedBase] = (
+            base if isinstance(base, CalibratedBase) or base is None else CalibratedBase(base, rig)
+        )
+        if self.base is not None and self.base.n_sensors != rig.n_sensors:
+            raise MagrsError(f"base model: {self.base.n_sensors} sensors, the rig has {rig.n_sensors}")
         xy = (rig.sensor_positions[:, :2] - np.array(norm.xy_center_mm)) / np.array(norm.xy_scale_mm)
         coords = torch.tensor(xy.T.reshape(2, rows, cols), dtype=torch.float32)
         self.net = _modules()(config, coords)
@@ -312,11 +450,22 @@ class PIRNet:
         out = self.net(self.to_map(b_sim / self.norm.b_scale_uT), self.pose_in(poses))
         return self.from_map(out) * self.norm.delta_scale_uT
 
-    def delta_shifted_t(self, poses: Tensor, step_mm: Optional[float] = None) -> Tensor:
-        """``ΔB`` on the six shifted arrays, (B, 6, 3, R, C) uT (for :func:`divergence`)."""
+    def delta_shifted_t(self, poses: Tensor, step_mm: Optional[float] = None, t: Any = None) -> Tensor:
+        """``ΔB`` on the six shifted arrays, (B, 6, 3, R, C) uT (for :func:`divergence`).
+
+        ``B_sim`` of the shifted arrays comes from the base: the dipole at the
+        shifted sensors, or the calibrated model with its ``sensor_positions_mm``
+        shifted (at times ``t`` (B,) s, default 0)."""
         torch = require_torch()
         h = self.config.div_step_mm if step_mm is None else float(step_mm)
         outs = []
+        if self.base is not None:
+            pnp = poses.detach().double().numpy()
+            tnp = None if t is None else np.asarray(t, dtype=np.float64).reshape(-1)
+            for spec in self.base.shifted_specs(h):
+                b = torch.from_numpy(self.base.field(pnp, tnp, spec_json=spec)).to(poses.dtype)
+                outs.append(self.to_map(self.delta_t(b, poses)))
+            return torch.stack(outs, dim=1)
         for d in SHIFTS:
             s = self._sensors.to(poses.dtype) + poses.new_tensor(d * h)
             b = dipole_torch(s, poses, self.rig.magnet.strength_uT_mm3)
@@ -325,7 +474,7 @@ class PIRNet:
 
     # -------------------------------------------------------------- numpy
     def delta(self, b_sim: Any, poses: Any, *, batch: int = 8192) -> np.ndarray:
-        """``ΔB`` (P, N, 3) uT for dipole readings ``b_sim`` (P, N, 3) uT at poses (P, 6)."""
+        """``ΔB`` (P, N, 3) uT for base readings ``b_sim`` (P, N, 3) uT (:meth:`base_field`) at poses (P, 6)."""
         torch = require_torch()
         b = np.asarray(b_sim, dtype=np.float32).reshape(-1, self.rig.n_sensors, 3)
         p = np.asarray(poses, dtype=np.float32).reshape(-1, 6)
@@ -339,13 +488,34 @@ class PIRNet:
                 ).numpy()
         return out
 
-    def corrected_field(self, poses: Any) -> np.ndarray:
-        """``B_corr = B_sim + ΔB`` (P, N, 3) uT at poses (P, 6): the learned
-        forward model (before background), ``B_sim`` from :func:`magrs.simulate`."""
+    @property
+    def base_name(self) -> str:
+        """``"dipole"`` or ``"calibrated"`` (the base model ``B_sim`` comes from)."""
+        return "dipole" if self.base is None else "calibrated"
+
+    @property
+    def subtracts_background(self) -> bool:
+        """Readings go in background-subtracted (dipole base) or raw (calibrated
+        base: the calibrated model holds its own background terms)."""
+        return self.base is None
+
+    def base_field(self, poses: Any, t: Any = None) -> np.ndarray:
+        """``B_sim`` (P, N, 3) uT at poses (P, 6): :func:`magrs.simulate` of the
+        dipole, or the calibrated model's raw readings at times ``t`` (P,) s (default 0)."""
+        p = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
+        if self.base is not None:
+            return self.base.field(p, t)
         from .simulation import simulate
 
+        return simulate(self.rig, p)
+
+    def corrected_field(self, poses: Any, t: Any = None) -> np.ndarray:
+        """``B_corr = B_sim + ΔB`` (P, N, 3) uT at poses (P, 6): the learned
+        forward model. Dipole base: before background, ``B_sim`` from
+        :func:`magrs.simulate`. Calibrated base: raw readings (its background
+        terms included), poses in its reference frame, times ``t`` (P,) s."""
         p = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
-        b = simulate(self.rig, p)
+        b = self.base_field(p, t)
         return b + self.delta(b, p)
 
     def n_parameters(self) -> int:
@@ -354,18 +524,21 @@ class PIRNet:
 
     # --------------------------------------------------------------- file
     def save(self, path: Union[str, Path]) -> None:
-        """``torch.save`` a plain dict: format, version, config, rig, normalisation, weights."""
+        """``torch.save`` a plain dict: format, version, config, rig, normalisation, weights
+        and, for a calibrated base, ``base_model`` (version 2; a dipole base stays version 1)."""
         torch = require_torch()
+        extra = {} if self.base is None else {"base_model": json.dumps(self.base.doc)}
         torch.save(
             {
                 "format": MODEL_FORMAT,
-                "version": MODEL_VERSION,
+                "version": 1 if self.base is None else MODEL_VERSION,
                 "config": asdict(self.config),
                 "rig": self.rig.to_dict(),
                 "normalization": asdict(self.norm),
                 "background_uT": None if self.background_uT is None else self.background_uT.tolist(),
                 "state_dict": self.net.state_dict(),
                 "info": self.info,
+                **extra,
             },
             str(path),
         )
@@ -387,14 +560,20 @@ def load_pirnet(path: Union[str, Path]) -> PIRNet:
         raise MagrsError(f"{path}: not a readable PIRNet model ({type(e).__name__}: {e})") from None
     if not isinstance(d, dict) or d.get("format") != MODEL_FORMAT:
         raise MagrsError(f"{path}: not a magrs PIRNet model (no format {MODEL_FORMAT!r})")
-    if d.get("version") != MODEL_VERSION:
-        raise MagrsError(f"{path}: PIRNet model version {d.get('version')} is not supported ({MODEL_VERSION})")
+    if d.get("version") not in SUPPORTED_VERSIONS:
+        raise MagrsError(
+            f"{path}: PIRNet model version {d.get('version')} is not supported "
+            f"({', '.join(str(v) for v in SUPPORTED_VERSIONS)})"
+        )
     try:
         cfg = PIRNetConfig(**d["config"])
         nd = dict(d["normalization"])
         norm = Normalization(**{k: tuple(v) if isinstance(v, list) else v for k, v in nd.items()})  # type: ignore[arg-type]
         rig = Rig.from_dict(d["rig"])
         bg = d.get("background_uT")
+        base = d.get("base_model")
+        if base is not None and not isinstance(base, str):
+            raise MagrsError(f"{path}: malformed PIRNet model (base_model is not a JSON string)")
         return PIRNet(
             cfg,
             rig,
@@ -402,8 +581,9 @@ def load_pirnet(path: Union[str, Path]) -> PIRNet:
             background_uT=None if bg is None else np.asarray(bg),
             state_dict=d["state_dict"],
             info=d.get("info"),
+            base=None if base is None else json.loads(base),
         )
-    except (KeyError, TypeError, RuntimeError) as e:
+    except (KeyError, TypeError, RuntimeError, json.JSONDecodeError) as e:
         raise MagrsError(f"{path}: malformed PIRNet model ({type(e).__name__}: {e})") from None
 
 
@@ -438,26 +618,35 @@ def localize_direct(
     iterations: int = 8,
     sigma_uT: Optional[float] = None,
     batch: int = 4096,
+    t: Any = None,
 ) -> dict[str, np.ndarray]:
     """The direct variant: Levenberg–Marquardt on the PIRNet-corrected forward
     model ``B_sim(pose) + ΔB(B_sim, pose)`` itself, batched over frames in torch.
 
     Same parameterisation as the Rust localiser (centre + axis in its tangent
     plane, 5 unknowns); Jacobian by forward differences (0.01 mm, 1e-4 rad;
-    dipole in float64, network in float32); per-frame Marquardt damping; missing (NaN) and saturated
-    components are left out.
+    base in float64, network in float32); per-frame Marquardt damping; missing (NaN) and saturated
+    components are left out. With a calibrated base (``model.base``) ``B_sim``
+    is the calibrated model (Rust ``simulate_model``, finite differences too),
+    the residuals are weighted by its per-sensor ``1/σ`` and its masked axes
+    and clipped components are left out.
 
     Parameters
     ----------
     model : PIRNet
     readings : array_like, shape (T, N, 3)
-        Readings, uT (background already subtracted).
+        Readings, uT: background already subtracted (dipole base) or raw
+        (calibrated base, whose model holds the background).
     init : array_like, shape (T, 6)
-        Starting poses (e.g. the dipole LM's estimates).
+        Starting poses (e.g. the dipole LM's estimates; for a calibrated base
+        the calibrated-model LM's, in its reference frame).
     iterations : int
         LM iterations (fixed count, all frames together).
     sigma_uT : float, optional
-        Noise sigma for the covariance (default: the rig's).
+        Noise sigma for the covariance (default: the rig's; a calibrated base
+        uses its own per-sensor noise).
+    t : array_like, shape (T,), optional
+        Frame times, s (calibrated base only: its time-dependent terms; default 0).
 
     Returns
     -------
@@ -470,6 +659,8 @@ def localize_direct(
     x0 = np.asarray(init, dtype=np.float64).reshape(-1, 6)
     if len(b) != len(x0):
         raise MagrsError(f"init: expected {len(b)} starting poses, got {len(x0)}")
+    if model.base is not None:
+        return _localize_direct_calibrated(model, b, x0, iterations=iterations, batch=batch, t=t)
     sig = model.rig.sensor.noise_uT if sigma_uT is None else float(sigma_uT)
     net = model.net.eval()
     sensors = torch.tensor(model.rig.sensor_positions, dtype=torch.float64)
@@ -546,10 +737,104 @@ def localize_direct(
     return {"pose": out_pose, "residual_uT": out_rms, "position_std_mm": out_std}
 
 
+def _localize_direct_calibrated(
+    model: PIRNet, b: np.ndarray, x0: np.ndarray, *, iterations: int, batch: int, t: Any
+) -> dict[str, np.ndarray]:
+    """:func:`localize_direct` for a calibrated base: whitened residuals
+    ``w·(B_cal(pose, t) + ΔB − b)`` with the base's weights (1/σ, 0 where unusable)."""
+    torch = require_torch()
+    base = model.base
+    assert base is not None
+    tt = np.zeros(len(b)) if t is None else np.asarray(t, dtype=np.float64).reshape(-1)
+    if len(tt) != len(b):
+        raise MagrsError(f"t: expected {len(b)} frame times, got {len(tt)}")
+    net = model.net.eval()
+    nb, ns = model.norm.b_scale_uT, model.norm.delta_scale_uT
+    pc = torch.tensor(model.norm.pos_center_mm, dtype=torch.float64)
+    ps = torch.tensor(model.norm.pos_scale_mm, dtype=torch.float64)
+    w_all = base.weights(b)
+    used_all = base.usable(b)
+    out_pose = np.full_like(x0, np.nan)
+    out_rms = np.full(len(b), np.nan)
+    out_std = np.full(len(b), np.nan)
+    eps = (1e-2, 1e-2, 1e-2, 1e-4, 1e-4)
+    eps_t = torch.tensor(eps, dtype=torch.float64)
+
+    def field(p: Tensor, u: Tensor, tc: np.ndarray) -> Tensor:
+        reps = len(p) // len(tc)
+        bs = torch.from_numpy(base.field(torch.cat([p, u], dim=1).numpy(), np.tile(tc, reps)))
+        m = model.to_map(bs / nb).float()
+        d = model.from_map(net(m, torch.cat([(p - pc) / ps, u], dim=1).float())).double() * ns
+        return (bs + d).reshape(len(p), -1)
+
+    with torch.no_grad():
+        for s0 in range(0, len(b), batch):
+            sl0 = slice(s0, s0 + batch)
+            meas = torch.tensor(np.nan_to_num(b[sl0]).reshape(len(b[sl0]), -1))
+            w = torch.tensor(w_all[sl0].reshape(len(b[sl0]), -1))
+            tc = tt[sl0]
+            good = np.all(np.isfinite(x0[sl0]), axis=1)
+            p = torch.tensor(np.where(good[:, None], x0[sl0], 0.0)[:, :3])
+            u = torch.tensor(np.where(good[:, None], x0[sl0], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0])[:, 3:])
+            p = p + torch.tensor(np.where(good, 0.0, 100.0))[:, None] * torch.tensor([0.0, 0.0, 1.0])
+            u = u / u.norm(dim=1, keepdim=True)
+            n = len(p)
+            mu = torch.full((n,), 1e-3, dtype=torch.float64)
+
+            def resid(p: Tensor, u: Tensor, w: Tensor = w, meas: Tensor = meas, tc: np.ndarray = tc) -> Tensor:
+                k = len(p) // len(meas)
+                return (field(p, u, tc) - meas.repeat(k, 1)) * w.repeat(k, 1)
+
+            r = resid(p, u)
+            cost = (r * r).sum(1)
+            jtj = torch.zeros((n, 5, 5), dtype=torch.float64)
+            for _ in range(max(1, iterations)):
+                e1, e2 = _tangent_basis_t(u)
+                ps_, us_ = [], []
+                for j in range(5):
+                    if j < 3:
+                        dp = torch.zeros_like(p)
+                        dp[:, j] = eps[j]
+                        ps_.append(p + dp)
+                        us_.append(u)
+                    else:
+                        ps_.append(p)
+                        us_.append(_exp_map_t(u, (e1 if j == 3 else e2) * eps[j]))
+                rj = resid(torch.cat(ps_), torch.cat(us_)).reshape(5, n, -1)
+                jac = ((rj - r[None]) / eps_t[:, None, None]).permute(1, 2, 0)
+                jtj = jac.transpose(1, 2) @ jac  # (n, 5, 5)
+                jtr = (jac.transpose(1, 2) @ r[:, :, None])[:, :, 0]
+                diag = torch.diagonal(jtj, dim1=1, dim2=2).clamp(min=1e-12)
+                delta = -torch.linalg.solve(jtj + torch.diag_embed(mu[:, None] * diag), jtr)
+                pn = p + delta[:, :3]
+                un = _exp_map_t(u, e1 * delta[:, 3:4] + e2 * delta[:, 4:5])
+                rn = resid(pn, un)
+                cn = (rn * rn).sum(1)
+                ok = torch.isfinite(cn) & (cn < cost)
+                p = torch.where(ok[:, None], pn, p)
+                u = torch.where(ok[:, None], un, u)
+                r = torch.where(ok[:, None], rn, r)
+                cost = torch.where(ok, cn, cost)
+                mu = torch.where(ok, (mu / 3.0).clamp(min=1e-9), (mu * 4.0).clamp(max=1e9))
+            mask = torch.tensor(used_all[sl0].reshape(n, -1).astype(np.float64))
+            raw = (field(p, u, tc) - meas) * mask
+            cov = torch.linalg.pinv(jtj)  # whitened residuals: the covariance is (JᵀJ)⁻¹
+            sl = slice(s0, s0 + n)
+            pose = torch.cat([p, u], dim=1).numpy()
+            pose[~good] = np.nan
+            out_pose[sl] = pose
+            out_rms[sl] = torch.sqrt((raw * raw).sum(1) / mask.sum(1).clamp(min=1.0)).numpy()
+            out_std[sl] = torch.sqrt(torch.diagonal(cov[:, :3, :3], dim1=1, dim2=2).sum(1).clamp(min=0)).numpy()
+    out_rms[~np.all(np.isfinite(out_pose), axis=1)] = np.nan
+    return {"pose": out_pose, "residual_uT": out_rms, "position_std_mm": out_std}
+
+
 __all__ = [
     "MODEL_FORMAT",
     "MODEL_VERSION",
     "SHIFTS",
+    "SUPPORTED_VERSIONS",
+    "CalibratedBase",
     "Normalization",
     "PIRNet",
     "PIRNetConfig",

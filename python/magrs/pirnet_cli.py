@@ -13,7 +13,15 @@ Methods compared:
 * **PIRNet+LUT**: the same estimate corrected by the lookup table built from
   the PIRNet-corrected forward model (eq. 12–13);
 * **direct**: LM on the PIRNet-corrected forward model itself
-  (:func:`magrs.pirnet.localize_direct`), started from the dipole estimate.
+  (:func:`magrs.pirnet.localize_direct`), started from the dipole estimate;
+* **calibrated physics**: LM on the calibrated forward model of ``magrs
+  diagnose`` (raw readings: it models the background itself);
+* **physics + PIRNet**: a PIRNet trained on the residual the calibrated
+  physics leaves (its base is the calibrated model): LM on calibrated + ΔB
+  started from the calibrated estimate (direct), and/or the calibrated
+  estimate corrected by a table built from calibrated + ΔB fields localised
+  by the calibrated-model LM. Raw readings: no background is subtracted
+  for these rows (it is in the calibrated model, counted once).
 """
 
 from __future__ import annotations
@@ -61,6 +69,37 @@ def subtract_background(rec: Recording, *fallbacks: Optional[np.ndarray]) -> tup
     return rec.B.copy(), "none"
 
 
+def physics_of(
+    physics: Optional[dict[str, Any]], pirnet: Any, lut: Optional[LookupTable], rig: Rig
+) -> Optional[dict[str, Any]]:
+    """The calibrated model (``model.json`` document) shared by ``physics``,
+    a calibrated-base PIRNet and a physics table, checked against each other
+    and against ``rig``; None when none of them has one."""
+    from .pirnet import CalibratedBase
+
+    docs: list[tuple[str, dict[str, Any]]] = []
+    if physics is not None:
+        docs.append(("the calibrated model", physics))
+    if pirnet is not None and getattr(pirnet, "base", None) is not None:
+        docs.append(("the physics + PIRNet model's base", pirnet.base.doc))
+    if lut is not None and lut.base_model is not None:
+        docs.append(("the physics lookup table's base", json.loads(lut.base_model)))
+    if not docs:
+        return None
+    for name, d in docs:
+        try:
+            CalibratedBase(d, rig)
+        except MagrsError as e:
+            raise MagrsError(f"{name}: {e}") from None
+    ref_name, ref = docs[0]
+    for name, d in docs[1:]:
+        if json.dumps(d["spec"], sort_keys=True) != json.dumps(ref["spec"], sort_keys=True):
+            raise MagrsError(
+                f"{name} differs from {ref_name}: they were made from different calibrated models (model.json)"
+            )
+    return ref
+
+
 def _known(rec: Recording) -> np.ndarray:
     if rec.pose is None:
         raise MagrsError("recording: evaluation needs reference poses (/frames/pose)")
@@ -77,6 +116,8 @@ def evaluate(
     out_dir: Optional[Path] = None,
     speed_frames: int = 1000,
     physics: Optional[dict[str, Any]] = None,
+    physics_pirnet: Any = None,
+    physics_lut: Optional[LookupTable] = None,
     log: Log = print,
 ) -> dict[str, Any]:
     """Table I on a test recording with reference poses, plus the dynamic
@@ -99,15 +140,33 @@ def evaluate(
         A calibrated model (``magrs diagnose``'s model.json, loaded): adds the
         row "calibrated physics", LM on the calibrated forward model of the
         raw readings (it models the background itself).
+    physics_pirnet : PIRNet, optional
+        A PIRNet with the calibrated base (``magrs train --model``): adds the
+        row "physics + PIRNet (direct)", LM on calibrated + ΔB of the raw
+        readings started from the calibrated estimate. Its base is the
+        calibrated model when ``physics`` is None (it must match otherwise).
+    physics_lut : LookupTable, optional
+        A table built from a calibrated-base PIRNet (``base_model`` set):
+        adds the row "physics + PIRNet + LUT", the calibrated estimates corrected.
     log : callable
 
     Returns
     -------
     dict
-        ``table`` (rows with ``pos_mm``, ``ori_deg``, ``fps``, ``crb_mm``,
-        ``err_over_crb``), ``dynamic``, ``speed``, ``figures``.
+        ``table`` (rows with ``method``, ``family`` (baseline, pirnet,
+        physics, physics+pirnet), ``pos_mm``, ``ori_deg``, ``fps``,
+        ``crb_mm``, ``err_over_crb``), ``dynamic``, ``speed``, ``figures``.
     """
     rig = test.rig
+    if model is not None and getattr(model, "base", None) is not None:
+        raise MagrsError("model: this PIRNet has a calibrated base; pass it as physics_pirnet (--pirnet-physics)")
+    if lut.base_model is not None:
+        raise MagrsError("lut: this table is for physics + PIRNet; pass it as physics_lut (--lut-physics)")
+    if physics_pirnet is not None and getattr(physics_pirnet, "base", None) is None:
+        raise MagrsError("physics_pirnet: this PIRNet has the dipole base (train it with --model DIR/model.json)")
+    if physics_lut is not None and physics_lut.base_model is None:
+        raise MagrsError("physics_lut: this table is for the dipole LM (build it from a physics + PIRNet model)")
+    physics = physics_of(physics, physics_pirnet, physics_lut, rig)
     bg_model = None if model is None else model.background_uT
     b, bg_used = subtract_background(test, lut.background_uT, bg_model)
     ok = _known(test)
@@ -121,23 +180,13 @@ def evaluate(
     t_base = time.perf_counter() - t0
     crb = base.position_std_mm
     pe_b, oe_b = pose_errors(base.pose, truth)
-    rows.append(_row("LM on dipole model (baseline)", pe_b, oe_b, t_base, len(b), crb))
-
-    if physics is not None:
-        from .diagnose import localize_with_model
-
-        t0 = time.perf_counter()
-        cal = localize_with_model(physics, test.B[ok], test.t[ok], init=base.pose)
-        t_cal = time.perf_counter() - t0
-        pe_c, oe_c = pose_errors(cal["pose"], truth)
-        crb_c = np.sqrt(np.trace(cal["covariance"][:, :3, :3], axis1=1, axis2=2))
-        rows.append(_row("Calibrated physics (diagnose)", pe_c, oe_c, t_base + t_cal, len(b), crb_c))
+    rows.append(_row("LM on dipole model (baseline)", pe_b, oe_b, t_base, len(b), crb, "baseline"))
 
     t0 = time.perf_counter()
     corr, outside = lut.apply(base.pose, threads=1)
     t_lut = time.perf_counter() - t0
     pe_l, oe_l = pose_errors(corr, truth)
-    rows.append(_row("PIRNet + LUT (ours)", pe_l, oe_l, t_base + t_lut, len(b), crb))
+    rows.append(_row("PIRNet + LUT (ours)", pe_l, oe_l, t_base + t_lut, len(b), crb, "pirnet"))
     rows[-1]["outside_table"] = int(outside.sum())
 
     pe_d = oe_d = None
@@ -149,7 +198,12 @@ def evaluate(
         direct = localize_direct(model, b, base.pose)
         t_dir = time.perf_counter() - t0
         pe_d, oe_d = pose_errors(direct["pose"], truth)
-        rows.append(_row("LM on PIRNet model (direct)", pe_d, oe_d, t_base + t_dir, len(b), direct["position_std_mm"]))
+        rows.append(
+            _row("LM on PIRNet model (direct)", pe_d, oe_d, t_base + t_dir, len(b), direct["position_std_mm"], "pirnet")
+        )
+
+    if physics is not None:
+        rows += _physics_rows(test, ok, truth, base.pose, t_base, physics, physics_pirnet, physics_lut)
     result: dict[str, Any] = {"table": rows, "n_frames": len(b), "background": bg_used}
     b0 = rows[0]
     for r in rows[1:]:
@@ -171,10 +225,55 @@ def evaluate(
     return result
 
 
-def _row(name: str, pe: np.ndarray, oe: np.ndarray, seconds: float, n: int, crb: np.ndarray) -> dict[str, Any]:
+def _physics_rows(
+    test: Recording,
+    ok: np.ndarray,
+    truth: np.ndarray,
+    start: np.ndarray,
+    t_base: float,
+    physics: dict[str, Any],
+    physics_pirnet: Any,
+    physics_lut: Optional[LookupTable],
+) -> list[dict[str, Any]]:
+    """The calibrated-physics rows of Table I, on the raw readings (the calibrated
+    model holds the background): physics only, physics + PIRNet (direct, LUT)."""
+    from .diagnose import localize_with_model
+
+    raw, tt, n = test.B[ok], test.t[ok], int(ok.sum())
+    rows = []
+    t0 = time.perf_counter()
+    cal = localize_with_model(physics, raw, tt, init=start)
+    t_cal = time.perf_counter() - t0
+    pe_c, oe_c = pose_errors(cal["pose"], truth)
+    crb_c = np.sqrt(np.trace(cal["covariance"][:, :3, :3], axis1=1, axis2=2))
+    rows.append(_row("Calibrated physics (diagnose)", pe_c, oe_c, t_base + t_cal, n, crb_c, "physics"))
+    if physics_pirnet is not None:
+        from .pirnet import localize_direct
+
+        t0 = time.perf_counter()
+        d = localize_direct(physics_pirnet, raw, cal["pose"], t=tt)
+        t_pd = time.perf_counter() - t0
+        pe, oe = pose_errors(d["pose"], truth)
+        rows.append(
+            _row("Physics + PIRNet (direct)", pe, oe, t_base + t_cal + t_pd, n, d["position_std_mm"], "physics+pirnet")
+        )
+    if physics_lut is not None:
+        t0 = time.perf_counter()
+        corr, outside = physics_lut.apply(cal["pose"], threads=1)
+        t_pl = time.perf_counter() - t0
+        pe, oe = pose_errors(corr, truth)
+        rows.append(_row("Physics + PIRNet + LUT", pe, oe, t_base + t_cal + t_pl, n, crb_c, "physics+pirnet"))
+        rows[-1]["outside_table"] = int(outside.sum())
+    return rows
+
+
+def _row(
+    name: str, pe: np.ndarray, oe: np.ndarray, seconds: float, n: int, crb: np.ndarray, family: str = ""
+) -> dict[str, Any]:
     good = np.isfinite(pe) & np.isfinite(crb) & (crb > 0)
     return {
         "method": name,
+        "family": family,
         "pos_mm": float(np.nanmean(pe)),
         "ori_deg": float(np.nanmean(oe)),
         "pos_max_mm": float(np.nanmax(pe)),
@@ -408,25 +507,61 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     rec = read_recording(args.real)
     sim = _sim_from_file(args.sim) if args.sim else None
-    cfg = TrainConfig(seed=args.seed, max_seconds=args.seconds, lam=args.lam, threads=args.threads)
-    model, hist = train_pirnet(rec, sim, config=cfg, progress=not args.quiet, log=_err)
+    base = None
+    if args.model:
+        from .diagnose import load_model
+
+        base = load_model(args.model)
+        physics_of(base, None, None, rec.rig)  # a model.json of another rig: a clear error now
+    elif args.pretrain_physics:
+        raise MagrsError("--pretrain-physics: only with --model DIR/model.json (the calibrated base)")
+    cfg = TrainConfig(
+        seed=args.seed,
+        max_seconds=args.seconds,
+        lam=args.lam,
+        threads=args.threads,
+        pretrain_calibrated=bool(args.pretrain_physics),
+    )
+    model, hist = train_pirnet(rec, sim, config=cfg, progress=not args.quiet, log=_err, base=base)
     model.save(args.out)
+    alone = "dipole" if base is None else "calibrated physics"
     print(
-        f"wrote {args.out}: {model.n_parameters()} parameters, validation RMS {hist.best_val_rms_uT:.3f} uT "
-        f"(dipole alone {hist.baseline_val_rms_uT:.3f} uT), {hist.seconds:.0f} s"
+        f"wrote {args.out}: {model.n_parameters()} parameters, base {model.base_name}, validation RMS "
+        f"{hist.best_val_rms_uT:.3f} uT ({alone} alone {hist.baseline_val_rms_uT:.3f} uT), {hist.seconds:.0f} s"
     )
     return 0
 
 
 def _build(model: Any, step_mm: float, n_orientations: int, progress: bool) -> LookupTable:
+    """The table of a PIRNet. Dipole base: PIRNet-corrected dipole fields,
+    dipole LM. Calibrated base: (calibrated + ΔB) raw fields at t = 0, the
+    calibrated-model LM (started at the true node pose, reference frame); the
+    table corrects that LM's estimates."""
+    if model.base is None:
+        return build_lut(
+            model.corrected_field,
+            model.rig,
+            step_mm=step_mm,
+            n_orientations=n_orientations,
+            model="PIRNet-corrected dipole",
+            background_uT=model.background_uT,
+            progress=progress,
+        )
+    base = model.base
+
+    def localizer(b: np.ndarray, init: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out = base.localize(b, init, init_in_array_frame=False)
+        return np.asarray(out["pose"]), np.asarray(out["converged"], dtype=bool)
+
     return build_lut(
         model.corrected_field,
         model.rig,
         step_mm=step_mm,
         n_orientations=n_orientations,
-        model="PIRNet-corrected dipole",
-        background_uT=model.background_uT,
+        model="PIRNet-corrected calibrated physics",
         progress=progress,
+        localizer=localizer,
+        base_model=json.dumps(base.doc),
     )
 
 
@@ -438,13 +573,18 @@ def cmd_build_lut(args: argparse.Namespace) -> int:
     lut = _build(model, args.step_mm, args.orientations, True)
     lut.save(args.out)
     nx, ny, nz, no = lut.shape
-    print(f"wrote {args.out}: {nx}x{ny}x{nz} positions x {no} orientations in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"wrote {args.out}: {nx}x{ny}x{nz} positions x {no} orientations ({lut.model}) "
+        f"in {time.perf_counter() - t0:.1f} s"
+    )
     return 0
 
 
 def localize_with_pirnet(args: argparse.Namespace) -> int:
     """``magrs localize REC --pirnet MODEL --lut LUT``: dipole LM + table
-    (with ``--lut``), or LM on the PIRNet model (``--pirnet`` alone)."""
+    (with ``--lut``), or LM on the PIRNet model (``--pirnet`` alone). A
+    physics + PIRNet model or table (calibrated base) works on the raw
+    readings: the calibrated-model LM, then its table or LM on calibrated + ΔB."""
     rec = read_recording(args.recording)
     rig = rec.rig
     model = None
@@ -456,6 +596,15 @@ def localize_with_pirnet(args: argparse.Namespace) -> int:
     for other, name in ((model, "--pirnet"), (lut, "--lut")):
         if other is not None and other.rig.n_sensors != rig.n_sensors:
             raise MagrsError(f"{name}: made for {other.rig.n_sensors} sensors, the recording has {rig.n_sensors}")
+    phys_model = model is not None and model.base is not None
+    phys_lut = lut is not None and lut.base_model is not None
+    if model is not None and lut is not None and phys_model != phys_lut:
+        raise MagrsError(
+            "--pirnet and --lut: one is for physics + PIRNet (calibrated base), the other for the dipole; "
+            "use a matching pair"
+        )
+    if phys_model or phys_lut:
+        return _localize_physics_pirnet(args, rec, model if phys_model else None, lut if phys_lut else None)
     b, bg_used = subtract_background(
         rec, None if lut is None else lut.background_uT, None if model is None else model.background_uT
     )
@@ -485,15 +634,64 @@ def localize_with_pirnet(args: argparse.Namespace) -> int:
     return 0
 
 
+def _localize_physics_pirnet(args: argparse.Namespace, rec: Recording, model: Any, lut: Optional[LookupTable]) -> int:
+    """``magrs localize`` with a physics + PIRNet model or table (raw readings)."""
+    from .diagnose import localize_with_model
+
+    doc = physics_of(None, model, lut, rec.rig)
+    assert doc is not None
+    t0 = time.perf_counter()
+    cal = localize_with_model(doc, rec.B, rec.t)
+    pose = np.asarray(cal["pose"])
+    outside = np.zeros(len(pose), dtype=bool)
+    if lut is not None:
+        pose, outside = lut.apply(pose, threads=args.threads)
+        label = "calibrated physics + PIRNet lookup table"
+    else:
+        from .pirnet import localize_direct, require_torch
+
+        require_torch().set_num_threads(1)
+        pose = localize_direct(model, rec.B, pose, t=rec.t)["pose"]
+        label = "LM on the PIRNet-corrected calibrated model"
+    dt = time.perf_counter() - t0
+    frame = "reference frame" if doc.get("reference_frame") else "array frame"
+    write_poses(args.out, pose, cal["residual_uT"], cal["converged"], covariance=cal["covariance"], model=label)
+    print(
+        f"{args.recording}: {rec.n_frames} frames ({label}; raw readings, the calibrated model holds the "
+        f"background; poses in the {frame}), {outside.sum()} outside the table"
+    )
+    print(f"  {dt / max(rec.n_frames, 1) * 1e6:.1f} us/frame")
+    from .cli import report_against_reference
+
+    report_against_reference(rec.pose, pose)
+    print(f"  wrote {args.out}")
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     test = read_recording(args.test)
     lut = LookupTable.load(args.lut)
-    model = None
-    if args.pirnet:
+    model = phys_model = None
+    if args.pirnet or args.pirnet_physics:
         from .pirnet import load_pirnet, require_torch
 
-        model = load_pirnet(args.pirnet)
+        model = load_pirnet(args.pirnet) if args.pirnet else None
+        phys_model = load_pirnet(args.pirnet_physics) if args.pirnet_physics else None
         require_torch().set_num_threads(1)
+        if model is not None and model.base is not None:
+            raise MagrsError(f"--pirnet {args.pirnet}: trained on a calibrated base; pass it as --pirnet-physics")
+        if phys_model is not None and phys_model.base is None:
+            raise MagrsError(
+                f"--pirnet-physics {args.pirnet_physics}: trained on the dipole base "
+                "(train it with magrs train --model DIR/model.json), or pass it as --pirnet"
+            )
+    if lut.base_model is not None:
+        raise MagrsError(f"--lut {args.lut}: a physics + PIRNet table; pass it as --lut-physics")
+    phys_lut = LookupTable.load(args.lut_physics) if args.lut_physics else None
+    if phys_lut is not None and phys_lut.base_model is None:
+        raise MagrsError(
+            f"--lut-physics {args.lut_physics}: a table for the dipole LM (build it from a physics + PIRNet model)"
+        )
     dyn = read_recording(args.dynamic) if args.dynamic else None
     physics = None
     if args.model:
@@ -501,15 +699,41 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         physics = load_model(args.model)
     out = Path(args.out_dir)
-    res = evaluate(test, lut, model, dynamic=dyn, out_dir=out, physics=physics, log=_err)
+    res = evaluate(
+        test,
+        lut,
+        model,
+        dynamic=dyn,
+        out_dir=out,
+        physics=physics,
+        physics_pirnet=phys_model,
+        physics_lut=phys_lut,
+        log=_err,
+    )
     print(format_table(res))
     print(f"figures and table1.json in {out}/")
     return 0
 
 
-def run_demo(out_dir: Path, *, seconds: float = 270.0, seed: int = DEMO_SEED, log: Log = print) -> dict[str, Any]:
+DEMO_PHYSICS_SHARE = 0.3
+"""Share of the demo's training budget that goes to the physics + PIRNet network."""
+
+
+def run_demo(
+    out_dir: Path,
+    *,
+    seconds: float = 270.0,
+    seed: int = DEMO_SEED,
+    physics_share: float = DEMO_PHYSICS_SHARE,
+    log: Log = print,
+) -> dict[str, Any]:
     """The README's main job: a measured-like rig with concealed effects, the
-    simulated set, training, the table, the evaluation (Table I, figures)."""
+    simulated set, training, the table, the diagnosis, physics + PIRNet and
+    the evaluation (Table I with all three families, figures).
+
+    ``seconds`` is the training budget of both networks together:
+    ``1 − physics_share`` of it for the dipole-base PIRNet, ``physics_share``
+    for the physics + PIRNet one (0 skips it)."""
     from . import datasets as ds
     from .effects import random_effects
     from .pirnet import require_torch
@@ -521,7 +745,10 @@ def run_demo(out_dir: Path, *, seconds: float = 270.0, seed: int = DEMO_SEED, lo
     out_dir.mkdir(parents=True, exist_ok=True)
     rig = Rig.default()
     effects = random_effects(rig, seed, names=list(DEMO_EFFECTS))
-    log(f"[1/5] measured-like rig: exact ring magnet + {len(effects)} concealed effects (seed {seed})")
+    if not 0.0 <= physics_share < 1.0:
+        raise MagrsError(f"physics_share: must be in [0, 1), got {physics_share}")
+    t_dip, t_phys = seconds * (1.0 - physics_share), seconds * physics_share
+    log(f"[1/6] measured-like rig: exact ring magnet + {len(effects)} concealed effects (seed {seed})")
     m = ds.measured_like(rig, effects, seed=seed)
     write_recording(out_dir / "measured.h5", m.recording)
     write_recording(out_dir / "test.h5", m.test)
@@ -535,18 +762,20 @@ def run_demo(out_dir: Path, *, seconds: float = 270.0, seed: int = DEMO_SEED, lo
         f"      {m.recording.n_frames} frames ({len(np.unique(np.asarray(m.recording.config)))} configurations), "
         f"{m.test.n_frames} test frames, {dyn.n_frames}-frame circle; effects in truth.json"
     )
-    log("[2/5] simulated set (paper grid, dipole, noisy)")
+    log("[2/6] simulated set (paper grid, dipole, noisy)")
     sim = ds.paper_simulated_set(rig, seed=seed)
     log(f"      {len(sim[0])} samples")
-    log(f"[3/5] training PIRNet (pretrain + fine-tune, budget {seconds:.0f} s, 1 thread)")
-    model, hist = train_pirnet(m.recording, sim, config=TrainConfig(seed=0, max_seconds=seconds), log=log)
+    log(f"[3/6] training PIRNet on the dipole (pretrain + fine-tune, budget {t_dip:.0f} s, 1 thread), its table")
+    model, hist = train_pirnet(m.recording, sim, config=TrainConfig(seed=0, max_seconds=t_dip), log=log)
     model.save(out_dir / "pirnet.pt")
-    log("[4/5] building the lookup table (20 mm grid x 144 orientations)")
     t0 = time.perf_counter()
     lut = _build(model, 20.0, 144, True)
     lut.save(out_dir / "lut.npz")
-    log(f"      {int(np.prod(lut.shape))} nodes in {time.perf_counter() - t0:.1f} s")
-    log("[5/5] diagnosing the measured recording (magrs diagnose), then evaluating (Table I, dynamic circle, speed)")
+    log(
+        f"      lookup table (20 mm grid x 144 orientations): {int(np.prod(lut.shape))} nodes in "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
+    log("[4/6] diagnosing the measured recording (magrs diagnose)")
     from .diagnose import diagnose
 
     t0 = time.perf_counter()
@@ -556,14 +785,45 @@ def run_demo(out_dir: Path, *, seconds: float = 270.0, seed: int = DEMO_SEED, lo
         f"      found {', '.join(e['name'] for e in diag.effects)} in {time.perf_counter() - t0:.1f} s "
         f"(chi2/dof {diag.before['chi2_per_dof']:.0f} -> {diag.after['chi2_per_dof']:.2f}); report in diagnosis/"
     )
+    phys_model = phys_lut = None
+    hist_p = None
+    if t_phys > 0:
+        log(f"[5/6] training physics + PIRNet on the calibrated model's residual (budget {t_phys:.0f} s), its table")
+        phys_model, hist_p = train_pirnet(
+            m.recording, None, config=TrainConfig(seed=0, max_seconds=t_phys), log=log, base=diag.model
+        )
+        phys_model.save(out_dir / "pirnet_physics.pt")
+        t0 = time.perf_counter()
+        phys_lut = _build(phys_model, 20.0, 144, True)
+        phys_lut.save(out_dir / "lut_physics.npz")
+        log(f"      physics lookup table: {int(np.prod(phys_lut.shape))} nodes in {time.perf_counter() - t0:.1f} s")
+    else:
+        log("[5/6] physics + PIRNet skipped (physics_share 0)")
+    log("[6/6] evaluating (Table I, dynamic circle, speed)")
     torch.set_num_threads(1)
-    res = evaluate(m.test, lut, model, dynamic=dyn, out_dir=out_dir, physics=diag.model, log=log)
+    res = evaluate(
+        m.test,
+        lut,
+        model,
+        dynamic=dyn,
+        out_dir=out_dir,
+        physics=diag.model,
+        physics_pirnet=phys_model,
+        physics_lut=phys_lut,
+        log=log,
+    )
     res["diagnosis"] = {"effects": [e["name"] for e in diag.effects], "after": diag.after}
     res["train"] = {
         "seconds": hist.seconds,
         "val_rms_uT": hist.best_val_rms_uT,
         "dipole_val_rms_uT": hist.baseline_val_rms_uT,
     }
+    if hist_p is not None:
+        res["train_physics"] = {
+            "seconds": hist_p.seconds,
+            "val_rms_uT": hist_p.best_val_rms_uT,
+            "calibrated_val_rms_uT": hist_p.baseline_val_rms_uT,
+        }
     res["demo_seconds"] = time.perf_counter() - t_start
     (out_dir / "table1.json").write_text(json.dumps(_jsonable(res), indent=2))
     return res
@@ -571,7 +831,7 @@ def run_demo(out_dir: Path, *, seconds: float = 270.0, seed: int = DEMO_SEED, lo
 
 def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out_dir)
-    res = run_demo(out, seconds=args.seconds, log=_err)
+    res = run_demo(out, seconds=args.seconds, physics_share=args.physics_share, log=_err)
     print()
     print("TABLE I (measured-like test set, 147 poses x 5 frames)")
     print(format_table(res))
@@ -588,6 +848,16 @@ def add_pirnet_commands(sub: Any) -> None:
     tr.add_argument("--real", required=True, help="measured recording with reference poses (and /frames/config)")
     tr.add_argument("--out", required=True, help="model file to write (.pt)")
     tr.add_argument("--sim", help="simulated set (recording with poses); default: generated for the rig")
+    tr.add_argument(
+        "--model",
+        help="calibrated model of magrs diagnose (DIR/model.json) as the base: physics + PIRNet learns its residual "
+        "(raw readings; no pretraining unless --pretrain-physics)",
+    )
+    tr.add_argument(
+        "--pretrain-physics",
+        action="store_true",
+        help="with --model: pretrain on data simulated from the calibrated model first (default: skipped)",
+    )
     tr.add_argument("--seconds", type=float, default=270.0, help="training time budget (s)")
     tr.add_argument("--lam", type=float, default=0.02, help="weight of the divergence term (lambda of eq. 11)")
     tr.add_argument("--seed", type=int, default=0)
@@ -596,24 +866,42 @@ def add_pirnet_commands(sub: Any) -> None:
     tr.set_defaults(func=cmd_train)
 
     bl = sub.add_parser("build-lut", help="build the pose-correction lookup table from a PIRNet model")
-    bl.add_argument("--pirnet", required=True, help="model file (.pt)")
+    bl.add_argument(
+        "--pirnet",
+        required=True,
+        help="model file (.pt); one trained with --model gives a physics + PIRNet table (calibrated-model LM)",
+    )
     bl.add_argument("--out", required=True, help="table to write (.npz)")
     bl.add_argument("--step-mm", type=float, default=20.0, help="grid step (mm)")
     bl.add_argument("--orientations", type=int, default=144, help="orientation slots (Fibonacci sphere)")
     bl.set_defaults(func=cmd_build_lut)
 
-    ev = sub.add_parser("evaluate", help="Table I: baseline vs PIRNet+LUT vs direct, with figures")
+    ev = sub.add_parser(
+        "evaluate", help="Table I: baseline vs PIRNet (LUT, direct) vs calibrated physics vs physics + PIRNet"
+    )
     ev.add_argument("test", help="test recording with reference poses")
-    ev.add_argument("--lut", required=True, help="lookup table (.npz)")
-    ev.add_argument("--pirnet", help="model (.pt) for the direct variant")
+    ev.add_argument("--lut", required=True, help="lookup table (.npz) of a dipole-base PIRNet")
+    ev.add_argument("--pirnet", help="dipole-base model (.pt) for the direct variant")
     ev.add_argument("--dynamic", help="tracked trajectory recording with reference poses (III-D)")
     ev.add_argument("--out-dir", default="magrs-evaluate", help="where figures and table1.json go")
     ev.add_argument("--model", help="also the calibrated physics of magrs diagnose (DIR/model.json)")
+    ev.add_argument(
+        "--pirnet-physics",
+        help="physics + PIRNet model (.pt, magrs train --model): LM on calibrated + its correction "
+        "(its base is the calibrated model when --model is not given)",
+    )
+    ev.add_argument("--lut-physics", help="physics + PIRNet lookup table (.npz, build-lut of a --pirnet-physics model)")
     ev.set_defaults(func=cmd_evaluate)
 
     de = sub.add_parser("demo", help="the whole method end to end on a simulated measured-like rig")
     de.add_argument("--out-dir", default="magrs-demo", help="where recordings, model, table and figures go")
-    de.add_argument("--seconds", type=float, default=270.0, help="training time budget (s)")
+    de.add_argument("--seconds", type=float, default=270.0, help="training time budget of both networks (s)")
+    de.add_argument(
+        "--physics-share",
+        type=float,
+        default=DEMO_PHYSICS_SHARE,
+        help="share of --seconds for the physics + PIRNet network (0: skip it)",
+    )
     de.set_defaults(func=cmd_demo)
 
     lo = sub.choices.get("localize")

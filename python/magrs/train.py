@@ -17,6 +17,18 @@ six shifted arrays (:func:`magrs.pirnet.divergence`) on a sub-batch.
 Early stopping on the validation RMS (uT), the best weights kept; seeds for
 torch and NumPy; a wall-clock budget (default 270 s on one CPU thread: on a
 shared machine torch's OpenMP threads stall each other, one thread is faster).
+
+**Physics + PIRNet** (``base=`` a calibrated ``model.json`` of ``magrs
+diagnose``): ``B_sim`` is the calibrated model at the reference pose and
+frame time, ``B_real`` the **raw** reading (nothing subtracted: the
+calibrated model holds the background terms it found, so the background is
+counted once), and the mask also drops the model's masked (faulty) axes and
+clipped components. PIRNet then learns only the residual the calibrated
+physics leaves. Pretraining is skipped by default for this base: on data
+simulated from the calibrated model ``ΔB = 0`` is the target, which the
+zero-initialised head already gives, so the phase only spends budget
+(``TrainConfig.pretrain_calibrated`` turns it on; measured in
+``benchmarks/physics_plus_pirnet.py``).
 """
 
 from __future__ import annotations
@@ -31,7 +43,7 @@ import numpy as np
 
 from .errors import MagrsError
 from .io import Recording
-from .pirnet import Normalization, PIRNet, PIRNetConfig, divergence, grid_of, require_torch
+from .pirnet import CalibratedBase, Normalization, PIRNet, PIRNetConfig, divergence, grid_of, require_torch
 from .rig import Rig
 from .simulation import simulate
 
@@ -65,6 +77,9 @@ class TrainConfig:
         Wall-clock budget of both phases together (s).
     pretrain_share : float
         Share of the budget the pretraining may use.
+    pretrain_calibrated : bool
+        With a calibrated base: pretrain on data simulated from the
+        calibrated model too (default off: its target is ``ΔB = 0``).
     """
 
     pretrain_epochs: int = 2
@@ -80,24 +95,28 @@ class TrainConfig:
     threads: int = 1
     max_seconds: float = 270.0
     pretrain_share: float = 0.3
+    pretrain_calibrated: bool = False
 
 
 @dataclass
 class PairSet:
     """Training pairs: poses (M, 6), ``B_sim`` and ``B_real`` (M, N, 3) uT,
-    a mask of usable components (M, N, 3) and configuration ids (M,)."""
+    a mask of usable components (M, N, 3), configuration ids (M,) and frame
+    times (M,) s (None: all 0; used by a calibrated base's shifted arrays)."""
 
     poses: np.ndarray
     b_sim: np.ndarray
     b_real: np.ndarray
     mask: np.ndarray
     config: np.ndarray
+    t: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.poses.shape[0])
 
     def subset(self, idx: np.ndarray) -> PairSet:
-        return PairSet(self.poses[idx], self.b_sim[idx], self.b_real[idx], self.mask[idx], self.config[idx])
+        t = None if self.t is None else self.t[idx]
+        return PairSet(self.poses[idx], self.b_sim[idx], self.b_real[idx], self.mask[idx], self.config[idx], t)
 
 
 @dataclass
@@ -127,9 +146,22 @@ def background_of(rec: Recording) -> Optional[np.ndarray]:
     return None if not np.all(np.isfinite(bg)) else bg
 
 
-def pairs_from_recording(rec: Recording, background: Optional[np.ndarray] = None) -> PairSet:
-    """Pairs from a measured recording with reference poses: ``B_real`` is the
-    reading minus ``background``, ``B_sim`` the dipole at the reference pose."""
+def pairs_from_recording(
+    rec: Recording, background: Optional[np.ndarray] = None, base: Optional[CalibratedBase] = None
+) -> PairSet:
+    """Pairs from a measured recording with reference poses.
+
+    Dipole base (``base`` None): ``B_real`` is the reading minus
+    ``background`` (N, 3) uT, ``B_sim`` the dipole at the reference pose.
+    Calibrated base: ``B_real`` is the raw reading, ``B_sim`` the calibrated
+    model at the reference pose and frame time (it models the background
+    itself, so passing ``background`` too is an error: it would count twice).
+    """
+    if base is not None and background is not None:
+        raise MagrsError(
+            "background: a calibrated base models the background itself; "
+            "subtracting a background block as well would count it twice"
+        )
     if rec.pose is None:
         raise MagrsError("recording: PIRNet training needs reference poses (/frames/pose)")
     known = np.all(np.isfinite(rec.pose), axis=1)
@@ -139,16 +171,37 @@ def pairs_from_recording(rec: Recording, background: Optional[np.ndarray] = None
     b = rec.B[known]
     r = rec.rig.sensor.range_uT
     mask = np.isfinite(b) & (np.abs(np.nan_to_num(b)) < r)
-    b_real = np.nan_to_num(b - (0.0 if background is None else background))
     config = rec.config[known] if rec.config is not None else np.arange(len(poses), dtype=np.int64)
-    return PairSet(poses, simulate(rec.rig, poses), b_real, mask, np.asarray(config, dtype=np.int64))
+    config = np.asarray(config, dtype=np.int64)
+    if base is not None:
+        t = np.asarray(rec.t[known], dtype=np.float64)
+        mask &= base.usable(b)
+        return PairSet(poses, base.field(poses, t), np.nan_to_num(b), mask, config, t)
+    b_real = np.nan_to_num(b - (0.0 if background is None else background))
+    return PairSet(poses, simulate(rec.rig, poses), b_real, mask, config)
 
 
-def pairs_from_simulated(rig: Rig, poses: np.ndarray, b: np.ndarray) -> PairSet:
-    """Pairs from a simulated set: ``B_real`` = its (noisy) readings."""
+def pairs_from_simulated(rig: Rig, poses: np.ndarray, b: np.ndarray, base: Optional[CalibratedBase] = None) -> PairSet:
+    """Pairs from a simulated set: ``B_real`` = its (noisy) readings, ``B_sim``
+    the dipole (or the calibrated base at t = 0) at its poses."""
     r = rig.sensor.range_uT
     mask = np.isfinite(b) & (np.abs(np.nan_to_num(b)) < r)
-    return PairSet(poses, simulate(rig, poses), np.nan_to_num(b), mask, np.arange(len(poses), dtype=np.int64))
+    b_sim = simulate(rig, poses) if base is None else base.field(poses)
+    if base is not None:
+        mask &= base.usable(b)
+    return PairSet(poses, b_sim, np.nan_to_num(b), mask, np.arange(len(poses), dtype=np.int64))
+
+
+def calibrated_simulated_set(base: CalibratedBase, poses: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Readings (M, N, 3) uT simulated from a calibrated model at ``poses`` (M, 6),
+    t = 0, with its per-sensor noise, quantised and clipped at the sensor range
+    (the pretraining set of physics + PIRNet, where ``ΔB ≈ 0``)."""
+    rng = np.random.default_rng(seed)
+    b = base.field(poses)
+    sigma = np.asarray(base.doc.get("noise_uT", base.rig.sensor.noise_uT), dtype=np.float64)
+    b = b + rng.normal(size=b.shape) * sigma
+    lsb, r = base.rig.sensor.lsb_uT, base.rig.sensor.range_uT
+    return np.clip(np.round(b / lsb) * lsb, -r, r)
 
 
 def split_by_config(config: np.ndarray, val_fraction: float = 0.2, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -169,25 +222,31 @@ def split_by_config(config: np.ndarray, val_fraction: float = 0.2, seed: int = 0
 
 
 def _tensors(ps: PairSet) -> tuple[Any, ...]:
+    """(poses, B_sim, B_real, mask) float32, and the frame times float64 when the set has them."""
     torch = require_torch()
     f = torch.float32
-    return (
+    out = (
         torch.tensor(ps.poses, dtype=f),
         torch.tensor(ps.b_sim, dtype=f),
         torch.tensor(ps.b_real, dtype=f),
         torch.tensor(ps.mask, dtype=f),
     )
+    return out if ps.t is None else (*out, torch.tensor(ps.t, dtype=torch.float64))
 
 
 def _loss(model: PIRNet, batch: tuple[Any, ...], lam: float, div_batch: int) -> Any:
     """Eq. 11 on one batch (normalised units)."""
-    p, bs, br, m = batch
+    p, bs, br, m = batch[:4]
     s = model.norm.delta_scale_uT
     d = model.delta_t(bs, p)
     data = (((bs + d - br) / s) ** 2 * m).sum() / m.sum().clamp(min=1.0)
     if lam <= 0:
         return data
-    sh = model.delta_shifted_t(p[:div_batch]) / s  # (b, 6, 3, R, C)
+    if model.base is None:
+        sh = model.delta_shifted_t(p[:div_batch]) / s  # (b, 6, 3, R, C)
+    else:
+        t = batch[4][:div_batch].numpy() if len(batch) > 4 else None
+        sh = model.delta_shifted_t(p[:div_batch], t=t) / s
     div = divergence(sh, model.config.div_step_mm) * DIV_LENGTH_MM
     return (1.0 - lam) * data + lam * (div**2).mean()
 
@@ -195,7 +254,7 @@ def _loss(model: PIRNet, batch: tuple[Any, ...], lam: float, div_batch: int) -> 
 def _val_rms(model: PIRNet, t: tuple[Any, ...], batch: int = 4096) -> float:
     """RMS (uT) of ``B_sim + ΔB − B_real`` over the usable components."""
     torch = require_torch()
-    p, bs, br, m = t
+    p, bs, br, m = t[:4]
     num, den = 0.0, 0.0
     with torch.no_grad():
         for i in range(0, len(p), batch):
@@ -287,6 +346,7 @@ def train_pirnet(
     config: Optional[TrainConfig] = None,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    base: Optional[dict[str, Any]] = None,
 ) -> tuple[PIRNet, History]:
     """Pretrain on a simulated set, fine-tune on a measured recording.
 
@@ -297,7 +357,11 @@ def train_pirnet(
         and a background block). Its rig (with ``grid_shape``) is the model's.
     sim : (poses (M, 6), readings (M, N, 3)), optional
         The simulated set; default: :func:`magrs.datasets.paper_simulated_set`
-        for the recording's rig (58,320 samples).
+        for the recording's rig (58,320 samples). With a calibrated ``base``
+        its readings must be raw readings of that model; by default there is
+        no pretraining for that base (see the module documentation), and with
+        ``config.pretrain_calibrated`` the set is simulated from the
+        calibrated model at the paper grid's poses.
     model_config : PIRNetConfig, optional
         Architecture (rows/cols are taken from the rig).
     config : TrainConfig, optional
@@ -305,6 +369,9 @@ def train_pirnet(
         tqdm bars and per-epoch lines.
     log : callable
         Where progress lines go.
+    base : dict, optional
+        A calibrated model (``model.json`` of ``magrs diagnose``, loaded) as
+        ``B_sim``: physics + PIRNet. Its rig must match the recording's.
 
     Returns
     -------
@@ -320,25 +387,37 @@ def train_pirnet(
     torch.set_num_threads(max(1, int(cfg.threads)))  # 1: OpenMP threads stall on a busy machine
     torch.set_flush_denormal(True)
     t0 = time.perf_counter()
-    if sim is None:
-        from .datasets import paper_simulated_set
+    cb = None if base is None else CalibratedBase(base, rig)
+    pretrain = cb is None or sim is not None or cfg.pretrain_calibrated
+    if sim is None and pretrain:
+        from .datasets import paper_grid, paper_simulated_set
 
-        sim = paper_simulated_set(rig, seed=cfg.seed)
-    bg = background_of(real)
-    rp = pairs_from_recording(real, bg)
+        if cb is None:
+            sim = paper_simulated_set(rig, seed=cfg.seed)
+        else:
+            grid = paper_grid(rig)
+            sim = (grid, calibrated_simulated_set(cb, grid, seed=cfg.seed))
+    # background: subtracted for the dipole; a calibrated base models it (raw readings, counted once)
+    bg = background_of(real) if cb is None else None
+    rp = pairs_from_recording(real, bg, cb)
     tr_idx, va_idx = split_by_config(rp.config, cfg.val_fraction, cfg.seed)
     rtr, rva = rp.subset(tr_idx), rp.subset(va_idx)
-    sp = pairs_from_simulated(rig, np.asarray(sim[0], dtype=np.float64), np.asarray(sim[1], dtype=np.float64))
+    if sim is not None:
+        sp = pairs_from_simulated(rig, np.asarray(sim[0], dtype=np.float64), np.asarray(sim[1], dtype=np.float64), cb)
+    else:
+        sp = rtr.subset(np.arange(0))
     rng = np.random.default_rng(cfg.seed)
     perm = rng.permutation(len(sp))
-    n_sv = max(1, len(sp) // 20)
+    n_sv = max(1, len(sp) // 20) if len(sp) else 0
     s_va, s_tr = sp.subset(perm[:n_sv]), sp.subset(perm[n_sv:])
-    # normalisation: input scale from the simulated readings, output scale from the real residual
-    b_scale = float(np.sqrt(np.mean(np.where(sp.mask, sp.b_sim, 0.0) ** 2)))
+    # normalisation: input scale from the simulated readings (else the real B_sim), output scale from the real residual
+    ref = sp if len(sp) else rtr
+    b_scale = float(np.sqrt(np.mean(np.where(ref.mask, ref.b_sim, 0.0) ** 2)))
     res = (rtr.b_real - rtr.b_sim)[rtr.mask]
     d_scale = float(np.sqrt(np.mean(res**2))) if res.size else 1.0
     norm = Normalization.for_rig(rig, b_scale, max(d_scale, 1e-3))
-    model = PIRNet(mc, rig, norm, background_uT=bg)
+    model = PIRNet(mc, rig, norm, background_uT=bg, base=cb)
+    base_word = "dipole" if cb is None else "calibrated-physics"
     hist = History(
         n_train=len(rtr),
         n_val=len(rva),
@@ -348,26 +427,28 @@ def train_pirnet(
     va_t = _tensors(rva) if len(rva) else _tensors(rtr)
     hist.baseline_val_rms_uT = float(np.sqrt(np.mean(((rva.b_real - rva.b_sim)[rva.mask]) ** 2))) if len(rva) else 0.0
     log(
-        f"PIRNet {rows}x{cols}, {model.n_parameters()} parameters; simulated set {len(sp)} samples; "
+        f"PIRNet {rows}x{cols} on the {base_word} base, {model.n_parameters()} parameters; "
+        f"simulated set {len(sp)} samples{'' if pretrain else ' (no pretraining)'}; "
         f"real {len(rtr)} train / {len(rva)} val frames "
         f"({hist.n_train_configs} / {hist.n_val_configs} configurations); "
-        f"dipole-only validation RMS {hist.baseline_val_rms_uT:.3f} uT"
+        f"{base_word}-only validation RMS {hist.baseline_val_rms_uT:.3f} uT"
     )
     budget = float(cfg.max_seconds) - (time.perf_counter() - t0)
     t1 = time.perf_counter()
-    _phase(
-        model,
-        "pretrain",
-        _tensors(s_tr),
-        _tensors(s_va),
-        epochs=cfg.pretrain_epochs,
-        lr=cfg.lr_pretrain,
-        cfg=cfg,
-        deadline=t1 + budget * cfg.pretrain_share,
-        hist=hist,
-        progress=progress,
-        log=log,
-    )
+    if pretrain:
+        _phase(
+            model,
+            "pretrain",
+            _tensors(s_tr),
+            _tensors(s_va),
+            epochs=cfg.pretrain_epochs,
+            lr=cfg.lr_pretrain,
+            cfg=cfg,
+            deadline=t1 + budget * cfg.pretrain_share,
+            hist=hist,
+            progress=progress,
+            log=log,
+        )
     _phase(
         model,
         "finetune",
@@ -391,8 +472,11 @@ def train_pirnet(
         "n_val_frames": hist.n_val,
         "train_config": asdict(cfg),
     }
+    if cb is not None:  # the baseline of this run is the calibrated physics, not the dipole
+        del model.info["dipole_val_rms_uT"]
+        model.info.update(base="calibrated", calibrated_val_rms_uT=hist.baseline_val_rms_uT, pretrained=pretrain)
     log(
         f"trained in {hist.seconds:.0f} s: validation RMS {hist.best_val_rms_uT:.3f} uT "
-        f"(dipole alone {hist.baseline_val_rms_uT:.3f} uT)"
+        f"({base_word} alone {hist.baseline_val_rms_uT:.3f} uT)"
     )
     return model, hist
