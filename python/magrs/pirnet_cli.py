@@ -513,14 +513,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         base = load_model(args.model)
         physics_of(base, None, None, rec.rig)  # a model.json of another rig: a clear error now
-    elif args.pretrain_physics:
-        raise MagrsError("--pretrain-physics: only with --model DIR/model.json (the calibrated base)")
+    elif args.no_pretrain:
+        raise MagrsError("--no-pretrain: only with --model DIR/model.json (the calibrated base)")
     cfg = TrainConfig(
         seed=args.seed,
         max_seconds=args.seconds,
         lam=args.lam,
         threads=args.threads,
-        pretrain_calibrated=bool(args.pretrain_physics),
+        pretrain_calibrated=not args.no_pretrain,
     )
     model, hist = train_pirnet(rec, sim, config=cfg, progress=not args.quiet, log=_err, base=base)
     model.save(args.out)
@@ -851,12 +851,12 @@ def add_pirnet_commands(sub: Any) -> None:
     tr.add_argument(
         "--model",
         help="calibrated model of magrs diagnose (DIR/model.json) as the base: physics + PIRNet learns its residual "
-        "(raw readings; no pretraining unless --pretrain-physics)",
+        "(raw readings; pretraining on data simulated from the calibrated model)",
     )
     tr.add_argument(
-        "--pretrain-physics",
+        "--no-pretrain",
         action="store_true",
-        help="with --model: pretrain on data simulated from the calibrated model first (default: skipped)",
+        help="with --model: skip the pretraining and fine-tune for the whole budget",
     )
     tr.add_argument("--seconds", type=float, default=270.0, help="training time budget (s)")
     tr.add_argument("--lam", type=float, default=0.02, help="weight of the divergence term (lambda of eq. 11)")

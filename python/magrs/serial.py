@@ -1361,6 +1361,13 @@ class Tracker:
         self.prev: Optional[np.ndarray] = None
         self.lut = lut
         self.pirnet = pirnet
+        # physics + PIRNet (a model or table with a calibrated base): raw readings, the calibrated LM first
+        self._phys_pirnet = getattr(pirnet, "base", None) is not None
+        self._phys_lut = getattr(lut, "base_model", None) is not None
+        if self._phys_pirnet or self._phys_lut:
+            from .pirnet_cli import physics_of
+
+            calibrated = physics_of(calibrated, pirnet, lut, rig)
         self.calibrated = calibrated
         # the paper's pipeline works on background-subtracted readings (stored with the table or model)
         bg = getattr(lut, "background_uT", None)
@@ -1391,7 +1398,13 @@ class Tracker:
             )
             pose = out["pose"][0]
             resid, conv = float(out["residual_uT"][0]), bool(out["converged"][0])
-            self.prev = pose if np.all(np.isfinite(pose)) and conv else None
+            self.prev = pose if np.all(np.isfinite(pose)) and conv else None  # warm start: the calibrated estimate
+            if self._phys_lut:  # physics + PIRNet table
+                pose = self.lut.apply(pose[None], threads=1)[0][0]
+            elif self._phys_pirnet:  # LM on calibrated + ΔB
+                from .pirnet import localize_direct
+
+                pose = localize_direct(self.pirnet, b[None], pose[None], t=np.array([frame.t]))["pose"][0]
         else:
             if self.background is not None:
                 b = b - self.background

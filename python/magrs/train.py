@@ -24,11 +24,13 @@ frame time, ``B_real`` the **raw** reading (nothing subtracted: the
 calibrated model holds the background terms it found, so the background is
 counted once), and the mask also drops the model's masked (faulty) axes and
 clipped components. PIRNet then learns only the residual the calibrated
-physics leaves. Pretraining is skipped by default for this base: on data
-simulated from the calibrated model ``ΔB = 0`` is the target, which the
-zero-initialised head already gives, so the phase only spends budget
-(``TrainConfig.pretrain_calibrated`` turns it on; measured in
-``benchmarks/physics_plus_pirnet.py``).
+physics leaves. Pretraining for this base uses the paper grid's poses with
+readings simulated from the calibrated model (noisy, quantised, clipped),
+where the target is ``ΔB ≈ 0``. The zero-initialised head already gives
+that, yet the phase still helped a little at equal budget in
+``benchmarks/physics_plus_pirnet.py`` (validation RMS 1.58 against 1.69 uT
+without, the same localisation error), so it stays on by default
+(``TrainConfig.pretrain_calibrated = False`` skips it).
 """
 
 from __future__ import annotations
@@ -79,7 +81,8 @@ class TrainConfig:
         Share of the budget the pretraining may use.
     pretrain_calibrated : bool
         With a calibrated base: pretrain on data simulated from the
-        calibrated model too (default off: its target is ``ΔB = 0``).
+        calibrated model (default on; off skips the phase and gives the whole
+        budget to the fine-tuning).
     """
 
     pretrain_epochs: int = 2
@@ -95,7 +98,7 @@ class TrainConfig:
     threads: int = 1
     max_seconds: float = 270.0
     pretrain_share: float = 0.3
-    pretrain_calibrated: bool = False
+    pretrain_calibrated: bool = True
 
 
 @dataclass
@@ -358,10 +361,9 @@ def train_pirnet(
     sim : (poses (M, 6), readings (M, N, 3)), optional
         The simulated set; default: :func:`magrs.datasets.paper_simulated_set`
         for the recording's rig (58,320 samples). With a calibrated ``base``
-        its readings must be raw readings of that model; by default there is
-        no pretraining for that base (see the module documentation), and with
-        ``config.pretrain_calibrated`` the set is simulated from the
-        calibrated model at the paper grid's poses.
+        its readings must be raw readings of that model; by default the set
+        is simulated from the calibrated model at the paper grid's poses, and
+        ``config.pretrain_calibrated = False`` skips pretraining.
     model_config : PIRNetConfig, optional
         Architecture (rows/cols are taken from the rig).
     config : TrainConfig, optional
@@ -388,7 +390,7 @@ def train_pirnet(
     torch.set_flush_denormal(True)
     t0 = time.perf_counter()
     cb = None if base is None else CalibratedBase(base, rig)
-    pretrain = cb is None or sim is not None or cfg.pretrain_calibrated
+    pretrain = cb is None or cfg.pretrain_calibrated
     if sim is None and pretrain:
         from .datasets import paper_grid, paper_simulated_set
 
