@@ -1,6 +1,6 @@
 """Diagnosis benchmark over concealed-effect scenarios.
 
-    python benchmarks/diagnose_scenarios.py --scenarios 30 [--json out.json]
+    python benchmarks/diagnose_scenarios.py --scenarios 30 [--json out.json] [--blind]
 
 For each scenario (``magrs.scenarios``: the exact ring alone, several effects,
 saturation, a faulty axis, outside-catalogue effects, random sets) it writes
@@ -8,11 +8,17 @@ the measured-like recording to HDF5 (the diagnosis sees only the file),
 diagnoses it, and scores detection (precision, recall, F1), parameter errors,
 chi2/dof before and after, the honest ``unexplained`` verdict, and held-out
 localisation error before and after against the Cramer-Rao bound.
+
+With ``--blind`` the reference poses are removed from the file first: every
+configuration's pose is then fitted jointly with the effects, and the effects
+that only move the magnet against the reference frame (array pose, marker
+offset, magnetisation tilt, time lag) are not part of the truth.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import tempfile
 import time
@@ -21,8 +27,26 @@ from pathlib import Path
 import numpy as np
 
 import magrs
-from magrs.diagnose import diagnose
-from magrs.scenarios import make_scenario, param_errors, score
+from magrs.diagnose import diagnose, load_model, localize_with_model
+from magrs.scenarios import BLIND_UNIDENTIFIABLE, Scenario, make_scenario, param_errors, score
+
+
+def blind_test_localization(sc: Scenario, out: Path) -> dict:
+    """Localise the scenario's test set (147 poses with truth, never seen by
+    the diagnosis) with the nominal dipole and with the blind-calibrated model."""
+    test = sc.data.test
+    assert test.pose is not None
+    before = magrs.localize(test.B, test.rig)
+    model = load_model(out / "model.json")
+    after = localize_with_model(model, test.B, test.t, init=before.pose)
+    pe0, _ = magrs.pose_errors(before.pose, test.pose)
+    pe1, _ = magrs.pose_errors(after["pose"], test.pose)
+    crb = np.sqrt(np.trace(after["covariance"][:, :3, :3], axis1=1, axis2=2))
+    return {
+        "before": {"pos_mm": float(np.mean(pe0))},
+        "after": {"pos_mm": float(np.mean(pe1))},
+        "crb_pos_mm": float(np.mean(crb)),
+    }
 
 
 def main() -> None:
@@ -30,6 +54,7 @@ def main() -> None:
     ap.add_argument("--scenarios", type=int, default=30)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--json")
+    ap.add_argument("--blind", action="store_true", help="remove the reference poses: blind diagnosis")
     a = ap.parse_args()
     rows = []
     tp = fp = fn = 0
@@ -37,13 +62,21 @@ def main() -> None:
         for seed in range(a.first_seed, a.first_seed + a.scenarios):
             sc = make_scenario(seed)
             path = Path(d) / f"rec{seed}.h5"
-            magrs.write_recording(path, sc.data.recording)
+            rec_w = sc.data.recording
+            if a.blind:
+                rec_w = dataclasses.replace(rec_w, pose=None)
+            magrs.write_recording(path, rec_w)
             t0 = time.perf_counter()
-            rep = diagnose(magrs.read_recording(path)).to_json()
+            diag = diagnose(magrs.read_recording(path))
+            rep = diag.to_json()
+            if a.blind:
+                diag.write(path.parent / f"diag{seed}")
             dt = time.perf_counter() - t0
-            s = score(sc, rep)
+            s = score(sc, rep, blind=a.blind)
             tp, fp, fn = tp + s["tp"], fp + s["fp"], fn + s["fn"]
             loc = rep.get("localization") or {}
+            if a.blind and not (sc.truth_names & BLIND_UNIDENTIFIABLE):
+                loc = blind_test_localization(sc, path.parent / f"diag{seed}")
             row = {
                 "seed": seed,
                 "kind": sc.kind,
@@ -70,7 +103,7 @@ def main() -> None:
     prec = tp / max(tp + fp, 1)
     rec = tp / max(tp + fn, 1)
     f1 = 2 * prec * rec / max(prec + rec, 1e-12)
-    ratio = [r["pos_after_mm"] / r["crb_mm"] for r in rows if r["pos_after_mm"] and r["crb_mm"]]
+    ratio = [r["pos_after_mm"] / r["crb_mm"] for r in rows if r["pos_after_mm"] and r["crb_mm"]] or [float("nan")]
     inside = [r for r in rows if not r["kind"].startswith("outside")]
     print()
     print(f"scenarios: {len(rows)}; detection precision {prec:.3f}, recall {rec:.3f}, F1 {f1:.3f} (target >= 0.9)")
@@ -79,9 +112,10 @@ def main() -> None:
         f"chi2/dof after (catalogue-only scenarios): median {np.median([r['chi2_after'] for r in inside]):.3f}, "
         f"max {max(r['chi2_after'] for r in inside):.3f}"
     )
+    what = "test-set (blind, scenarios without frame effects)" if a.blind else "held-out"
     print(
-        f"held-out position error: before {np.mean([r['pos_before_mm'] for r in rows if r['pos_before_mm']]):.3f} mm, "
-        f"after {np.mean([r['pos_after_mm'] for r in rows if r['pos_after_mm']]):.3f} mm; "
+        f"{what} position error: before {np.mean([r['pos_before_mm'] for r in rows if r['pos_before_mm']]):.3f} "
+        f"mm, after {np.mean([r['pos_after_mm'] for r in rows if r['pos_after_mm']]):.3f} mm; "
         f"after / Cramer-Rao bound: mean {np.mean(ratio):.2f} (target <= 2)"
     )
     print(

@@ -83,8 +83,13 @@ def calibrate(
     weights: npt.NDArray[np.float64],
     *,
     max_iterations: int = 50,
+    fit_poses: bool = False,
 ) -> dict[str, Any]:
-    """Fit the parameters at `paths` (JSON pointers into the model spec); chi2 with weights 1/sigma."""
+    """Fit the parameters at `paths` (JSON pointers into the model spec); chi2 with weights 1/sigma.
+
+    With ``fit_poses=True`` the poses (T, 6) are starting values fitted jointly with the
+    parameters (Schur-complement LM); the result then has ``poses`` and ``jtj`` is the
+    parameters' information with every pose free."""
 
 def model_jacobian(
     model_json: str,
@@ -94,8 +99,11 @@ def model_jacobian(
     t: npt.NDArray[np.float64],
     readings: npt.NDArray[np.float64],
     weights: npt.NDArray[np.float64],
+    *,
+    profile_poses: bool = False,
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Weighted residuals (M,) and the Jacobian (M, P) in the parameters at `paths`."""
+    """Weighted residuals (M,) and the Jacobian (M, P) in the parameters at `paths`;
+    with ``profile_poses=True`` each frame's pose directions are projected out."""
 
 def localize_model(
     model_json: str,

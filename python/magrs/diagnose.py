@@ -351,6 +351,8 @@ class _Model:
         self.nominal = nominal
         self.data = data
         self.effects: list[_Effect] = []
+        # blind mode: the poses are unknowns too (fitted jointly, profiled out of screening Jacobians)
+        self.free_poses = False
 
     def spec(self, effects: Optional[list[_Effect]] = None) -> dict[str, Any]:
         from .effects import model_spec
@@ -390,20 +392,42 @@ class _Model:
         return np.where(self.data.w > 0, (pred - np.nan_to_num(self.data.mean)) * self.data.w, 0.0)
 
     def jacobian(self, effects: list[_Effect], only: Optional[int] = None) -> tuple[np.ndarray, np.ndarray]:
+        """Weighted residuals and Jacobian; in blind mode with the poses profiled out."""
         paths, steps = self.paths(effects, only)
-        return _core.model_jacobian(json.dumps(self.spec(effects)), paths, steps, *self._args())
+        return _core.model_jacobian(
+            json.dumps(self.spec(effects)), paths, steps, *self._args(), profile_poses=self.free_poses
+        )
 
-    def fit(self, effects: list[_Effect], max_iterations: int = 30) -> tuple[float, np.ndarray, np.ndarray]:
-        """Joint fit of all free parameters; updates ``effects`` in place.
-        Returns chi2, the parameter vector and JᵀJ."""
+    def fit(
+        self, effects: list[_Effect], max_iterations: int = 30
+    ) -> tuple[float, np.ndarray, np.ndarray, Optional[np.ndarray]]:
+        """Joint fit of all free parameters (and, in blind mode, of every
+        configuration's pose); updates ``effects`` in place. Returns chi2, the
+        parameter vector, the information matrix (JᵀJ, or its Schur complement
+        in blind mode) and the fitted poses (None unless blind)."""
         paths, steps = self.paths(effects)
         spec = self.spec(effects)
         if not paths:
-            return self.chi2(effects), np.zeros(0), np.zeros((0, 0))
-        out = _core.calibrate(json.dumps(spec), paths, steps, *self._args(), max_iterations=max_iterations)
+            return self.chi2(effects), np.zeros(0), np.zeros((0, 0)), None
+        out = _core.calibrate(
+            json.dumps(spec),
+            paths,
+            steps,
+            *self._args(),
+            max_iterations=max_iterations,
+            fit_poses=self.free_poses,
+        )
         theta = np.asarray(out["theta"])
         _set_params(effects, paths, theta)
-        return float(out["chi2"]), theta, np.asarray(out["jtj"])
+        return float(out["chi2"]), theta, np.asarray(out["jtj"]), out.get("poses")
+
+    def at_poses(self, poses: Optional[np.ndarray]) -> _Model:
+        """The same model over the same data at other poses (None: unchanged)."""
+        if poses is None:
+            return self
+        m = _Model(self.rig, self.nominal, dataclasses.replace(self.data, poses=np.asarray(poses)))
+        m.free_poses = self.free_poses
+        return m
 
 
 def _set_params(effects: list[_Effect], paths: list[str], theta: np.ndarray) -> None:
@@ -694,7 +718,7 @@ def diagnose(
             say=say,
         )
     if _blind_pass:
-        mode = "blind (poses estimated jointly by alternation, no reference poses)"
+        mode = "blind (no reference poses: every configuration's pose fitted jointly with the effects)"
         blind = True
     data_all = _prepare(rec, rig, max_groups)
     g_all = len(data_all.poses)
@@ -722,7 +746,23 @@ def diagnose(
 
     data = subset(data_all, fit_idx)
     model = _Model(rig, nominal, data)
+    model.free_poses = blind
+    if blind:
+        # the starting poses came with a per-configuration background: refine them for the nominal model
+        # alone, so that "before" is the nominal model at its best poses and no effect is credited for it
+        refined = _core.localize_model(
+            json.dumps(model.spec([])), np.nan_to_num(data.mean), data.w, data.poses, data.t, init_in_array_frame=False
+        )["pose"]
+        if model.at_poses(refined).chi2([]) < model.chi2([]):
+            model = model.at_poses(refined)
+            data = model.data
     n_res = int((data.w > 0).sum())
+    # blind: 5 pose unknowns per configuration are fitted too and use up degrees of freedom
+    n_nuis = 5 * len(data.poses) if blind else 0
+
+    def dof(n_par: int) -> int:
+        return max(n_res - n_par - n_nuis, 1)
+
     ln_m = math.log(max(n_res, 2))
     nominal_pred = model.predict([])
     if sim is not None:
@@ -742,7 +782,7 @@ def diagnose(
     def stats(chi2: float, n_par: int, pred: np.ndarray) -> dict[str, float]:
         ok = data.w > 0
         rms = float(np.sqrt(np.mean((pred - data.mean)[ok] ** 2)))
-        return {"rms_uT": rms, "chi2_per_dof": chi2 / max(n_res - n_par, 1)}
+        return {"rms_uT": rms, "chi2_per_dof": chi2 / dof(n_par)}
 
     before = stats(chi2_0, 0, nominal_pred)
     rejected: list[dict[str, Any]] = []
@@ -774,9 +814,9 @@ def diagnose(
         pool = [c for c in pool if c.name != "finite_magnet_size"]
     tried: set[str] = set()
     for _round in range(max_effects):
-        if chi2_cur / max(n_res - n_par, 1) <= chi2_target:
+        if chi2_cur / dof(n_par) <= chi2_target:
             break
-        say(f"round {_round + 1}: chi2/dof {chi2_cur / max(n_res - n_par, 1):.2f}, screening {len(pool)} candidates")
+        say(f"round {_round + 1}: chi2/dof {chi2_cur / dof(n_par):.2f}, screening {len(pool)} candidates")
         scores = []
         for c in pool:
             if c.name in tried:
@@ -797,36 +837,37 @@ def diagnose(
                             data.t,
                             init_in_array_frame=False,
                         )["pose"]
-                        c2_moved = _Model(rig, nominal, dataclasses.replace(data, poses=new_poses)).chi2(trial)
+                        c2_moved = model.at_poses(new_poses).chi2(trial)
                         if c2_moved < c2:
                             c2 = c2_moved
                         else:
                             new_poses = None
+                    gain = chi2_cur - c2
                 else:
+                    # one Gauss-Newton step in the candidate's parameters (blind: poses profiled out)
                     r, j = model.jacobian(trial, only=len(trial) - 1)
                     a = j.T @ j
                     lam = 1e-9 * max(np.trace(a) / k, 1e-300)
                     d = -np.linalg.solve(a + lam * np.eye(k), j.T @ r)
                     res = r + j @ d
-                    c2 = float(res @ res)
+                    gain = float(r @ r) - float(res @ res)
             except (MagrsError, np.linalg.LinAlgError):
                 continue
-            scores.append((chi2_cur - c2 - k * ln_m, c, trial, new_poses))
+            scores.append((gain - k * ln_m, c, trial, new_poses))
         scores.sort(key=lambda s: -s[0])
         progress_made = False
         for score, c, trial, new_poses in scores[:3]:
             if score < bic_min:
                 break
             say(f"  fitting {c.name} (screening dBIC {score:.0f})")
-            if new_poses is not None:
-                data = dataclasses.replace(data, poses=new_poses)
-                model.data = data
+            trial_model = model.at_poses(new_poses)
             try:
-                c2, _theta, jtj = model.fit(trial)
+                c2, _theta, jtj, fitted_poses = trial_model.fit(trial)
             except MagrsError as err:
                 rejected.append({"name": c.name, "reason": f"fit failed: {err}"})
                 tried.add(c.name)
                 continue
+            trial_model = trial_model.at_poses(fitted_poses)
             k = len(c.free)
             dbic = chi2_cur - c2 - k * ln_m
             new = trial[-1]
@@ -840,7 +881,7 @@ def diagnose(
                 tried.add(c.name)
                 continue
             # held-out configurations (grouped K-fold, one Gauss-Newton refit per fold)
-            r_new, j_new = model.jacobian(trial)
+            r_new, j_new = trial_model.jacobian(trial)
             r_old, j_old = (
                 model.jacobian(accepted)
                 if model.paths(accepted)[0]
@@ -893,19 +934,26 @@ def diagnose(
             accepted[:] = trial
             n_par += k
             chi2_cur = c2
+            model = trial_model
+            data = model.data
             new.evidence["rms_drop_uT"] = rms_before - stats(chi2_cur, n_par, model.predict(accepted))["rms_uT"]
             tried.add(c.name)
             progress_made = True
-            say(f"  accepted {c.name}: dBIC {dbic:.0f}, chi2/dof now {chi2_cur / max(n_res - n_par, 1):.2f}")
+            say(f"  accepted {c.name}: dBIC {dbic:.0f}, chi2/dof now {chi2_cur / dof(n_par):.2f}")
             break
         if not progress_made:
             break
         pool = [c for c in pool if c.name not in tried]
     # simplification: a cheaper effect that explains the data as well replaces its costly confounder
     pool_all = {x.name: x for x in candidates(rig, reference=not blind, dynamic=True, time_span_s=1e9)}
+    # blind: also try dropping each effect (backward elimination): a term accepted early can become
+    # redundant once a later one is in (sensor positions mimic a moment scale when the poses are free)
+    drops: tuple[tuple[tuple[str, ...], str], ...] = ()
+    if blind:
+        drops = tuple(((), e.name) for e in accepted if e.free)
     for _pass in range(3):
         best_alt = None
-        for cheap, costly in SIMPLER:
+        for cheap, costly in SIMPLER + drops:
             names_now = [e.name for e in accepted]
             if costly not in names_now or any(c in names_now for c in cheap) or not all(c in pool_all for c in cheap):
                 continue
@@ -914,29 +962,34 @@ def diagnose(
                 cc = pool_all[cname]
                 trial.append(_Effect(cc.name, json.loads(json.dumps(cc.params)), list(cc.free)))
             try:
-                c2, _t, _j = model.fit(trial)
+                c2, _t, _j, alt_poses = model.fit(trial)
             except MagrsError:
                 continue
             k_old = next(len(e.free) for e in accepted if e.name == costly)
             k_new = sum(len(pool_all[c].free) for c in cheap)
             bic_new = c2 + k_new * ln_m
             if bic_new < chi2_cur + k_old * ln_m and (best_alt is None or bic_new < best_alt[0]):
-                best_alt = (bic_new, c2, trial, cheap, costly, k_old, k_new)
+                best_alt = (bic_new, c2, trial, cheap, costly, k_old, k_new, alt_poses)
         if best_alt is not None:
-            _bic, c2, trial, cheap, costly, k_old, k_new = best_alt
-            say(f"  simplified: {costly} -> {' + '.join(cheap)}")
+            _bic, c2, trial, cheap, costly, k_old, k_new, alt_poses = best_alt
+            model = model.at_poses(alt_poses)
+            data = model.data
             old = next(e for e in accepted if e.name == costly)
-            for e in trial[-len(cheap) :]:
-                e.evidence = dict(
-                    old.evidence,
-                    delta_bic=float(old.evidence.get("delta_bic", 0.0) + (chi2_cur - c2) + (k_old - k_new) * ln_m),
+            if cheap:
+                say(f"  simplified: {costly} -> {' + '.join(cheap)}")
+                for e in trial[-len(cheap) :]:
+                    e.evidence = dict(
+                        old.evidence,
+                        delta_bic=float(old.evidence.get("delta_bic", 0.0) + (chi2_cur - c2) + (k_old - k_new) * ln_m),
+                    )
+                why = f"replaced by the simpler {' + '.join(cheap)}, which explains the data as well"
+            else:
+                say(f"  dropped: {costly}")
+                why = (
+                    f"redundant once the other effects are fitted (dropping it changes BIC by "
+                    f"{(c2 - chi2_cur) - k_old * ln_m:.1f})"
                 )
-            rejected.append(
-                {
-                    "name": costly,
-                    "reason": f"replaced by the simpler {' + '.join(cheap)}, which explains the data as well",
-                }
-            )
+            rejected.append({"name": costly, "reason": why})
             accepted[:] = trial
             n_par += k_new - k_old
             chi2_cur = c2
@@ -950,7 +1003,8 @@ def diagnose(
     # unexplained structure
     z = np.where(data.w > 0, (final_pred - np.nan_to_num(data.mean)) * data.w, 0.0)
     dof_s = np.maximum((data.w > 0).sum(axis=(0, 2)), 1)
-    chi_s = (z**2).sum(axis=(0, 2)) / dof_s
+    # a sensor's expected chi2/dof under noise alone, after fitting n_par + n_nuis unknowns
+    chi_s = (z**2).sum(axis=(0, 2)) / dof_s / max(1.0 - (n_par + n_nuis) / max(n_res, 1), 0.05)
     band = 1.0 + 5.0 * np.sqrt(2.0 / dof_s)
     flagged = np.flatnonzero(chi_s > np.maximum(band, 1.5))
     overall = after["chi2_per_dof"]
@@ -1054,40 +1108,30 @@ def _group_means(rec: Recording) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return mean, t, inv
 
 
-def _diagnose_blind(
-    rec: Recording, rig: Rig, *, say: Callable[[str], None], iterations: int = 3, **kw: Any
-) -> Diagnosis:
-    """Blind mode: no reference poses. Poses and model are estimated jointly by
-    alternation: poses from the nominal localiser (with a background), then
-    repeatedly a diagnosis with the poses held fixed and a re-localisation of
-    every configuration with the calibrated model. Frame effects (array pose,
-    marker offset, magnetisation tilt, time lag) are not identifiable without
-    reference poses and are not tested."""
-    mean, t, inv = _group_means(rec)
-    say("blind mode: poses from the nominal localiser")
+def _diagnose_blind(rec: Recording, rig: Rig, *, say: Callable[[str], None], **kw: Any) -> Diagnosis:
+    """Blind mode: no reference poses. Every configuration's pose is an
+    unknown, fitted jointly with the effects' parameters: the poses start
+    from the nominal localiser (with a background), candidate effects are
+    screened with the poses profiled out of their Jacobian, and each fit is a
+    joint Levenberg-Marquardt over parameters and poses whose steps eliminate
+    the 5x5 pose blocks (Schur complement, ``_core.calibrate(...,
+    fit_poses=True)``); chi2/dof counts the 5 pose unknowns per configuration.
+    Frame effects (array pose, marker offset, magnetisation tilt, time lag)
+    are what the poses absorb and are not tested."""
+    mean, _t, inv = _group_means(rec)
+    say("blind mode: starting poses from the nominal localiser")
     poses = localize(mean, rig, model=kw.get("nominal", "dipole"), fit_background=True).pose
-    best: Optional[Diagnosis] = None
-    for it in range(iterations):
-        cur = Recording(
-            rig=rec.rig,
-            t=rec.t,
-            B=rec.B,
-            pose=poses[inv],
-            config=rec.config,
-            background=rec.background,
-            source=rec.source,
-            description=rec.description,
-        )
-        d = diagnose(cur, rig=rig, holdout_fraction=0.0, _blind_pass=True, progress=say, **kw)
-        say(f"blind iteration {it + 1}: chi2/dof {d.after['chi2_per_dof']:.2f}")
-        if best is not None and d.after["chi2_per_dof"] >= best.after["chi2_per_dof"]:
-            break  # the alternation stopped improving: keep the best
-        best = d
-        if d.after["chi2_per_dof"] <= kw.get("chi2_target", 1.15):
-            break
-        poses = localize_with_model(d.model, mean, t, init=poses, init_in_array_frame=False)["pose"]
-    assert best is not None
-    return best
+    cur = Recording(
+        rig=rec.rig,
+        t=rec.t,
+        B=rec.B,
+        pose=poses[inv],
+        config=rec.config,
+        background=rec.background,
+        source=rec.source,
+        description=rec.description,
+    )
+    return diagnose(cur, rig=rig, holdout_fraction=0.0, _blind_pass=True, progress=say, **kw)
 
 
 def _heldout_localization(

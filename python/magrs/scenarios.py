@@ -131,16 +131,23 @@ def make_scenario(seed: int, rig: Optional[Rig] = None, *, n_configs: int = 288,
     return Scenario(seed, kind, effects, outside, data)
 
 
-def score(sc: Scenario, report: dict[str, Any]) -> dict[str, Any]:
+#: Effects that only move the magnet against the reference frame: without
+#: reference poses (blind mode) the fitted poses absorb them exactly, so they
+#: leave no trace in the readings and are not part of a blind truth.
+BLIND_UNIDENTIFIABLE = frozenset({"array_pose", "marker_offset", "magnetization_tilt", "time_lag"})
+
+
+def score(sc: Scenario, report: dict[str, Any], *, blind: bool = False) -> dict[str, Any]:
     """Precision/recall ingredients of a diagnosis report against the truth.
 
     A claimed effect is a true positive when the recording holds it, or when
     it is reported confounded with a held effect that was not itself
     claimed; a held effect is found when claimed or reported through such a
     confounded partner. Outside-catalogue scenarios also need ``unexplained``
-    to be significant at (at least one of) the right sensors.
+    to be significant at (at least one of) the right sensors. With ``blind``
+    the effects in :data:`BLIND_UNIDENTIFIABLE` are left out of the truth.
     """
-    truth = sc.truth_names
+    truth = sc.truth_names - (BLIND_UNIDENTIFIABLE if blind else frozenset())
     claimed = {e["name"] for e in report["effects"]}
     pairs = [set(p) for p in report.get("confounded", [])]
 

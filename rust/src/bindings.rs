@@ -308,9 +308,12 @@ fn calibration_data(
 }
 
 /// Fit the model parameters at `paths` (JSON pointers) to readings (T, N, 3)
-/// with weights 1/sigma (T, N, 3) at reference poses (T, 6) and times (T,).
+/// with weights 1/sigma (T, N, 3) at reference poses (T, 6) and times (T,);
+/// with `fit_poses=True` the poses are starts and are fitted jointly (blind
+/// calibration, Schur-complement LM), returned as `poses`, and `jtj` is the
+/// parameters' information with every pose free.
 #[pyfunction]
-#[pyo3(signature = (model_json, paths, steps, poses, t, readings, weights, *, max_iterations = 50))]
+#[pyo3(signature = (model_json, paths, steps, poses, t, readings, weights, *, max_iterations = 50, fit_poses = false))]
 fn calibrate<'py>(
     py: Python<'py>,
     model_json: &str,
@@ -321,6 +324,7 @@ fn calibrate<'py>(
     readings: PyReadonlyArray3<'py, f64>,
     weights: PyReadonlyArray3<'py, f64>,
     max_iterations: usize,
+    fit_poses: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let data = calibration_data(&poses, &t, &readings, &weights)?;
     let res = py.allow_threads(|| {
@@ -333,27 +337,56 @@ fn calibrate<'py>(
                 gtol: 1e-10,
                 ..LmOptions::default()
             };
-            Ok(crate::calibrate::calibrate(&pb, &opts))
+            if fit_poses {
+                let r = crate::calibrate::calibrate_joint(&pb, &opts)?;
+                Ok((
+                    r.theta,
+                    r.chi2,
+                    r.iterations,
+                    r.termination,
+                    r.information,
+                    Some(r.poses),
+                ))
+            } else {
+                let r = crate::calibrate::calibrate(&pb, &opts);
+                Ok((r.theta, r.chi2, r.iterations, r.termination, r.jtj, None))
+            }
         })
     })?;
+    let (theta, chi2, iterations, termination, jtj, fitted) = res;
     let d = PyDict::new(py);
-    let p = res.theta.len();
-    d.set_item("theta", Array1::from_iter(res.theta.iter().copied()).into_pyarray(py))?;
-    d.set_item("chi2", res.chi2)?;
-    d.set_item("iterations", res.iterations)?;
-    d.set_item("termination", res.termination.as_str())?;
-    d.set_item("converged", res.termination.converged())?;
-    let jtj = Array2::from_shape_fn((p, p), |(i, j)| res.jtj[(i, j)]);
+    let p = theta.len();
+    d.set_item("theta", Array1::from_iter(theta.iter().copied()).into_pyarray(py))?;
+    d.set_item("chi2", chi2)?;
+    d.set_item("iterations", iterations)?;
+    d.set_item("termination", termination.as_str())?;
+    d.set_item("converged", termination.converged())?;
+    let jtj = Array2::from_shape_fn((p, p), |(i, j)| jtj[(i, j)]);
     d.set_item("jtj", jtj.into_pyarray(py))?;
+    if let Some(ps) = fitted {
+        let a = Array2::from_shape_fn(
+            (ps.len(), 6),
+            |(k, c)| {
+                if c < 3 {
+                    ps[k].position[c]
+                } else {
+                    ps[k].axis[c - 3]
+                }
+            },
+        );
+        d.set_item("poses", a.into_pyarray(py))?;
+    }
     Ok(d)
 }
 
 /// Residuals (M,) and Jacobian (M, P) as NumPy arrays.
 type ResidualsAndJacobian<'py> = (Bound<'py, numpy::PyArray1<f64>>, Bound<'py, numpy::PyArray2<f64>>);
 
-/// Weighted residuals (M,) and their Jacobian (M, P) in the parameters at `paths`.
+/// Weighted residuals (M,) and their Jacobian (M, P) in the parameters at
+/// `paths`; with `profile_poses=True` each frame's pose directions are
+/// projected out (what the parameters explain when the poses are free).
 #[pyfunction]
-#[pyo3(signature = (model_json, paths, steps, poses, t, readings, weights))]
+#[pyo3(signature = (model_json, paths, steps, poses, t, readings, weights, *, profile_poses = false))]
 fn model_jacobian<'py>(
     py: Python<'py>,
     model_json: &str,
@@ -363,12 +396,17 @@ fn model_jacobian<'py>(
     t: numpy::PyReadonlyArray1<'py, f64>,
     readings: PyReadonlyArray3<'py, f64>,
     weights: PyReadonlyArray3<'py, f64>,
+    profile_poses: bool,
 ) -> PyResult<ResidualsAndJacobian<'py>> {
     let data = calibration_data(&poses, &t, &readings, &weights)?;
     let (r, j) = py.allow_threads(|| {
         guarded("model_jacobian", || {
             let pb = CalibrationProblem::new(model_json, paths, steps, &data)?;
-            pb.jacobian(&pb.initial())
+            if profile_poses {
+                pb.profiled_jacobian(&pb.initial())
+            } else {
+                pb.jacobian(&pb.initial())
+            }
         })
     })?;
     let (m, p) = j.shape();

@@ -590,24 +590,62 @@ impl ForwardModel {
     /// image) at the true sensing points, in array axes, before the
     /// environment and the sensor response.
     pub fn source_frame(&self, p_ref: &Vector3<f64>, u_ref: &Vector3<f64>, out: &mut [Vector3<f64>]) {
+        for (i, o) in out.iter_mut().enumerate().take(self.sensors.len()) {
+            *o = self.source_sensor(p_ref, u_ref, i);
+        }
+    }
+
+    /// Source part at sensor `i` alone (see [`ForwardModel::source_frame`]).
+    fn source_sensor(&self, p_ref: &Vector3<f64>, u_ref: &Vector3<f64>, i: usize) -> Vector3<f64> {
         let (p, u) = self.array_frame_pose(p_ref, u_ref);
         let k = self.strength;
-        let image = self.image.map(|(zp, s)| {
-            (
-                Vector3::new(p.x, p.y, 2.0 * zp - p.z),
-                Vector3::new(u.x, u.y, -u.z),
-                s * k,
-            )
-        });
-        for (i, s) in self.sensors.iter().enumerate() {
-            let mut b = self.source_field(&(s - p), &u, k);
-            if let Some((pi, ui, ki)) = &image {
-                if *ki != 0.0 {
-                    b += self.source_field(&(s - pi), ui, *ki);
-                }
+        let s = &self.sensors[i];
+        let mut b = self.source_field(&(s - p), &u, k);
+        if let Some((zp, si)) = self.image {
+            if si != 0.0 {
+                let pi = Vector3::new(p.x, p.y, 2.0 * zp - p.z);
+                let ui = Vector3::new(u.x, u.y, -u.z);
+                b += self.source_field(&(s - pi), &ui, si * k);
             }
-            out[i] = b;
         }
+        b
+    }
+
+    /// Re-evaluate the source part of sensor `i` alone in `fields` (T·N, as
+    /// from [`ForwardModel::source_fields`]); for parameters that move one
+    /// sensor, a Jacobian column then costs T field evaluations, not T·N.
+    pub fn update_source_sensor(
+        &self,
+        poses: &[PoseState],
+        t: &[f64],
+        i: usize,
+        fields: &mut [Vector3<f64>],
+    ) -> Result<()> {
+        self.check_times(poses, t)?;
+        let n = self.n_sensors();
+        if i >= n || fields.len() != poses.len() * n {
+            return Err(invalid("fields", format!("sensor {i} of {n}, {} fields", fields.len())));
+        }
+        fields.par_chunks_mut(n).enumerate().for_each(|(k, o)| {
+            let (p, u) = if self.lag != 0.0 {
+                interpolate_pose(poses, t, t[k] - self.lag)
+            } else {
+                (poses[k].position, poses[k].axis)
+            };
+            o[i] = self.source_sensor(&p, &u, i);
+        });
+        if fields
+            .iter()
+            .skip(i)
+            .step_by(n)
+            .any(|b| b.iter().any(|v| !v.is_finite()))
+        {
+            let s = self.sensors[i];
+            return Err(Error::InsideMagnet {
+                point_mm: [s.x, s.y, s.z],
+            });
+        }
+        Ok(())
     }
 
     /// Response part of one frame, in place: environment, sensor response,

@@ -52,6 +52,16 @@ fn exp_map(u: &Vector3<f64>, t: &Vector3<f64>) -> Vector3<f64> {
     (u * th.cos() + t * (th.sin() / th)).normalize()
 }
 
+/// Move a pose by a tangent step `d` = (dx, dy, dz in mm, axis rotation in
+/// the tangent basis of [`tangent_basis`], rad); strength and background kept.
+pub fn retract_pose(x: &PoseState, d: &SVector<f64, 5>) -> PoseState {
+    let (e1, e2) = tangent_basis(&x.axis);
+    let mut y = *x;
+    y.position += Vector3::new(d[0], d[1], d[2]);
+    y.axis = exp_map(&x.axis, &(e1 * d[3] + e2 * d[4]));
+    y
+}
+
 /// What is estimated besides the pose.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Unknowns {
@@ -815,11 +825,7 @@ impl Problem<Const<5>> for ModelPoseProblem<'_> {
     }
 
     fn retract(&self, x: &PoseState, d: &SVector<f64, 5>) -> PoseState {
-        let (e1, e2) = tangent_basis(&x.axis);
-        let mut y = *x;
-        y.position += Vector3::new(d[0], d[1], d[2]);
-        y.axis = exp_map(&x.axis, &(e1 * d[3] + e2 * d[4]));
-        y
+        retract_pose(x, d)
     }
 
     fn state_norm(&self, x: &PoseState) -> f64 {
