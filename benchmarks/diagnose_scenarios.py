@@ -41,10 +41,14 @@ def blind_test_localization(sc: Scenario, out: Path) -> dict:
     after = localize_with_model(model, test.B, test.t, init=before.pose)
     pe0, _ = magrs.pose_errors(before.pose, test.pose)
     pe1, _ = magrs.pose_errors(after["pose"], test.pose)
+    # blind calibration cannot see a common shift of every sensor (it is a translation of every pose):
+    # the error once the mean offset over the test set is removed shows the calibration modulo that gauge
+    shift = np.mean(after["pose"][:, :3] - test.pose[:, :3], axis=0)
+    pe1_gauge = np.linalg.norm(after["pose"][:, :3] - shift - test.pose[:, :3], axis=1)
     crb = np.sqrt(np.trace(after["covariance"][:, :3, :3], axis1=1, axis2=2))
     return {
         "before": {"pos_mm": float(np.mean(pe0))},
-        "after": {"pos_mm": float(np.mean(pe1))},
+        "after": {"pos_mm": float(np.mean(pe1)), "pos_mm_up_to_common_shift": float(np.mean(pe1_gauge))},
         "crb_pos_mm": float(np.mean(crb)),
     }
 
@@ -87,6 +91,7 @@ def main() -> None:
                 "chi2_after": rep["after"]["chi2_per_dof"],
                 "pos_before_mm": loc.get("before", {}).get("pos_mm"),
                 "pos_after_mm": loc.get("after", {}).get("pos_mm"),
+                "pos_after_gauge_mm": loc.get("after", {}).get("pos_mm_up_to_common_shift"),
                 "crb_mm": loc.get("crb_pos_mm"),
                 "param_errors": param_errors(sc, rep),
                 "seconds": dt,
@@ -118,6 +123,14 @@ def main() -> None:
         f"mm, after {np.mean([r['pos_after_mm'] for r in rows if r['pos_after_mm']]):.3f} mm; "
         f"after / Cramer-Rao bound: mean {np.mean(ratio):.2f} (target <= 2)"
     )
+    if a.blind:
+        g = [r for r in rows if r["pos_after_gauge_mm"]]
+        inside_ratio = np.mean([r["pos_after_gauge_mm"] / r["crb_mm"] for r in g if "outside" not in r["kind"]])
+        print(
+            f"  up to the common shift blind data cannot see: after {np.mean([r['pos_after_gauge_mm'] for r in g]):.3f}"
+            f" mm, / Cramer-Rao bound: mean {np.mean([r['pos_after_gauge_mm'] / r['crb_mm'] for r in g]):.2f}; "
+            f"catalogue-only scenarios: {inside_ratio:.2f}"
+        )
     print(
         f"diagnosis time per 14,400-frame recording: mean {np.mean([r['seconds'] for r in rows]):.1f} s, "
         f"max {max(r['seconds'] for r in rows):.1f} s (target <= 120 s)"

@@ -12,7 +12,7 @@ import pytest
 import magrs
 from magrs import effects as fx
 from magrs.datasets import measured_like
-from magrs.diagnose import diagnose
+from magrs.diagnose import diagnose, localize_with_model
 from magrs.scenarios import make_scenario, param_errors, score
 
 
@@ -121,9 +121,35 @@ def test_blind_mode_without_reference_poses(tmp_path):
     # the exact ring's finite size moves the poses too: found by re-solving them
     assert "finite_magnet_size" in names
     assert d.mode.startswith("blind")
-    assert d.after["chi2_per_dof"] < 2.0 < d.before["chi2_per_dof"]
+    # poses and effects fitted jointly: the residual is consistent with noise (5 pose unknowns per configuration
+    # are counted in the degrees of freedom)
+    assert d.after["chi2_per_dof"] < 1.3 < 2.0 < d.before["chi2_per_dof"]
     # without reference poses the diagnosis goes blind by itself
     assert diagnose(rec).mode.startswith("blind")
+
+
+def test_blind_mode_finds_a_moment_scale_the_poses_could_absorb(tmp_path):
+    # a weaker magnet looks like a farther one: with the poses held at the nominal localiser's answer the scale
+    # is partly absorbed; the joint solve separates them and calibrates the test set without reference poses
+    rig = magrs.Rig.default()
+    truth = [fx.MomentScale(0.93), fx.SensorOffset(np.random.default_rng(3).normal(0, 2.0, (rig.n_sensors, 3)))]
+    m = measured_like(rig, truth, seed=8, n_configs=96, repeats=5)
+    rec = m.recording
+    rec.pose = None
+    d = diagnose(through_file(tmp_path, rec), blind=True)
+    found = {e["name"]: e for e in d.effects}
+    assert "moment_scale" in found, d.rejected
+    assert abs(found["moment_scale"]["params"]["scale"] - 0.93) < 3e-3
+    assert found["moment_scale"]["uncertainty"]["scale"] < 3e-3  # marginal: poses free
+    assert d.after["chi2_per_dof"] < 1.3
+    # the blind-calibrated model localises unseen frames near the Cramer-Rao bound; the nominal one does not
+    test = m.test
+    before = magrs.localize(test.B, rig)
+    after = localize_with_model(d.model, test.B, test.t, init=before.pose)
+    e0 = magrs.pose_errors(before.pose, test.pose)[0].mean()
+    e1 = magrs.pose_errors(after["pose"], test.pose)[0].mean()
+    crb = np.sqrt(np.trace(after["covariance"][:, :3, :3], axis1=1, axis2=2)).mean()
+    assert e1 < 2.0 * crb < e0, (e0, e1, crb)
 
 
 def test_cli_diagnose_then_localize_with_the_calibrated_model(tmp_path):

@@ -445,6 +445,23 @@ def _set_params(effects: list[_Effect], paths: list[str], theta: np.ndarray) -> 
             node[last] = float(x)
 
 
+def _set_uncertainties(effects: list[_Effect], jtj: np.ndarray) -> None:
+    """1-sigma uncertainties of every free parameter from the information
+    matrix of a joint fit (pseudo-inverse: confounded directions come out large)."""
+    k = sum(len(e.free) for e in effects)
+    sd = np.full(k, np.nan)
+    if jtj.shape == (k, k) and k:
+        try:
+            sd = np.sqrt(np.clip(np.diag(np.linalg.pinv(jtj)), 0, None))
+        except np.linalg.LinAlgError:
+            pass
+    i = 0
+    for e in effects:
+        if e.free:
+            e.params["_uncertainty"] = sd[i : i + len(e.free)].tolist()
+            i += len(e.free)
+
+
 def _copy_effects(effects: list[_Effect]) -> list[_Effect]:
     return [
         _Effect(e.name, json.loads(json.dumps(e.params)), list(e.free), dict(e.evidence), list(e.sensors), e.fixed)
@@ -560,7 +577,8 @@ def _faults(data: _Data, pred: np.ndarray) -> list[_Effect]:
                     if b == a or (i, min(a, b) * 3 + max(a, b)) in swapped:
                         continue
                     yb = pred[ok, i, b]
-                    if np.std(yb) > 0 and np.corrcoef(x, yb)[0, 1] > 0.95:
+                    # a candidate only: the chi2 test decides (blind poses can blur the correlation)
+                    if np.std(yb) > 0 and np.corrcoef(x, yb)[0, 1] > max(0.6, c + 0.25):
                         swapped.add((i, min(a, b) * 3 + max(a, b)))
                         out.append(
                             _Effect(
@@ -592,6 +610,8 @@ class Diagnosis:
     mode: str
     noise_source: str
     figures: dict[str, Any] = field(default_factory=dict, repr=False)
+    #: What the data cannot fix (blind mode): directions along which the poses absorb a parameter.
+    gauge: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -611,6 +631,8 @@ class Diagnosis:
         d["noise_source"] = self.noise_source
         d["locate"] = {k: v for k, v in self.locate.items() if not k.startswith("_")}
         d["rejected"] = self.rejected
+        if self.gauge:
+            d["gauge"] = self.gauge
         return d
 
     def write(self, out_dir: PathLike) -> dict[str, Path]:
@@ -814,6 +836,19 @@ def diagnose(
         pool = [c for c in pool if c.name != "finite_magnet_size"]
     tried: set[str] = set()
     for _round in range(max_effects):
+        if _round:
+            # a faulty axis hides behind a poor prediction: look again with the model as fitted so far
+            have = {(e.params["sensor"], e.params["axis"]) for e in accepted if e.name == "faulty_sensor"}
+            for f in _faults(data, model.predict(accepted)):
+                if (f.params["sensor"], f.params["axis"]) in have:
+                    continue
+                c2 = model.chi2(accepted + [f])
+                if chi2_cur - c2 - ln_m > bic_min:
+                    f.evidence = {"delta_bic": chi2_cur - c2 - ln_m, "rms_drop_uT": 0.0}
+                    accepted.append(f)
+                    chi2_cur = c2
+                    have.add((f.params["sensor"], f.params["axis"]))
+                    say(f"  accepted faulty_sensor {f.params}")
         if chi2_cur / dof(n_par) <= chi2_target:
             break
         say(f"round {_round + 1}: chi2/dof {chi2_cur / dof(n_par):.2f}, screening {len(pool)} candidates")
@@ -915,21 +950,13 @@ def diagnose(
                 )
                 tried.add(c.name)
                 continue
-            cov_diag = np.full(len(_theta), np.nan)
-            try:
-                cov = np.linalg.pinv(jtj)
-                cov_diag = np.sqrt(np.clip(np.diag(cov), 0, None))
-            except np.linalg.LinAlgError:
-                pass
-            n_before_new = sum(len(e.free) for e in accepted)
-            unc = cov_diag[n_before_new:]
+            _set_uncertainties(trial, jtj)
             new.evidence = {
                 "delta_bic": float(dbic),
                 "rms_drop_uT": 0.0,
                 "delta_chi2": float(chi2_cur - c2),
                 "heldout_chi2_drop": float(ho_old - ho_new),
             }
-            new.params["_uncertainty"] = unc.tolist()
             rms_before = stats(chi2_cur, n_par, model.predict(accepted))["rms_uT"]
             accepted[:] = trial
             n_par += k
@@ -962,16 +989,17 @@ def diagnose(
                 cc = pool_all[cname]
                 trial.append(_Effect(cc.name, json.loads(json.dumps(cc.params)), list(cc.free)))
             try:
-                c2, _t, _j, alt_poses = model.fit(trial)
+                c2, _t, alt_jtj, alt_poses = model.fit(trial)
             except MagrsError:
                 continue
             k_old = next(len(e.free) for e in accepted if e.name == costly)
             k_new = sum(len(pool_all[c].free) for c in cheap)
             bic_new = c2 + k_new * ln_m
             if bic_new < chi2_cur + k_old * ln_m and (best_alt is None or bic_new < best_alt[0]):
-                best_alt = (bic_new, c2, trial, cheap, costly, k_old, k_new, alt_poses)
+                best_alt = (bic_new, c2, trial, cheap, costly, k_old, k_new, alt_poses, alt_jtj)
         if best_alt is not None:
-            _bic, c2, trial, cheap, costly, k_old, k_new, alt_poses = best_alt
+            _bic, c2, trial, cheap, costly, k_old, k_new, alt_poses, alt_jtj = best_alt
+            _set_uncertainties(trial, alt_jtj)
             model = model.at_poses(alt_poses)
             data = model.data
             old = next(e for e in accepted if e.name == costly)
@@ -1069,6 +1097,24 @@ def diagnose(
         say("held-out localisation before and after")
         localization = _heldout_localization(rec, rig, nominal, data_all, hold, model_doc)
     noise_floor = float(np.median(data.sigma))
+    gauge: list[str] = []
+    if blind:
+        gauge.append(
+            "without reference poses the array's placement in the world is not observable: poses come out in the "
+            "array frame, and a frame effect (array pose, marker offset, magnetisation tilt) is absorbed by them"
+        )
+        if "sensor_position" in names:
+            shift = np.mean(np.asarray(next(e for e in accepted if e.name == "sensor_position").params["delta_mm"]), 0)
+            gauge.append(
+                "a common displacement of every sensor equals a translation of every pose: the fitted sensor "
+                f"displacements carry a mean of ({shift[0]:.2f}, {shift[1]:.2f}, {shift[2]:.2f}) mm that the data "
+                "cannot confirm; positions are known up to that common shift"
+            )
+        if "moment_scale" in names or "sensor_gain" in names:
+            gauge.append(
+                "magnet strength and distance trade off in part (a weaker magnet looks farther away): the marginal "
+                "uncertainties given count that"
+            )
     return Diagnosis(
         noise_floor_uT=noise_floor,
         before=before,
@@ -1082,6 +1128,7 @@ def diagnose(
         model=model_doc,
         mode=mode,
         noise_source=data.noise_source,
+        gauge=gauge,
         figures={
             "before_z": loc,
             "after_map": np.sqrt((z * z).sum(axis=0) / np.maximum((data.w > 0).sum(axis=0), 1)),
@@ -1211,4 +1258,5 @@ def localize_with_model(
         w,
         np.asarray(init, dtype=float),
         np.ascontiguousarray(t, dtype=np.float64).reshape(-1),
+        init_in_array_frame=init_in_array_frame,
     )

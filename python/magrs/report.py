@@ -130,7 +130,7 @@ def html_report(d: Any) -> str:
 padding:4px 8px;text-align:left;vertical-align:top}}code{{font-size:11px}}figure{{display:inline-block;margin:8px}}
 img{{max-width:100%}}.bad{{color:#a00}}</style></head><body>
 <h1>magrs diagnosis</h1>
-<p>Mode: {html.escape(d.mode)}. Noise floor {d.noise_floor_uT:.3f} uT per reading ({html.escape(d.noise_source)}).</p>
+<p>Mode: {html.escape(d.mode)}. Noise floor {d.noise_floor_uT:.3f} uT per reading ({html.escape(d.noise_source)}).</p>{"".join(f"<p class='gauge'>Not observable: {html.escape(g)}.</p>" for g in d.gauge)}
 <h2>Where the mismatch lives</h2><p>{html.escape(d.locate["summary"])}. Clipped readings: {d.locate["clipped_readings"]}.</p>
 <h2>Fit</h2><p>RMS {d.before["rms_uT"]:.3f} &rarr; {d.after["rms_uT"]:.3f} uT, chi2/dof {d.before["chi2_per_dof"]:.2f}
 &rarr; {d.after["chi2_per_dof"]:.2f}.</p>{loc_html}
