@@ -820,7 +820,7 @@ def diagnose(
                 evidence={"clipped_readings": float(data.n_clipped)},
             )
         )
-    chi2_cur = chi2_0
+    chi2_cur = model.chi2(accepted) if accepted else chi2_0  # the saturation term changes the baseline
     for f in _faults(data, nominal_pred):
         c2 = model.chi2(accepted + [f])
         gain = chi2_cur - c2
@@ -973,11 +973,9 @@ def diagnose(
         pool = [c for c in pool if c.name not in tried]
     # simplification: a cheaper effect that explains the data as well replaces its costly confounder
     pool_all = {x.name: x for x in candidates(rig, reference=not blind, dynamic=True, time_span_s=1e9)}
-    # blind: also try dropping each effect (backward elimination): a term accepted early can become
-    # redundant once a later one is in (sensor positions mimic a moment scale when the poses are free)
-    drops: tuple[tuple[tuple[str, ...], str], ...] = ()
-    if blind:
-        drops = tuple(((), e.name) for e in accepted if e.free)
+    # also try dropping each effect (backward elimination): a term accepted early can become redundant once a
+    # later one is in (sensor positions mimic part of the finite size, or a moment scale when the poses are free)
+    drops = tuple(((), e.name) for e in accepted if e.free)
     for _pass in range(3):
         best_alt = None
         for cheap, costly in SIMPLER + drops:
