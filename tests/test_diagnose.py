@@ -124,6 +124,8 @@ def test_blind_mode_without_reference_poses(tmp_path):
     # poses and effects fitted jointly: the residual is consistent with noise (5 pose unknowns per configuration
     # are counted in the degrees of freedom)
     assert d.after["chi2_per_dof"] < 1.3 < 2.0 < d.before["chi2_per_dof"]
+    assert any("array frame" in g for g in d.gauge)  # what blind data cannot fix is said
+    assert d.to_json()["gauge"] == d.gauge
     # without reference poses the diagnosis goes blind by itself
     assert diagnose(rec).mode.startswith("blind")
 

@@ -173,6 +173,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         print(f"  found {e['name']}{where}: dBIC {e['evidence'].get('delta_bic', 0):.0f}")
     for p in d.confounded:
         print(f"  confounded: {' vs '.join(p)} (the data cannot tell them apart)")
+    for g in d.gauge:
+        print(f"  not observable: {g}")
     if d.unexplained["significant"]:
         print(f"  unexplained: {d.unexplained['description']}")
     if d.localization:
