@@ -191,9 +191,16 @@ def test_evaluate_and_localize_commands_with_physics_plus_pirnet(world, tmp_path
     import matplotlib
 
     matplotlib.use("Agg")
-    assert main([*argv, "--lut-physics", str(tmp_path / "lut_phys.npz")]) == 0
+    # the test set doubles as a tracked sequence (III-D): the physics rows follow the tracked baseline
+    argv_dyn = ["--lut-physics", str(tmp_path / "lut_phys.npz"), "--dynamic", str(tmp_path / "test.h5")]
+    assert main([*argv, *argv_dyn]) == 0
     text = capsys.readouterr().out
-    rows = {r["method"]: r for r in json.loads((out / "table1.json").read_text())["table"]}
+    table1 = json.loads((out / "table1.json").read_text())
+    rows = {r["method"]: r for r in table1["table"]}
+    dyn = {r["method"]: r for r in table1["dynamic"]["physics_rows"]}
+    assert set(dyn) == {"Calibrated physics (diagnose)", "Physics + PIRNet (direct)", "Physics + PIRNet + LUT"}
+    assert dyn["Physics + PIRNet (direct)"]["pos_mm"] < table1["dynamic"]["baseline_pos_mean_mm"]
+    assert "dynamic circle, Physics + PIRNet (direct)" in text
     for name in ("Calibrated physics (diagnose)", "Physics + PIRNet (direct)", "Physics + PIRNet + LUT"):
         assert name in rows and name in text
     assert rows["Physics + PIRNet (direct)"]["family"] == "physics+pirnet"

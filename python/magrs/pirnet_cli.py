@@ -211,7 +211,7 @@ def evaluate(
         r["ori_reduction"] = 1.0 - r["ori_deg"] / b0["ori_deg"]
 
     if dynamic is not None:
-        result["dynamic"] = _dynamic(dynamic, lut, model, log)
+        result["dynamic"] = _dynamic(dynamic, lut, model, log, physics, physics_pirnet, physics_lut)
     seq = dynamic if dynamic is not None else test
     result["speed"] = _speed(seq, lut, speed_frames, bg_model if lut.background_uT is None else lut.background_uT)
 
@@ -285,8 +285,17 @@ def _row(
     }
 
 
-def _dynamic(rec: Recording, lut: LookupTable, model: Any, log: Log) -> dict[str, Any]:
-    """III-D: the trajectory tracked with warm start, baseline and compensated."""
+def _dynamic(
+    rec: Recording,
+    lut: LookupTable,
+    model: Any,
+    log: Log,
+    physics: Optional[dict[str, Any]] = None,
+    physics_pirnet: Any = None,
+    physics_lut: Optional[LookupTable] = None,
+) -> dict[str, Any]:
+    """III-D: the trajectory tracked with warm start, baseline and compensated
+    (and, given a calibrated model, the physics rows started from the tracked baseline)."""
     b, _ = subtract_background(rec, lut.background_uT, None if model is None else model.background_uT)
     ok = _known(rec)
     assert rec.pose is not None
@@ -306,6 +315,14 @@ def _dynamic(rec: Recording, lut: LookupTable, model: Any, log: Log) -> dict[str
         pe, oe = pose_errors(d, truth)
         out["direct_pos_mean_mm"], out["direct_pos_max_mm"] = float(np.nanmean(pe)), float(np.nanmax(pe))
         out["direct_ori_mean_deg"], out["direct_ori_max_deg"] = float(np.nanmean(oe)), float(np.nanmax(oe))
+    if physics is not None:
+        rows = _physics_rows(rec, ok, truth, tr.pose, 0.0, physics, physics_pirnet, physics_lut)
+        out["physics_rows"] = [{k: v for k, v in r.items() if k != "fps"} for r in rows]
+        for r in rows:
+            log(
+                f"dynamic, {r['method']}: mean {r['pos_mm']:.2f} mm / {r['ori_deg']:.2f} deg, "
+                f"max {r['pos_max_mm']:.2f} mm"
+            )
     log(
         f"dynamic ({len(b)} frames, tracked): baseline {out['baseline_pos_mean_mm']:.2f} mm / "
         f"{out['baseline_ori_mean_deg']:.2f} deg mean, PIRNet+LUT {out['lut_pos_mean_mm']:.2f} mm / "
@@ -491,6 +508,11 @@ def format_table(result: dict[str, Any]) -> str:
             f"{d['lut_ori_mean_deg']:.2f} deg, max {d['lut_pos_max_mm']:.2f} mm / {d['lut_ori_max_deg']:.2f} deg "
             f"(baseline mean {d['baseline_pos_mean_mm']:.2f} mm / {d['baseline_ori_mean_deg']:.2f} deg)"
         )
+        for r in d.get("physics_rows", []):
+            lines.append(
+                f"dynamic circle, {r['method']}: mean {r['pos_mm']:.2f} mm / {r['ori_deg']:.2f} deg, "
+                f"max {r['pos_max_mm']:.2f} mm"
+            )
     return "\n".join(lines)
 
 
