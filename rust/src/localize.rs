@@ -800,19 +800,18 @@ impl Problem<Const<5>> for ModelPoseProblem<'_> {
         let mut buf = vec![Vector3::zeros(); n];
         let mut r0 = vec![0.0; 3 * n];
         let mut rp = vec![0.0; 3 * n];
-        let mut rm = vec![0.0; 3 * n];
         let c = self.residual(x, &mut buf, &mut r0);
         let mut jac = vec![SVector::<f64, 5>::zeros(); 3 * n];
+        // forward differences: 5 model evaluations per linearisation instead of 10
+        // (the exact-body fields dominate the cost); relative error ~h/r, about 1e-6
         for j in 0..5 {
             let h = if j < 3 { 1e-4 } else { 1e-6 };
             let mut d = SVector::<f64, 5>::zeros();
             d[j] = h;
             let xp = <Self as Problem<Const<5>>>::retract(self, x, &d);
-            let xm = <Self as Problem<Const<5>>>::retract(self, x, &(-d));
             self.residual(&xp, &mut buf, &mut rp);
-            self.residual(&xm, &mut buf, &mut rm);
             for k in 0..3 * n {
-                jac[k][j] = (rp[k] - rm[k]) / (2.0 * h);
+                jac[k][j] = (rp[k] - r0[k]) / h;
             }
         }
         jtj.fill(0.0);
