@@ -154,6 +154,25 @@ def test_blind_mode_finds_a_moment_scale_the_poses_could_absorb(tmp_path):
     assert e1 < 2.0 * crb < e0, (e0, e1, crb)
 
 
+def test_blind_mode_on_a_trajectory_names_the_moment_scale_not_a_scaled_layout(tmp_path):
+    # blind, a weaker magnet equals a layout scaled by s^(-1/3) with the poses scaled too: the 75 sensor
+    # displacements can fit it exactly; the one-parameter moment scale must be what is reported (on longer
+    # trajectories the greedy search takes the displacements first and the simplification hands them back)
+    rig = magrs.Rig.default()
+    from magrs.datasets import dynamic_recording, random_walk
+
+    truth = [fx.BackgroundField([20.0, -6.0, 33.0]), fx.MomentScale(0.95)]
+    rec = dynamic_recording(rig, random_walk(rig, 400, 50.0, seed=2), 50.0, truth, seed=3)
+    rec.pose = None
+    d = diagnose(through_file(tmp_path, rec))
+    found = {e["name"]: e["params"] for e in d.effects}
+    assert d.mode.startswith("blind")
+    assert "sensor_position" not in found, d.rejected
+    assert abs(found["moment_scale"]["scale"] - 0.95) < 2e-3
+    assert np.linalg.norm(np.subtract(found["background_field"]["field_uT"], [20.0, -6.0, 33.0])) < 0.5
+    assert d.after["chi2_per_dof"] < 1.3
+
+
 def test_cli_diagnose_then_localize_with_the_calibrated_model(tmp_path):
     exe = shutil.which("magrs")
     cmd = [exe] if exe else [sys.executable, "-m", "magrs.cli"]

@@ -73,6 +73,8 @@ SIMPLER = (
     (("field_gradient",), "sensor_offset"),
     (("background_field", "field_gradient"), "sensor_offset"),
     (("moment_scale",), "sensor_gain"),
+    # blind: scaling the whole layout (sensors and poses) by s is a moment scale of s^-3
+    (("moment_scale",), "sensor_position"),
 )
 """(cheap, costly): after selection the cheap effect replaces the costly one
 when it explains the data as well by BIC (a background seen through sensor
@@ -717,6 +719,9 @@ def diagnose(
         localiser (with a background) and then held fixed; frame effects
         (array pose, marker offset, tilt, time lag) are then not testable.
     bic_min, chi2_target, max_effects, folds : selection settings.
+    max_groups : int
+        Configurations (or frames of a dynamic recording) used at most,
+        evenly spread; blind mode uses at most ``BLIND_MAX_GROUPS``.
     holdout_fraction : float
         Share of configurations kept out of the fit to measure localisation
         before and after.
@@ -877,6 +882,15 @@ def diagnose(
                             c2 = c2_moved
                         else:
                             new_poses = None
+                    if model.paths(accepted)[0]:
+                        # the terms already fitted have absorbed part of what the new source model explains
+                        # (per-sensor offsets take the mean near-field error): one Gauss-Newton step in them
+                        r, j = model.at_poses(new_poses).jacobian(trial)
+                        a = j.T @ j
+                        lam = 1e-9 * max(np.trace(a) / max(j.shape[1], 1), 1e-300)
+                        d = -np.linalg.solve(a + lam * np.eye(j.shape[1]), j.T @ r)
+                        res = r + j @ d
+                        c2 = min(c2, float(res @ res) + max(c2 - float(r @ r), 0.0))
                     gain = chi2_cur - c2
                 else:
                     # one Gauss-Newton step in the candidate's parameters (blind: poses profiled out)
@@ -886,10 +900,12 @@ def diagnose(
                     d = -np.linalg.solve(a + lam * np.eye(k), j.T @ r)
                     res = r + j @ d
                     gain = float(r @ r) - float(res @ res)
-            except (MagrsError, np.linalg.LinAlgError):
+            except (MagrsError, np.linalg.LinAlgError) as err:
+                say(f"  cannot screen {c.name}: {err}")
                 continue
             scores.append((gain - k * ln_m, c, trial, new_poses))
         scores.sort(key=lambda s: -s[0])
+        say("  screening dBIC: " + ", ".join(f"{c.name} {sc:.3g}" for sc, c, _t, _p in scores[:6]))
         progress_made = False
         for score, c, trial, new_poses in scores[:3]:
             if score < bic_min:
@@ -1106,7 +1122,8 @@ def diagnose(
             gauge.append(
                 "a common displacement of every sensor equals a translation of every pose: the fitted sensor "
                 f"displacements carry a mean of ({shift[0]:.2f}, {shift[1]:.2f}, {shift[2]:.2f}) mm that the data "
-                "cannot confirm; positions are known up to that common shift"
+                "cannot confirm; positions are known up to that common shift (and a uniform scaling of the "
+                "layout is a moment scale)"
             )
         if "moment_scale" in names or "sensor_gain" in names:
             gauge.append(
@@ -1153,6 +1170,10 @@ def _group_means(rec: Recording) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return mean, t, inv
 
 
+BLIND_MAX_GROUPS = 1000
+"""Configurations (or frames of a dynamic recording) a blind diagnosis uses at most."""
+
+
 def _diagnose_blind(rec: Recording, rig: Rig, *, say: Callable[[str], None], **kw: Any) -> Diagnosis:
     """Blind mode: no reference poses. Every configuration's pose is an
     unknown, fitted jointly with the effects' parameters: the poses start
@@ -1163,6 +1184,9 @@ def _diagnose_blind(rec: Recording, rig: Rig, *, say: Callable[[str], None], **k
     fit_poses=True)``); chi2/dof counts the 5 pose unknowns per configuration.
     Frame effects (array pose, marker offset, magnetisation tilt, time lag)
     are what the poses absorb and are not tested."""
+    # every configuration adds 5 unknowns to each joint step: a dynamic recording (one group per frame)
+    # is subsampled to at most BLIND_MAX_GROUPS evenly spread frames
+    kw["max_groups"] = min(int(kw.get("max_groups", BLIND_MAX_GROUPS)), BLIND_MAX_GROUPS)
     mean, _t, inv = _group_means(rec)
     say("blind mode: starting poses from the nominal localiser")
     poses = localize(mean, rig, model=kw.get("nominal", "dipole"), fit_background=True).pose
