@@ -29,10 +29,19 @@ Method (everything judged against the measured noise floor):
    by configuration, each refit by one Gauss–Newton step from the full fit),
    its parameters are physically plausible, and its improvement is not a
    partial fit concentrated at a few sensors that stay inconsistent with
-   noise. Selection stops when χ²/dof reaches ``chi2_target`` or no
-   candidate passes. Structurally confounded pairs (a uniform background vs a
-   common sensor offset, a common gain vs the moment, a common sensor shift
-   vs the array translation) are reported as ``confounded``.
+   noise. Faulty axes are looked for again each round. Selection stops when
+   χ²/dof reaches ``chi2_target`` or no candidate passes; a final pass
+   replaces costly terms by cheaper equivalents and drops redundant ones.
+   Structurally confounded pairs (a uniform background vs a common sensor
+   offset, a common gain vs the moment, a common sensor shift vs the array
+   translation) are reported as ``confounded``.
+
+   **Blind** (no reference poses): every configuration's pose is an unknown
+   fitted jointly with the parameters (``calibrate(..., fit_poses=True)``: LM
+   with the 5x5 pose blocks eliminated by a Schur complement), candidates are
+   screened with the poses profiled out of their Jacobian
+   (``model_jacobian(..., profile_poses=True)``), χ²/dof counts the pose
+   unknowns, and the report's ``gauge`` says what the data cannot fix.
 5. **Unexplained**: sensors whose residual stays significant (per-sensor
    χ²/dof beyond a 5σ band) are reported with where in the workspace the
    residual lives and how large it is; no catalogue name is forced onto it.
