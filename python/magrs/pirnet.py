@@ -40,7 +40,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any, Callable, Optional, Union
 
 import numpy as np
 
@@ -610,6 +610,50 @@ def _exp_map_t(u: Tensor, t: Tensor) -> Tensor:
     return v / v.norm(dim=1, keepdim=True)
 
 
+def _batched_lm(resid: Callable[[Tensor, Tensor], Tensor], p: Tensor, u: Tensor, iterations: int) -> tuple[Tensor, ...]:
+    """A fixed number of LM iterations on every frame at once (the tangent-plane
+    pose of the Rust LM, forward-difference Jacobians, per-frame Marquardt
+    damping). ``resid(p, u)`` maps stacked copies of the (n, 3) centres and
+    (n, 3) axes to weighted residuals (k·n, M). Returns ``p, u, r, cost, jtj``."""
+    torch = require_torch()
+    n = len(p)
+    eps = (1e-2, 1e-2, 1e-2, 1e-4, 1e-4)
+    eps_t = torch.tensor(eps, dtype=torch.float64)
+    mu = torch.full((n,), 1e-3, dtype=torch.float64)
+    r = resid(p, u)
+    cost = (r * r).sum(1)
+    jtj = torch.zeros((n, 5, 5), dtype=torch.float64)
+    for _ in range(max(1, iterations)):
+        e1, e2 = _tangent_basis_t(u)
+        ps_, us_ = [], []
+        for j in range(5):
+            if j < 3:
+                dp = torch.zeros_like(p)
+                dp[:, j] = eps[j]
+                ps_.append(p + dp)
+                us_.append(u)
+            else:
+                ps_.append(p)
+                us_.append(_exp_map_t(u, (e1 if j == 3 else e2) * eps[j]))
+        rj = resid(torch.cat(ps_), torch.cat(us_)).reshape(5, n, -1)
+        jac = ((rj - r[None]) / eps_t[:, None, None]).permute(1, 2, 0)  # (n, M, 5)
+        jtj = jac.transpose(1, 2) @ jac  # (n, 5, 5)
+        jtr = (jac.transpose(1, 2) @ r[:, :, None])[:, :, 0]
+        diag = torch.diagonal(jtj, dim1=1, dim2=2).clamp(min=1e-12)
+        delta = -torch.linalg.solve(jtj + torch.diag_embed(mu[:, None] * diag), jtr)
+        pn = p + delta[:, :3]
+        un = _exp_map_t(u, e1 * delta[:, 3:4] + e2 * delta[:, 4:5])
+        rn = resid(pn, un)
+        cn = (rn * rn).sum(1)
+        ok = torch.isfinite(cn) & (cn < cost)
+        p = torch.where(ok[:, None], pn, p)
+        u = torch.where(ok[:, None], un, u)
+        r = torch.where(ok[:, None], rn, r)
+        cost = torch.where(ok, cn, cost)
+        mu = torch.where(ok, (mu / 3.0).clamp(min=1e-9), (mu * 4.0).clamp(max=1e9))
+    return p, u, r, cost, jtj
+
+
 def localize_direct(
     model: PIRNet,
     readings: Any,
@@ -690,44 +734,11 @@ def localize_direct(
             u = torch.tensor(x0[s0 : s0 + batch, 3:])
             u = u / u.norm(dim=1, keepdim=True)
             n = len(p)
-            mu = torch.full((n,), 1e-3, dtype=torch.float64)
 
             def resid(p: Tensor, u: Tensor, w: Tensor = w, meas: Tensor = meas) -> Tensor:
                 return (field(p, u) - meas.repeat(len(p) // len(meas), 1)) * w.repeat(len(p) // len(w), 1)
 
-            r = resid(p, u)
-            cost = (r * r).sum(1)
-            jtj = torch.zeros((n, 5, 5), dtype=torch.float64)
-            for _ in range(max(1, iterations)):
-                e1, e2 = _tangent_basis_t(u)
-                eps = (1e-2, 1e-2, 1e-2, 1e-4, 1e-4)
-                ps_, us_ = [], []
-                for j in range(5):
-                    if j < 3:
-                        dp = torch.zeros_like(p)
-                        dp[:, j] = eps[j]
-                        ps_.append(p + dp)
-                        us_.append(u)
-                    else:
-                        ps_.append(p)
-                        us_.append(_exp_map_t(u, (e1 if j == 3 else e2) * eps[j]))
-                rj = resid(torch.cat(ps_), torch.cat(us_)).reshape(5, n, -1)
-                jac = ((rj - r[None]) / torch.tensor(eps, dtype=torch.float64)[:, None, None]).permute(1, 2, 0)
-                jtj = jac.transpose(1, 2) @ jac  # (n, 5, 5)
-                jtr = (jac.transpose(1, 2) @ r[:, :, None])[:, :, 0]
-                diag = torch.diagonal(jtj, dim1=1, dim2=2).clamp(min=1e-12)
-                a = jtj + torch.diag_embed(mu[:, None] * diag)
-                delta = -torch.linalg.solve(a, jtr)
-                pn = p + delta[:, :3]
-                un = _exp_map_t(u, e1 * delta[:, 3:4] + e2 * delta[:, 4:5])
-                rn = resid(pn, un)
-                cn = (rn * rn).sum(1)
-                ok = torch.isfinite(cn) & (cn < cost)
-                p = torch.where(ok[:, None], pn, p)
-                u = torch.where(ok[:, None], un, u)
-                r = torch.where(ok[:, None], rn, r)
-                cost = torch.where(ok, cn, cost)
-                mu = torch.where(ok, (mu / 3.0).clamp(min=1e-9), (mu * 4.0).clamp(max=1e9))
+            p, u, _r, cost, jtj = _batched_lm(resid, p, u, iterations)
             used = w.sum(1).clamp(min=1.0)
             cov = torch.linalg.pinv(jtj) * sig**2
             sl = slice(s0, s0 + n)
@@ -757,8 +768,6 @@ def _localize_direct_calibrated(
     out_pose = np.full_like(x0, np.nan)
     out_rms = np.full(len(b), np.nan)
     out_std = np.full(len(b), np.nan)
-    eps = (1e-2, 1e-2, 1e-2, 1e-4, 1e-4)
-    eps_t = torch.tensor(eps, dtype=torch.float64)
 
     def field(p: Tensor, u: Tensor, tc: np.ndarray) -> Tensor:
         reps = len(p) // len(tc)
@@ -779,43 +788,12 @@ def _localize_direct_calibrated(
             p = p + torch.tensor(np.where(good, 0.0, 100.0))[:, None] * torch.tensor([0.0, 0.0, 1.0])
             u = u / u.norm(dim=1, keepdim=True)
             n = len(p)
-            mu = torch.full((n,), 1e-3, dtype=torch.float64)
 
             def resid(p: Tensor, u: Tensor, w: Tensor = w, meas: Tensor = meas, tc: np.ndarray = tc) -> Tensor:
                 k = len(p) // len(meas)
                 return (field(p, u, tc) - meas.repeat(k, 1)) * w.repeat(k, 1)
 
-            r = resid(p, u)
-            cost = (r * r).sum(1)
-            jtj = torch.zeros((n, 5, 5), dtype=torch.float64)
-            for _ in range(max(1, iterations)):
-                e1, e2 = _tangent_basis_t(u)
-                ps_, us_ = [], []
-                for j in range(5):
-                    if j < 3:
-                        dp = torch.zeros_like(p)
-                        dp[:, j] = eps[j]
-                        ps_.append(p + dp)
-                        us_.append(u)
-                    else:
-                        ps_.append(p)
-                        us_.append(_exp_map_t(u, (e1 if j == 3 else e2) * eps[j]))
-                rj = resid(torch.cat(ps_), torch.cat(us_)).reshape(5, n, -1)
-                jac = ((rj - r[None]) / eps_t[:, None, None]).permute(1, 2, 0)
-                jtj = jac.transpose(1, 2) @ jac  # (n, 5, 5)
-                jtr = (jac.transpose(1, 2) @ r[:, :, None])[:, :, 0]
-                diag = torch.diagonal(jtj, dim1=1, dim2=2).clamp(min=1e-12)
-                delta = -torch.linalg.solve(jtj + torch.diag_embed(mu[:, None] * diag), jtr)
-                pn = p + delta[:, :3]
-                un = _exp_map_t(u, e1 * delta[:, 3:4] + e2 * delta[:, 4:5])
-                rn = resid(pn, un)
-                cn = (rn * rn).sum(1)
-                ok = torch.isfinite(cn) & (cn < cost)
-                p = torch.where(ok[:, None], pn, p)
-                u = torch.where(ok[:, None], un, u)
-                r = torch.where(ok[:, None], rn, r)
-                cost = torch.where(ok, cn, cost)
-                mu = torch.where(ok, (mu / 3.0).clamp(min=1e-9), (mu * 4.0).clamp(max=1e9))
+            p, u, _r, _cost, jtj = _batched_lm(resid, p, u, iterations)
             mask = torch.tensor(used_all[sl0].reshape(n, -1).astype(np.float64))
             raw = (field(p, u, tc) - meas) * mask
             cov = torch.linalg.pinv(jtj)  # whitened residuals: the covariance is (JᵀJ)⁻¹
