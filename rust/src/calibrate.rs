@@ -618,9 +618,7 @@ mod tests {
 
     #[test]
     fn recovers_background_gain_and_moment_from_reference_poses() {
-        let sensors: Vec<[f64; 3]> = (0..25)
-            .map(|i| [-80.0 + 40.0 * (i % 5) as f64, -80.0 + 40.0 * (i / 5) as f64, 0.0])
-            .collect();
+        let sensors = grid_sensors();
         let truth = json!({
             "sensor_positions_mm": sensors,
             "source": {"model": "dipole", "shape": "ring", "strength_uT_mm3": 2.53e8},
@@ -631,18 +629,7 @@ mod tests {
             ]
         });
         let m = ForwardModel::from_json(&truth.to_string()).unwrap();
-        let poses: Vec<PoseState> = (0..60)
-            .map(|k| PoseState {
-                position: Vector3::new(
-                    -70.0 + 2.3 * k as f64,
-                    50.0 - 1.7 * k as f64,
-                    60.0 + (k % 9) as f64 * 9.0,
-                ),
-                axis: Vector3::new((k as f64).sin(), (k as f64).cos(), 1.5).normalize(),
-                strength: 2.53e8,
-                background: Vector3::zeros(),
-            })
-            .collect();
+        let poses = some_poses(60);
         let t = vec![0.0; poses.len()];
         let measured = m.predict(&poses, &t).unwrap();
         let data = CalibrationData {
