@@ -100,25 +100,21 @@ def main(argv: list[str] | None = None) -> int:
     t_dip = args.seconds * (1.0 - args.physics_share)
     t_phys = args.seconds * args.physics_share
     sim = ds.paper_simulated_set(m.recording.rig, seed=args.seed)
-    t0 = time.perf_counter()
-    dip, h_dip = train_pirnet(m.recording, sim, config=TrainConfig(seed=0, max_seconds=t_dip), **quiet)
-    times["train_dipole_s"] = time.perf_counter() - t0
-    dip.save(out / "pirnet.pt")
-    t0 = time.perf_counter()
-    lut = _build(dip, 20.0, args.orientations, False)
-    times["lut_dipole_s"] = time.perf_counter() - t0
-    lut.save(out / "lut.npz")
 
-    t0 = time.perf_counter()
-    phys, h_phys = train_pirnet(
-        m.recording, None, config=TrainConfig(seed=0, max_seconds=t_phys), base=diag.model, **quiet
-    )
-    times["train_physics_s"] = time.perf_counter() - t0
-    phys.save(out / "pirnet_physics.pt")
-    t0 = time.perf_counter()
-    plut = _build(phys, 20.0, args.orientations, False)
-    times["lut_physics_s"] = time.perf_counter() - t0
-    plut.save(out / "lut_physics.npz")
+    def train_and_table(name: str, sim: Any, seconds: float, base: Any) -> tuple[Any, Any, Any]:
+        """Train one network, build its table, save both, time both."""
+        t0 = time.perf_counter()
+        net, hist = train_pirnet(m.recording, sim, config=TrainConfig(seed=0, max_seconds=seconds), base=base, **quiet)
+        times[f"train_{name}_s"] = time.perf_counter() - t0
+        net.save(out / ("pirnet.pt" if base is None else "pirnet_physics.pt"))
+        t0 = time.perf_counter()
+        table = _build(net, 20.0, args.orientations, False)
+        times[f"lut_{name}_s"] = time.perf_counter() - t0
+        table.save(out / ("lut.npz" if base is None else "lut_physics.npz"))
+        return net, hist, table
+
+    dip, h_dip, lut = train_and_table("dipole", sim, t_dip, None)
+    phys, h_phys, plut = train_and_table("physics", None, t_phys, diag.model)
 
     t0 = time.perf_counter()
     res = evaluate(

@@ -675,6 +675,14 @@ def _jsonable(x: Any) -> Any:
 
 
 # ------------------------------------------------------------------ selection
+def _gn_step(r: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """The (barely damped) Gauss-Newton step that minimises |r + J d|²."""
+    p = j.shape[1]
+    a = j.T @ j
+    lam = 1e-9 * max(np.trace(a) / max(p, 1), 1e-300)
+    return np.asarray(-np.linalg.solve(a + lam * np.eye(p), j.T @ r))
+
+
 def _gn_heldout(r: np.ndarray, j: np.ndarray, rows_group: np.ndarray, folds: list[np.ndarray]) -> float:
     """Held-out chi2 summed over folds, each fold refit by one Gauss-Newton step
     from the full-data solution on the other folds' rows."""
@@ -684,10 +692,7 @@ def _gn_heldout(r: np.ndarray, j: np.ndarray, rows_group: np.ndarray, folds: lis
         te = np.isin(rows_group, f)
         tr = ~te
         if p:
-            a = j[tr].T @ j[tr]
-            lam = 1e-9 * max(np.trace(a) / p, 1e-300)
-            d = -np.linalg.solve(a + lam * np.eye(p), j[tr].T @ r[tr])
-            res = r[te] + j[te] @ d
+            res = r[te] + j[te] @ _gn_step(r[tr], j[tr])
         else:
             res = r[te]
         total += float(res @ res)
@@ -895,19 +900,13 @@ def diagnose(
                         # the terms already fitted have absorbed part of what the new source model explains
                         # (per-sensor offsets take the mean near-field error): one Gauss-Newton step in them
                         r, j = model.at_poses(new_poses).jacobian(trial)
-                        a = j.T @ j
-                        lam = 1e-9 * max(np.trace(a) / max(j.shape[1], 1), 1e-300)
-                        d = -np.linalg.solve(a + lam * np.eye(j.shape[1]), j.T @ r)
-                        res = r + j @ d
+                        res = r + j @ _gn_step(r, j)
                         c2 = min(c2, float(res @ res) + max(c2 - float(r @ r), 0.0))
                     gain = chi2_cur - c2
                 else:
                     # one Gauss-Newton step in the candidate's parameters (blind: poses profiled out)
                     r, j = model.jacobian(trial, only=len(trial) - 1)
-                    a = j.T @ j
-                    lam = 1e-9 * max(np.trace(a) / k, 1e-300)
-                    d = -np.linalg.solve(a + lam * np.eye(k), j.T @ r)
-                    res = r + j @ d
+                    res = r + j @ _gn_step(r, j)
                     gain = float(r @ r) - float(res @ res)
             except (MagrsError, np.linalg.LinAlgError) as err:
                 say(f"  cannot screen {c.name}: {err}")

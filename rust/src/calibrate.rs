@@ -19,7 +19,7 @@ use serde_json::Value;
 
 use crate::effects::{ForwardModel, ModelSpec};
 use crate::error::{Error, Result};
-use crate::localize::{retract_pose, PoseState};
+use crate::localize::{pose_jacobian, retract_pose, PoseState};
 use crate::solver::{solve, LmOptions, Problem, Termination};
 
 /// Data of a calibration: frames (or configuration means) with reference poses.
@@ -328,7 +328,7 @@ impl CalibrationProblem<'_> {
         self.data.measured.len() / self.data.poses.len().max(1)
     }
 
-    /// Weighted pose Jacobians (central differences) of every frame.
+    /// Weighted pose Jacobians of every frame ([`pose_jacobian`]).
     fn pose_jacobians(&self, m: &ForwardModel, poses: &[PoseState]) -> Vec<PoseJacobian> {
         let n = self.n_sensors();
         let t0 = self.data.t.first().copied().unwrap_or(0.0);
@@ -337,26 +337,10 @@ impl CalibrationProblem<'_> {
             .enumerate()
             .map(|(k, x)| {
                 let w = &self.data.weights[k * n..(k + 1) * n];
-                let mut plus = vec![Vector3::zeros(); n];
-                let mut minus = vec![Vector3::zeros(); n];
-                let mut jac = PoseJacobian::zeros(3 * n);
-                for j in 0..5 {
-                    let h = if j < 3 { 1e-4 } else { 1e-6 };
-                    let mut d = Vec5::zeros();
-                    d[j] = h;
-                    let xp = retract_pose(x, &d);
-                    let xm = retract_pose(x, &(-d));
-                    m.predict_frame(&xp.position, &xp.axis, self.data.t[k], t0, &mut plus);
-                    m.predict_frame(&xm.position, &xm.axis, self.data.t[k], t0, &mut minus);
-                    for i in 0..n {
-                        for a in 0..3 {
-                            if w[i][a] != 0.0 {
-                                jac[(3 * i + a, j)] = (plus[i][a] - minus[i][a]) * w[i][a] / (2.0 * h);
-                            }
-                        }
-                    }
-                }
-                jac
+                let mut at = vec![Vector3::zeros(); n];
+                m.predict_frame(&x.position, &x.axis, self.data.t[k], t0, &mut at);
+                let rows = pose_jacobian(m, x, self.data.t[k], t0, w, &at);
+                PoseJacobian::from_fn(3 * n, |r, c| rows[r][c])
             })
             .collect()
     }
@@ -554,7 +538,15 @@ pub fn calibrate_joint(problem: &CalibrationProblem, opts: &LmOptions) -> Result
                     dtheta.dot(&lin.et) + lin.ep.iter().zip(&dposes).map(|(e, d)| e.dot(d)).sum::<f64>();
                 let predicted = -2.0 * lin_gain - jd.norm_squared();
                 let actual = cost - c_new;
-                if c_new.is_finite() && actual > 0.0 {
+                // a lower cost where the Jacobian cannot be evaluated (a finite-difference step
+                // that puts a sensor inside the magnet or its image) is rejected like a higher one
+                let relinearized = if c_new.is_finite() && actual > 0.0 {
+                    problem.linearize_joint(&th_new, &poses_new).ok()
+                } else {
+                    None
+                };
+                if let Some(l) = relinearized {
+                    lin = l;
                     let rho = if predicted > 0.0 { actual / predicted } else { 0.0 };
                     mu *= (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
                     nu = 2.0;
@@ -563,20 +555,6 @@ pub fn calibrate_joint(problem: &CalibrationProblem, opts: &LmOptions) -> Result
                         .iter()
                         .zip(&dposes)
                         .all(|(x, d)| d.norm() <= opts.xtol * (x.position.norm() + 1.0));
-                    // a Jacobian that cannot be evaluated there (a finite-difference
-                    // step that puts a sensor inside the magnet or its image)
-                    // rejects the step like a non-finite cost
-                    if let Ok(l) = problem.linearize_joint(&th_new, &poses_new) {
-                        lin = l;
-                    } else {
-                        mu *= nu;
-                        nu *= 2.0;
-                        if !mu.is_finite() || mu > 1e32 {
-                            termination = Termination::Stalled;
-                            break 'outer;
-                        }
-                        continue;
-                    }
                     let old = cost;
                     theta = th_new;
                     poses = poses_new;

@@ -781,6 +781,39 @@ impl<'a> ModelPoseProblem<'a> {
     }
 }
 
+/// Forward-difference Jacobian of one frame's weighted readings in the 5
+/// tangent pose coordinates of [`retract_pose`]: row `3i + a` is
+/// `w[i][a] · ∂B[i][a]/∂x` (0 where the weight is 0); `at` holds the model's
+/// readings at `x`. Five model evaluations (the exact-body fields dominate the
+/// cost); the relative error is about h/r, 1e-6.
+pub fn pose_jacobian(
+    model: &crate::effects::ForwardModel,
+    x: &PoseState,
+    t: f64,
+    t0: f64,
+    weights: &[Vector3<f64>],
+    at: &[Vector3<f64>],
+) -> Vec<SVector<f64, 5>> {
+    let n = at.len();
+    let mut buf = vec![Vector3::zeros(); n];
+    let mut jac = vec![SVector::<f64, 5>::zeros(); 3 * n];
+    for j in 0..5 {
+        let h = if j < 3 { 1e-4 } else { 1e-6 };
+        let mut d = SVector::<f64, 5>::zeros();
+        d[j] = h;
+        let xp = retract_pose(x, &d);
+        model.predict_frame(&xp.position, &xp.axis, t, t0, &mut buf);
+        for i in 0..n {
+            for a in 0..3 {
+                if weights[i][a] != 0.0 {
+                    jac[3 * i + a][j] = (buf[i][a] - at[i][a]) * weights[i][a] / h;
+                }
+            }
+        }
+    }
+    jac
+}
+
 impl Problem<Const<5>> for ModelPoseProblem<'_> {
     type State = PoseState;
 
@@ -799,21 +832,8 @@ impl Problem<Const<5>> for ModelPoseProblem<'_> {
         let n = self.readings.len();
         let mut buf = vec![Vector3::zeros(); n];
         let mut r0 = vec![0.0; 3 * n];
-        let mut rp = vec![0.0; 3 * n];
         let c = self.residual(x, &mut buf, &mut r0);
-        let mut jac = vec![SVector::<f64, 5>::zeros(); 3 * n];
-        // forward differences: 5 model evaluations per linearisation instead of 10
-        // (the exact-body fields dominate the cost); relative error ~h/r, about 1e-6
-        for j in 0..5 {
-            let h = if j < 3 { 1e-4 } else { 1e-6 };
-            let mut d = SVector::<f64, 5>::zeros();
-            d[j] = h;
-            let xp = <Self as Problem<Const<5>>>::retract(self, x, &d);
-            self.residual(&xp, &mut buf, &mut rp);
-            for k in 0..3 * n {
-                jac[k][j] = (rp[k] - r0[k]) / h;
-            }
-        }
+        let jac = pose_jacobian(self.model, x, self.t, self.t0, self.weights, &buf);
         jtj.fill(0.0);
         jtr.fill(0.0);
         for k in 0..3 * n {
