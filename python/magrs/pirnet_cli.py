@@ -491,8 +491,8 @@ def format_table(result: dict[str, Any]) -> str:
         )
     for r in result["table"][1:]:
         lines.append(
-            f"  {r['method']}: position error -{100 * r['pos_reduction']:.1f} %, "
-            f"orientation error -{100 * r['ori_reduction']:.1f} % vs the baseline"
+            f"  {r['method']}: position error {-100 * r['pos_reduction']:+.1f} %, "
+            f"orientation error {-100 * r['ori_reduction']:+.1f} % vs the baseline"
         )
     s = result.get("speed")
     if s:
