@@ -27,8 +27,10 @@ from pathlib import Path
 import numpy as np
 
 import magrs
-from magrs.diagnose import diagnose, load_model, localize_with_model
-from magrs.scenarios import BLIND_UNIDENTIFIABLE, Scenario, make_scenario, param_errors, score
+from magrs.diagnose import diagnose
+from magrs.physics.model import CalibratedModel
+from magrs.solve.calibrated import localize_calibrated
+from magrs.physics.scenarios import BLIND_UNIDENTIFIABLE, Scenario, make_scenario, param_errors, score
 
 
 def blind_test_localization(sc: Scenario, out: Path) -> dict:
@@ -37,15 +39,15 @@ def blind_test_localization(sc: Scenario, out: Path) -> dict:
     test = sc.data.test
     assert test.pose is not None
     before = magrs.localize(test.B, test.rig)
-    model = load_model(out / "model.json")
-    after = localize_with_model(model, test.B, test.t, init=before.pose)
+    model = CalibratedModel.load(out / "model.json")
+    after = localize_calibrated(model, test.B, test.t, init=before.pose)
     pe0, _ = magrs.pose_errors(before.pose, test.pose)
-    pe1, _ = magrs.pose_errors(after["pose"], test.pose)
+    pe1, _ = magrs.pose_errors(after.pose, test.pose)
     # blind calibration cannot see a common shift of every sensor (it is a translation of every pose):
     # the error once the mean offset over the test set is removed shows the calibration modulo that gauge
-    shift = np.mean(after["pose"][:, :3] - test.pose[:, :3], axis=0)
-    pe1_gauge = np.linalg.norm(after["pose"][:, :3] - shift - test.pose[:, :3], axis=1)
-    crb = np.sqrt(np.trace(after["covariance"][:, :3, :3], axis1=1, axis2=2))
+    shift = np.mean(after.pose[:, :3] - test.pose[:, :3], axis=0)
+    pe1_gauge = np.linalg.norm(after.pose[:, :3] - shift - test.pose[:, :3], axis=1)
+    crb = after.position_std_mm
     return {
         "before": {"pos_mm": float(np.mean(pe0))},
         "after": {"pos_mm": float(np.mean(pe1)), "pos_mm_up_to_common_shift": float(np.mean(pe1_gauge))},

@@ -9,7 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
-from magrs.bench import run
+from magrs.evaluate.bench import run
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__)

@@ -34,12 +34,12 @@ from typing import Any
 import numpy as np
 
 import magrs
-from magrs import datasets as ds
+from magrs.physics import datasets as ds
 from magrs.diagnose import diagnose
-from magrs.effects import random_effects
-from magrs.pirnet_cli import DEMO_EFFECTS, DEMO_SEED, _build, _jsonable, evaluate, format_table
-from magrs.scenarios import OUTSIDE, _outside, apply_outside
-from magrs.train import TrainConfig, train_pirnet
+from magrs.physics.effects import random_effects
+from magrs.evaluate.pirnet_eval import DEMO_EFFECTS, DEMO_SEED, _build, _jsonable, evaluate, format_table
+from magrs.physics.scenarios import OUTSIDE, _outside, apply_outside
+from magrs.learn.train import TrainConfig, train_pirnet
 
 
 def make_data(seed: int, outside_kind: str, n_configs: int, repeats: int) -> tuple[Any, dict[str, Any], list[Any]]:

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import magrs
 from magrs import _core
-from magrs import datasets as ds
-from magrs.simulation import source_kwargs
+from magrs.physics import datasets as ds
+from magrs.physics.simulation import source_kwargs
 
 
 def field_rates(n_frames: int = 40000) -> dict[str, float]:

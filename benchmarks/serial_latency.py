@@ -21,7 +21,7 @@ import sys
 import numpy as np
 
 import magrs
-from magrs.serial import latency_stats, track
+from magrs.hardware.serial import latency_stats, track
 
 
 def main() -> int:

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 
 import magrs
-from magrs.bench import trajectory
+from magrs.evaluate.bench import trajectory
 
 
 def run(*args):

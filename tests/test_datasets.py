@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import magrs
-from magrs import datasets as ds
-from magrs import effects as fx
+from magrs.physics import datasets as ds
+from magrs.physics import effects as fx
 
 
 def run(*args):

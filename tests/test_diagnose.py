@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 import magrs
-from magrs import effects as fx
-from magrs.datasets import measured_like
-from magrs.diagnose import diagnose, localize_with_model
-from magrs.scenarios import make_scenario, param_errors, score
+from magrs.physics import effects as fx
+from magrs.physics.datasets import measured_like
+from magrs.diagnose import diagnose
+from magrs.solve.calibrated import localize_calibrated
+from magrs.physics.scenarios import make_scenario, param_errors, score
 
 
 def through_file(tmp_path, rec):
@@ -65,7 +66,7 @@ def test_parameters_of_chosen_effects_within_tolerance(tmp_path):
     # the calibrated model localises in the reference frame
     loc = rep["localization"]
     assert loc["before"]["pos_mm"] > 2.0 and loc["after"]["pos_mm"] < 0.3
-    assert d.model["reference_frame"] is True
+    assert d.model.reference_frame is True
 
 
 def test_an_effect_outside_the_catalogue_is_unexplained_not_forced(tmp_path):
@@ -147,10 +148,10 @@ def test_blind_mode_finds_a_moment_scale_the_poses_could_absorb(tmp_path):
     # the blind-calibrated model localises unseen frames near the Cramer-Rao bound; the nominal one does not
     test = m.test
     before = magrs.localize(test.B, rig)
-    after = localize_with_model(d.model, test.B, test.t, init=before.pose)
+    after = localize_calibrated(d.model, test.B, test.t, init=before.pose)
     e0 = magrs.pose_errors(before.pose, test.pose)[0].mean()
-    e1 = magrs.pose_errors(after["pose"], test.pose)[0].mean()
-    crb = np.sqrt(np.trace(after["covariance"][:, :3, :3], axis1=1, axis2=2)).mean()
+    e1 = magrs.pose_errors(after.pose, test.pose)[0].mean()
+    crb = after.position_std_mm.mean()
     assert e1 < 2.0 * crb < e0, (e0, e1, crb)
 
 
@@ -159,7 +160,7 @@ def test_blind_mode_on_a_trajectory_names_the_moment_scale_not_a_scaled_layout(t
     # displacements can fit it exactly; the one-parameter moment scale must be what is reported (on longer
     # trajectories the greedy search takes the displacements first and the simplification hands them back)
     rig = magrs.Rig.default()
-    from magrs.datasets import dynamic_recording, random_walk
+    from magrs.physics.datasets import dynamic_recording, random_walk
 
     truth = [fx.BackgroundField([20.0, -6.0, 33.0]), fx.MomentScale(0.95)]
     rec = dynamic_recording(rig, random_walk(rig, 400, 50.0, seed=2), 50.0, truth, seed=3)

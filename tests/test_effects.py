@@ -5,7 +5,7 @@ import pytest
 
 import magrs
 from conftest import random_poses
-from magrs import effects as fx
+from magrs.physics import effects as fx
 
 
 def test_every_catalogue_name_of_the_format_is_a_term():

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import magrs
-from magrs.emulator import CIRCLE_RADIUS_MM, Emulator, Faults, PtyPort
-from magrs.serial import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED, Acquisition, SerialReader
+from magrs.hardware.emulator import CIRCLE_RADIUS_MM, Emulator, Faults, PtyPort
+from magrs.hardware.serial import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED, Acquisition, SerialReader
 
 pytest.importorskip("serial")
 

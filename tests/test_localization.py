@@ -5,7 +5,7 @@ from hypothesis import strategies as st
 
 import magrs
 from conftest import random_poses
-from magrs.bench import scipy_localize, trajectory
+from magrs.evaluate.bench import scipy_localize, trajectory
 
 RIG = magrs.Rig.default()
 

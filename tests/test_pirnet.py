@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 import magrs
-from magrs import datasets as ds
-from magrs import effects as fx
-from magrs.train import split_by_config
+from magrs.physics import datasets as ds
+from magrs.physics import effects as fx
+from magrs.learn.train import split_by_config
 
 torch = pytest.importorskip("torch")
 
-from magrs.pirnet import (  # noqa: E402
+from magrs.learn.pirnet import (  # noqa: E402
     SHIFTS,
     Normalization,
     PIRNet,
@@ -22,7 +22,7 @@ from magrs.pirnet import (  # noqa: E402
     load_pirnet,
     localize_direct,
 )
-from magrs.train import TrainConfig, train_pirnet  # noqa: E402
+from magrs.learn.train import TrainConfig, train_pirnet  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -55,7 +55,7 @@ def test_non_grid_rig_and_missing_torch_are_clear_errors(monkeypatch):
     rig = magrs.Rig(sensor_positions=np.random.default_rng(0).normal(size=(6, 3)))
     with pytest.raises(magrs.MagrsError, match="grid_shape"):
         PIRNet(PIRNetConfig(), rig, Normalization())
-    from magrs import pirnet
+    from magrs.learn import pirnet
 
     monkeypatch.setitem(sys.modules, "torch", None)
     with pytest.raises(magrs.MagrsError, match=r"install magrs\[ml\]"):

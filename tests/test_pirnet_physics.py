@@ -8,15 +8,16 @@ import pytest
 
 import magrs
 from magrs import _core
-from magrs import datasets as ds
-from magrs import effects as fx
-from magrs.scenarios import apply_outside
+from magrs.physics import datasets as ds
+from magrs.physics import effects as fx
+from magrs.physics.scenarios import apply_outside
 
 torch = pytest.importorskip("torch")
 
 from magrs.cli import main  # noqa: E402
-from magrs.diagnose import diagnose, localize_with_model  # noqa: E402
-from magrs.pirnet import (  # noqa: E402
+from magrs.diagnose import diagnose
+from magrs.solve.calibrated import localize_calibrated  # noqa: E402
+from magrs.learn.pirnet import (  # noqa: E402
     SHIFTS,
     CalibratedBase,
     Normalization,
@@ -25,8 +26,8 @@ from magrs.pirnet import (  # noqa: E402
     load_pirnet,
     localize_direct,
 )
-from magrs.pirnet_cli import _build  # noqa: E402
-from magrs.train import TrainConfig, pairs_from_recording, train_pirnet  # noqa: E402
+from magrs.evaluate.pirnet_eval import _build  # noqa: E402
+from magrs.learn.train import TrainConfig, pairs_from_recording, train_pirnet  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -67,7 +68,7 @@ def test_zero_head_reproduces_the_calibrated_model_exactly(world):
     rig = m.recording.rig
     net = PIRNet(SMALL, rig, Normalization.for_rig(rig, 100.0, 5.0), base=diag.model)  # head starts at zero
     p, t = _poses(12, 3, rig), np.linspace(0.0, 5.0, 12)
-    want = _core.simulate_model(json.dumps(diag.model["spec"]), p, t)
+    want = _core.simulate_model(json.dumps(diag.model.spec), p, t)
     np.testing.assert_array_equal(net.corrected_field(p, t), want)
     np.testing.assert_array_equal(net.base_field(p, t), want)
     assert net.base_name == "calibrated" and not net.subtracts_background
@@ -116,7 +117,7 @@ def test_training_on_the_residual_beats_physics_only(world):
 def test_pretraining_on_the_calibrated_model_runs_first(world):
     """The default: pretrain on readings simulated from the calibrated model
     (ΔB ≈ 0 there), then fine-tune; that set is the calibrated field plus noise."""
-    from magrs.train import calibrated_simulated_set
+    from magrs.learn.train import calibrated_simulated_set
 
     m, diag, _, _ = world
     base = CalibratedBase(diag.model, m.recording.rig)
@@ -132,9 +133,9 @@ def test_pretraining_on_the_calibrated_model_runs_first(world):
 
 def test_direct_variant_beats_the_calibrated_lm(world):
     m, diag, model, _ = world
-    cal = localize_with_model(diag.model, m.test.B, m.test.t)
-    d = localize_direct(model, m.test.B, cal["pose"], t=m.test.t)
-    pe0, _ = magrs.pose_errors(cal["pose"], m.test.pose)
+    cal = localize_calibrated(diag.model, m.test.B, m.test.t)
+    d = localize_direct(model, m.test.B, cal.pose, t=m.test.t)
+    pe0, _ = magrs.pose_errors(cal.pose, m.test.pose)
     pe1, _ = magrs.pose_errors(d["pose"], m.test.pose)
     assert np.all(np.isfinite(d["pose"])) and pe1.mean() < 0.8 * pe0.mean(), (pe1.mean(), pe0.mean())
     assert np.all(d["position_std_mm"] > 0) and np.all(d["residual_uT"] < 50.0)
@@ -144,9 +145,9 @@ def test_round_trip_keeps_the_base_and_old_files_load(world, tmp_path):
     _m, diag, model, _ = world
     model.save(tmp_path / "p.pt")
     raw = torch.load(str(tmp_path / "p.pt"), weights_only=True)
-    assert raw["version"] == 2 and json.loads(raw["base_model"])["spec"] == diag.model["spec"]
+    assert raw["version"] == 2 and json.loads(raw["base_model"])["spec"] == diag.model.spec
     back = load_pirnet(tmp_path / "p.pt")
-    assert back.base is not None and back.base.doc["spec"] == diag.model["spec"]
+    assert back.base is not None and back.base.doc["spec"] == diag.model.spec
     p, t = _poses(9, 5, model.rig), np.arange(9.0)
     np.testing.assert_array_equal(back.corrected_field(p, t), model.corrected_field(p, t))
     # a dipole-base model is written as version 1, without a base: what older magrs wrote and reads
@@ -180,7 +181,7 @@ def test_evaluate_and_localize_commands_with_physics_plus_pirnet(world, tmp_path
     plut = _build(model, 40.0, 24, False)
     assert plut.base_model is not None and "calibrated" in plut.model
     plut.save(tmp_path / "lut_phys.npz")
-    from magrs.lut import build_lut
+    from magrs.solve.lut import build_lut
 
     dlut = build_lut(lambda p: magrs.simulate(rig, p), rig, step_mm=40.0, n_orientations=24)
     dlut.background_uT = np.nanmean(m.recording.background, axis=0)

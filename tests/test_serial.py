@@ -23,8 +23,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import magrs
-from magrs.emulator import Emulator, Faults
-from magrs.serial import (
+from magrs.hardware.emulator import Emulator, Faults
+from magrs.hardware.serial import (
     STATUS_OVERFLOW,
     STATUS_READY,
     STATUS_SKIPPED,
@@ -207,18 +207,18 @@ def test_emulator_fault_kinds_map_to_one_counter_exhaustively(n):
     enc = cobs_encode(payload)
     k = 1 + len(payload) // 254
     for j in range(5, len(enc) - k + 1):
-        with pytest.raises(magrs.serial.PacketError) as e:
+        with pytest.raises(magrs.hardware.serial.PacketError) as e:
             decode_packet(enc[:j] + enc[j + k :])
         assert e.value.kind == "framing"
     for m in range(1, len(payload) + 1):
-        with pytest.raises(magrs.serial.PacketError) as e:
+        with pytest.raises(magrs.hardware.serial.PacketError) as e:
             decode_packet(enc[:m])
         assert e.value.kind == "framing"
     for i in range(4, len(payload)):
         for bit in (0, 3, 7):
             buf = bytearray(payload)
             buf[i] ^= 1 << bit
-            with pytest.raises(magrs.serial.PacketError) as e:
+            with pytest.raises(magrs.hardware.serial.PacketError) as e:
                 decode_packet(cobs_encode(bytes(buf)))
             assert e.value.kind == "crc"
 
@@ -551,11 +551,11 @@ def test_track_in_process_gives_live_poses(tmp_path):
 
 def test_track_rejects_unknown_models_and_pirnet():
     with pytest.raises(magrs.MagrsError, match="unknown model"):
-        magrs.serial.Tracker(magrs.Rig.default(), model="nope")
+        magrs.hardware.serial.Tracker(magrs.Rig.default(), model="nope")
 
 
 def test_clear_error_for_a_missing_port(tmp_path):
-    with pytest.raises(magrs.serial.SerialPortError, match="cannot open"):
+    with pytest.raises(magrs.hardware.serial.SerialPortError, match="cannot open"):
         SerialReader(str(tmp_path / "no-such-tty"))
 
 
@@ -691,7 +691,7 @@ def test_track_with_a_calibrated_model_from_diagnose(tmp_path):
     """An exact-ring rig tracked through the pseudo-terminal with the model.json
     that magrs diagnose calibrated (finite magnet size): closer to the truth
     than the dipole."""
-    from magrs.datasets import measured_like
+    from magrs.physics.datasets import measured_like
     from magrs.diagnose import diagnose
 
     rig = magrs.Rig.default()
@@ -708,7 +708,7 @@ def test_track_with_a_calibrated_model_from_diagnose(tmp_path):
 def test_track_with_the_lookup_table(tmp_path):
     """The paper's table compensation applied live: a table built from the exact
     ring corrects the dipole estimates of the emulator's exact-ring readings."""
-    from magrs.lut import build_lut
+    from magrs.solve.lut import build_lut
 
     rig = magrs.Rig.default()
     lut = build_lut(lambda p: magrs.simulate(rig, p, model="exact"), rig, n_orientations=60)
@@ -749,7 +749,7 @@ def test_sustained_200hz_tracking_loses_no_frames():
     c = res.counters
     assert res.frames == n
     assert (c.lost_frames, c.crc_failures, c.framing_errors, c.sequence_gaps) == (0, 0, 0, 0)
-    lat = magrs.serial.latency_stats(res.latency_us)
+    lat = magrs.hardware.serial.latency_stats(res.latency_us)
     print(
         f"\nsustained 200 Hz x {n} frames: latency us mean {lat['mean']:.0f} p50 {lat['p50']:.0f} "
         f"p99 {lat['p99']:.0f} max {lat['max']:.0f}; lost {c.lost_frames}"

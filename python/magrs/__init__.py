@@ -14,7 +14,12 @@ the north pole. Every bad-input error is a :class:`MagrsError` (a ``ValueError``
 
 from __future__ import annotations
 
-from . import datasets, diagnose, effects
+import sys
+
+
+from . import diagnose
+from .physics import datasets, effects, scenarios
+
 from ._core import __version__
 from .errors import FormatError, MagrsError
 from .io import (
@@ -26,9 +31,9 @@ from .io import (
     write_poses,
     write_recording,
 )
-from .localization import TERMINATIONS, Localization, localize, pose_errors
+from .solve.localization import TERMINATIONS, Localization, localize, pose_errors
 from .rig import Magnet, Rig, SensorModel, Workspace
-from .simulation import MODELS, simulate
+from .physics.simulation import MODELS, simulate
 
 __all__ = [
     "MODELS",
@@ -55,3 +60,7 @@ __all__ = [
     "write_poses",
     "write_recording",
 ]
+
+# The documented module paths of earlier releases keep working (`import magrs.effects`).
+for _name, _mod in (("effects", effects), ("datasets", datasets), ("scenarios", scenarios)):
+    sys.modules.setdefault(f"magrs.{_name}", _mod)

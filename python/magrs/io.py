@@ -71,6 +71,13 @@ class Recording:
         """(T, N, 3) bool: readings at or beyond ±range_uT."""
         return np.abs(np.nan_to_num(self.B, nan=0.0)) >= self.rig.sensor.range_uT
 
+    def background_mean_uT(self) -> Optional[np.ndarray]:
+        """Mean magnet-removed reading (N, 3) uT of ``/background/B``, or None (absent or not finite)."""
+        if self.background is None or len(self.background) == 0:
+            return None
+        bg = np.nanmean(self.background, axis=0)
+        return None if not np.all(np.isfinite(bg)) else bg
+
     def __post_init__(self) -> None:
         _check_frames(self.rig.n_sensors, self.t, self.B, self.pose, self.config, self.background, "recording")
         if self.source not in ("simulated", "measured"):

@@ -16,13 +16,14 @@ from typing import Optional
 
 import numpy as np
 
-from .errors import MagrsError
-from .io import read_recording, write_poses
-from .localization import localize, pose_errors
-from .pirnet_cli import add_pirnet_commands, localize_with_pirnet
-from .rig import Rig
-from .serial_cli import add_serial_commands
-from .simulation import MODELS
+from ..errors import MagrsError
+from ..io import read_recording, write_poses
+from ..solve.localization import localize, pose_errors
+from ..evaluate.pirnet_eval import add_pirnet_commands
+from ..pipeline import Tracker
+from ..rig import Rig
+from .hardware import add_serial_commands
+from ..physics.simulation import MODELS
 
 
 def report_against_reference(reference: Optional[np.ndarray], poses: np.ndarray) -> None:
@@ -44,109 +45,69 @@ def _progress(total: int, desc: str):  # type: ignore[no-untyped-def]
     return tqdm(total=total, desc=desc, unit="frame", disable=None, file=sys.stderr, leave=False)
 
 
+_FLAGS = {"model": "--model", "pirnet": "--pirnet", "lut": "--lut", "source": "--model",
+          "fit_background": "--fit-background", "fit_strength": "--fit-strength", "init": "--init"}  # fmt: skip
+
+
+def flag_errors(err: MagrsError) -> MagrsError:
+    """A pipeline error worded with the command-line flag instead of the keyword."""
+    msg = str(err)
+    head, sep, rest = msg.partition(":")
+    return MagrsError(f"{_FLAGS[head]}{sep}{rest}") if head in _FLAGS else err
+
+
+def build_tracker(rig: Rig, args: argparse.Namespace) -> Tracker:
+    """The :class:`magrs.Tracker` that ``--model/--pirnet/--lut/--fit-*`` describe."""
+    name = str(args.model)
+    if name not in MODELS and not (name.endswith(".json") or Path(name).exists()):
+        raise MagrsError(f"--model: unknown model {name!r} (available: {', '.join(MODELS)} or a model.json)")
+    try:
+        return Tracker(
+            rig,
+            source=name if name in MODELS else "dipole",
+            model=None if name in MODELS else name,
+            pirnet=getattr(args, "pirnet", None),
+            lut=getattr(args, "lut", None),
+            fit_background=bool(getattr(args, "fit_background", False)),
+            fit_strength=bool(getattr(args, "fit_strength", False)),
+            threads=getattr(args, "threads", None),
+        )
+    except MagrsError as e:
+        raise flag_errors(e) from None
+
+
 def cmd_localize(args: argparse.Namespace) -> int:
-    if getattr(args, "pirnet", None) or getattr(args, "lut", None):  # PIRNet / lookup table: pirnet_cli.py
-        return localize_with_pirnet(args)
-    if args.model not in MODELS:
-        if args.model.endswith(".json") or Path(args.model).exists():
-            return _localize_calibrated(args)
-        raise MagrsError(f"--model: unknown model {args.model!r} (available: {', '.join(MODELS)} or a model.json)")
     rec = read_recording(args.recording)
     rig = Rig.load(args.rig) if args.rig else rec.rig
     if rig.n_sensors != rec.rig.n_sensors:
         raise MagrsError(f"--rig: {rig.n_sensors} sensors but the recording has {rec.rig.n_sensors}")
-    t_total = rec.n_frames
-    chunk = max(1, int(args.chunk))
-    poses = np.full((t_total, 6), np.nan)
-    resid = np.full(t_total, np.nan)
-    conv = np.zeros(t_total, dtype=bool)
-    cov = np.full((t_total, 6, 6), np.nan)
-    prev: Optional[np.ndarray] = None
+    tracker = build_tracker(rig, args)
+    bg = None if tracker.raw_readings else rec.background_mean_uT()
     t0 = time.perf_counter()
-    skipped = 0
-    with _progress(t_total, "localize") as bar:
-        for s in range(0, t_total, chunk):
-            e = min(t_total, s + chunk)
-            b = rec.B[s:e]
-            # frames with too few readings get NaN rows, never abort the file
-            enough = (
-                np.sum(np.isfinite(b) & (np.abs(np.nan_to_num(b)) < rig.sensor.range_uT), axis=(1, 2))
-                >= 5 + 3 * args.fit_background + args.fit_strength
-            )
-            idx = np.flatnonzero(enough)
-            skipped += int((~enough).sum())
-            if idx.size:
-                res = localize(
-                    b[idx],
-                    rig,
-                    init=prev if args.track else None,
-                    track=args.track,
-                    model=args.model,
-                    fit_strength=args.fit_strength,
-                    fit_background=args.fit_background,
-                    threads=args.threads,
-                )
-                poses[s + idx] = res.pose
-                resid[s + idx] = res.residual_uT
-                conv[s + idx] = res.converged
-                cov[s + idx] = res.covariance
-                prev = res.pose[-1]
-            bar.update(e - s)
+    with _progress(rec.n_frames, "localize") as bar:
+        try:
+            res = tracker.localize(rec.B, rec.t if tracker.model is not None else None, track=args.track,
+                                   background_uT=bg, chunk=args.chunk, progress=bar.update)  # fmt: skip
+        except MagrsError as e:
+            raise flag_errors(e) from None
     dt = time.perf_counter() - t0
-    model = args.model + (" +background" if args.fit_background else "") + (" +strength" if args.fit_strength else "")
-    write_poses(args.out, poses, resid, conv, covariance=cov, model=model)
-    print(f"{args.recording}: {t_total} frames, {conv.sum()} converged, {skipped} without enough readings")
-    print(
-        f"  median residual {np.nanmedian(resid):.3f} uT, {dt / max(t_total, 1) * 1e6:.1f} us/frame "
-        f"({'tracking' if args.track else 'multi-start'})"
-    )
-    report_against_reference(rec.pose, poses)
-    print(f"  wrote {args.out}")
-    return 0
-
-
-def _localize_calibrated(args: argparse.Namespace) -> int:
-    """``magrs localize REC.h5 --model DIR/model.json``: the calibrated forward model of ``magrs diagnose``."""
-    from .diagnose import load_model, localize_with_model
-
-    doc = load_model(args.model)
-    rec = read_recording(args.recording)
-    n = len(doc["spec"]["sensor_positions_mm"])
-    if n != rec.rig.n_sensors:
-        raise MagrsError(f"--model: {n} sensors but the recording has {rec.rig.n_sensors}")
-    t0 = time.perf_counter()
-    t_total = rec.n_frames
-    poses = np.full((t_total, 6), np.nan)
-    resid = np.full(t_total, np.nan)
-    conv = np.zeros(t_total, dtype=bool)
-    cov = np.full((t_total, 6, 6), np.nan)
-    chunk = max(1, int(args.chunk))
-    with _progress(t_total, "localize") as bar:
-        for s in range(0, t_total, chunk):
-            e = min(t_total, s + chunk)
-            out = localize_with_model(doc, rec.B[s:e], rec.t[s:e])
-            poses[s:e], resid[s:e], conv[s:e], cov[s:e] = (
-                out["pose"],
-                out["residual_uT"],
-                out["converged"],
-                out["covariance"],
-            )
-            bar.update(e - s)
-    dt = time.perf_counter() - t0
-    frame = "reference frame" if doc.get("reference_frame") else "array frame"
-    names = ", ".join(e["name"] for e in doc["spec"]["effects"]) or "nominal"
-    write_poses(args.out, poses, resid, conv, covariance=cov, model=f"calibrated ({names}); poses in the {frame}")
-    print(
-        f"{args.recording}: {t_total} frames with the calibrated model ({names}), {conv.sum()} converged, "
-        f"{dt / max(t_total, 1) * 1e6:.0f} us/frame; poses in the {frame}"
-    )
-    report_against_reference(rec.pose, poses)
+    write_poses(args.out, res.pose, res.residual_uT, res.converged, covariance=res.covariance, model=tracker.label)
+    n, solved = rec.n_frames, int(np.isfinite(res.pose[:, 0]).sum())
+    readings = "raw readings" if tracker.raw_readings else "background: " + (
+        "recording's block" if bg is not None else "stored with the model" if tracker.stored_background() is not None
+        else "none")  # fmt: skip
+    print(f"{args.recording}: {n} frames ({tracker.label}; {readings}; poses in the {tracker.frame} frame)")
+    print(f"  {int(res.converged.sum())} converged, {n - solved} without a solution", end="")
+    print(f", {tracker.outside_table} outside the table" if tracker.correction == "lut" else "")
+    print(f"  median residual {np.nanmedian(res.residual_uT) if solved else float('nan'):.3f} uT, "
+          f"{dt / max(n, 1) * 1e6:.1f} us/frame ({'tracking' if args.track else 'multi-start'})")  # fmt: skip
+    report_against_reference(rec.pose, res.pose)
     print(f"  wrote {args.out}")
     return 0
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    from .diagnose import diagnose
+    from ..diagnose.core import diagnose
 
     rec = read_recording(args.recording)
     rig = Rig.load(args.rig) if args.rig else None
@@ -188,7 +149,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from .bench import run
+    from ..evaluate.bench import run
 
     fig = run(n_frames=args.frames, scipy_frames=args.scipy_frames, seed=args.seed)
     if args.json:
@@ -210,9 +171,9 @@ def cmd_rig(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from . import datasets as ds
-    from .effects import random_effects
-    from .io import write_recording
+    from ..physics import datasets as ds
+    from ..physics.effects import random_effects
+    from ..io import write_recording
 
     rig = Rig.load(args.rig) if args.rig else Rig.default()
     t0 = time.perf_counter()
@@ -276,8 +237,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_import_csv(args: argparse.Namespace) -> int:
-    from .datasets import import_csv
-    from .io import write_recording
+    from ..physics.datasets import import_csv
+    from ..io import write_recording
 
     rig = Rig.load(args.rig) if args.rig else Rig.default()
     rec = import_csv(args.csv, rig, units=args.units, counts=args.counts)
@@ -317,7 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--json", help="also write the figures as JSON")
     be.set_defaults(func=cmd_bench)
 
-    from .datasets import CSV_DOC
+    from ..physics.datasets import CSV_DOC
 
     si = sub.add_parser(
         "simulate",
@@ -400,5 +361,5 @@ def main(argv: Optional[list[str]] = None) -> int:
         return 130
 
 
-if __name__ == "__main__":  # pragma: no cover
+if __name__ == "__main__":  # pragma: no cover  (python -m magrs.cli runs cli/__main__.py)
     sys.exit(main())

@@ -43,11 +43,11 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .errors import MagrsError
-from .io import Recording
+from ..errors import MagrsError
+from ..io import Recording
 from .pirnet import CalibratedBase, Normalization, PIRNet, PIRNetConfig, divergence, grid_of, require_torch
-from .rig import Rig
-from .simulation import simulate
+from ..rig import Rig
+from ..physics.simulation import simulate
 
 DIV_LENGTH_MM = 10.0
 """Length that makes the divergence dimensionless in the loss (mm)."""
@@ -143,10 +143,7 @@ class History:
 
 def background_of(rec: Recording) -> Optional[np.ndarray]:
     """Mean magnet-removed reading (N, 3) uT of a recording, or None."""
-    if rec.background is None or len(rec.background) == 0:
-        return None
-    bg = np.nanmean(rec.background, axis=0)
-    return None if not np.all(np.isfinite(bg)) else bg
+    return rec.background_mean_uT()
 
 
 def pairs_from_recording(
@@ -392,7 +389,7 @@ def train_pirnet(
     cb = None if base is None else CalibratedBase(base, rig)
     pretrain = cb is None or cfg.pretrain_calibrated
     if sim is None and pretrain:
-        from .datasets import paper_grid, paper_simulated_set
+        from ..physics.datasets import paper_grid, paper_simulated_set
 
         if cb is None:
             sim = paper_simulated_set(rig, seed=cfg.seed)

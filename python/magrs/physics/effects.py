@@ -28,8 +28,8 @@ from typing import Any, ClassVar, Optional, Union
 
 import numpy as np
 
-from .errors import MagrsError
-from .rig import Rig
+from ..errors import MagrsError
+from ..rig import Rig
 
 Seed = Union[int, np.random.Generator, None]
 ArrayLike = Union[Sequence[Any], np.ndarray]
@@ -363,7 +363,7 @@ def model_spec(rig: Rig, model: str = "dipole", effects: Sequence[Effect] = ()) 
 
 def model_json(rig: Rig, model: str = "dipole", effects: Sequence[Effect] = ()) -> str:
     """:func:`model_spec` as a JSON string, validated by the core."""
-    from . import _core
+    from .. import _core
 
     s = json.dumps(model_spec(rig, model, effects))
     _core.check_model(s)

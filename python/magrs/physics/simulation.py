@@ -7,10 +7,10 @@ from typing import Any, Optional, Union
 
 import numpy as np
 
-from . import _core
-from ._validate import poses_array
-from .errors import MagrsError
-from .rig import Rig
+from .. import _core
+from .._validate import poses_array
+from ..errors import MagrsError
+from ..rig import Rig
 
 MODELS = ("dipole", "octupole", "exact")
 """Source models available to :func:`simulate` and :func:`magrs.localize`:

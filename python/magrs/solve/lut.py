@@ -39,11 +39,11 @@ from typing import Any, Optional, Union
 
 import numpy as np
 
-from . import _core
-from .datasets import fibonacci_sphere
-from .errors import MagrsError
+from .. import _core
+from ..physics.datasets import fibonacci_sphere
+from ..errors import MagrsError
 from .localization import localize
-from .rig import Rig
+from ..rig import Rig
 
 LUT_FORMAT = "magrs-lut"
 LUT_VERSION = 1

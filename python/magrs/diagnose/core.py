@@ -61,11 +61,13 @@ from typing import Any, Callable, Optional, Union
 
 import numpy as np
 
-from . import _core
-from .errors import MagrsError
-from .io import Recording
-from .localization import localize, pose_errors
-from .rig import Rig
+from .. import _core
+from ..errors import MagrsError
+from ..io import Recording
+from ..physics.model import CalibratedModel
+from ..solve.calibrated import localize_calibrated
+from ..solve.localization import localize, pose_errors
+from ..rig import Rig
 
 PathLike = Union[str, Path]
 
@@ -189,7 +191,7 @@ def candidates(rig: Rig, *, reference: bool, dynamic: bool, time_span_s: float) 
 
 def _rotation(rv_deg: Any) -> np.ndarray:
     """Rotation matrix of a rotation vector in degrees."""
-    from .effects import _rotation as rotation_rad
+    from ..physics.effects import _rotation as rotation_rad
 
     return rotation_rad(np.radians(np.asarray(rv_deg, dtype=float)))
 
@@ -366,7 +368,7 @@ class _Model:
         self.free_poses = False
 
     def spec(self, effects: Optional[list[_Effect]] = None) -> dict[str, Any]:
-        from .effects import model_spec
+        from ..physics.effects import model_spec
 
         d = model_spec(self.rig, self.nominal, [])
         d["effects"] = [
@@ -617,7 +619,7 @@ class Diagnosis:
     localization: Optional[dict[str, Any]]
     locate: dict[str, Any]
     rejected: list[dict[str, Any]]
-    model: dict[str, Any]
+    model: CalibratedModel
     mode: str
     noise_source: str
     figures: dict[str, Any] = field(default_factory=dict, repr=False)
@@ -652,7 +654,7 @@ class Diagnosis:
         out.mkdir(parents=True, exist_ok=True)
         paths = {"report": out / "report.json", "model": out / "model.json", "html": out / "report.html"}
         paths["report"].write_text(json.dumps(_jsonable(self.to_json()), indent=2))
-        paths["model"].write_text(json.dumps(_jsonable(self.model), indent=2))
+        self.model.save(paths["model"])
         from .report import html_report
 
         paths["html"].write_text(html_report(self))
@@ -1103,17 +1105,15 @@ def diagnose(
         for e in accepted
         if e.name == "faulty_sensor" and e.params.get("kind") == "swap"
     ]
-    model_doc = {
-        "format": "magrs-model",
-        "version": 1,
-        "nominal": nominal,
-        "rig": rig.to_dict(),
-        "spec": spec,
-        "reference_frame": any(e.name in ("array_pose", "marker_offset") for e in accepted),
-        "noise_uT": data.sigma.tolist(),
-        "masked_axes": mask,
-        "clip_uT": data.clip_uT,
-    }
+    model_doc = CalibratedModel(
+        rig=rig,
+        spec=spec,  # type: ignore[arg-type]
+        noise_uT=data.sigma,
+        masked_axes=tuple((int(i), int(a)) for i, a in mask),
+        clip_uT=data.clip_uT,
+        reference_frame=any(e.name in ("array_pose", "marker_offset") for e in accepted),
+        nominal=nominal,
+    )
     localization = None
     if n_hold:
         say("held-out localisation before and after")
@@ -1217,7 +1217,7 @@ def _heldout_localization(
     nominal: str,
     data: _Data,
     hold: np.ndarray,
-    model_doc: dict[str, Any],
+    model_doc: CalibratedModel,
     per_config: int = 3,
 ) -> dict[str, Any]:
     frames = np.flatnonzero(np.isin(data.group_of_frame, hold))
@@ -1231,9 +1231,9 @@ def _heldout_localization(
     truth = rec.pose[pick]
     res_b = localize(b, rig, model=nominal)
     pe0, oe0 = pose_errors(res_b.pose, truth)
-    res_a = localize_with_model(model_doc, b, rec.t[pick], init=res_b.pose)
-    pe1, oe1 = pose_errors(res_a["pose"], truth)
-    crb = np.sqrt(np.trace(res_a["covariance"][:, :3, :3], axis1=1, axis2=2))
+    res_a = localize_calibrated(model_doc, b, rec.t[pick], init=res_b.pose)
+    pe1, oe1 = pose_errors(res_a.pose, truth)
+    crb = res_a.position_std_mm
     return {
         "before": {"pos_mm": float(np.mean(pe0)), "ori_deg": float(np.mean(oe0))},
         "after": {"pos_mm": float(np.mean(pe1)), "ori_deg": float(np.mean(oe1))},
@@ -1241,52 +1241,3 @@ def _heldout_localization(
         "n_frames": len(pick),
         "n_configs": len(hold),
     }
-
-
-def load_model(path: PathLike) -> dict[str, Any]:
-    """Read a calibrated model (``model.json`` of :meth:`Diagnosis.write`)."""
-    try:
-        d = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise MagrsError(f"{path}: cannot read the model ({e})") from None
-    if d.get("format") != "magrs-model" or d.get("version") != 1:
-        raise MagrsError(f"{path}: not a magrs model file (format magrs-model, version 1)")
-    _core.check_model(json.dumps(d["spec"]))
-    return dict(d)
-
-
-def localize_with_model(
-    model_doc: dict[str, Any],
-    readings: np.ndarray,
-    t: np.ndarray,
-    *,
-    init: Optional[np.ndarray] = None,
-    init_in_array_frame: bool = True,
-) -> dict[str, np.ndarray]:
-    """Localise frames with a calibrated model; poses come back in the
-    reference frame when the model knows it (array pose, marker offset).
-    Masked (faulty) axes and clipped readings are left out."""
-    rig = Rig.from_dict(model_doc["rig"])
-    b = np.ascontiguousarray(readings, dtype=np.float64)
-    if b.ndim == 2:
-        b = b[None]
-    sigma = np.asarray(model_doc.get("noise_uT", rig.sensor.noise_uT), dtype=float)
-    w = np.broadcast_to(1.0 / sigma, b.shape).copy()
-    for i, a in model_doc.get("masked_axes", []):
-        w[:, i, a] = 0.0
-    clip = model_doc.get("clip_uT")
-    if clip:
-        w[np.abs(np.nan_to_num(b)) >= clip - rig.sensor.lsb_uT * 0.51] = 0.0
-    w[~np.isfinite(b)] = 0.0
-    if init is None:
-        init = localize(
-            np.where(w > 0, b, np.nan), rig, model=model_doc.get("nominal", "dipole"), fit_background=True
-        ).pose
-    return _core.localize_model(
-        json.dumps(model_doc["spec"]),
-        np.nan_to_num(b),
-        w,
-        np.asarray(init, dtype=float),
-        np.ascontiguousarray(t, dtype=np.float64).reshape(-1),
-        init_in_array_frame=init_in_array_frame,
-    )

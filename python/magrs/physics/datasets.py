@@ -32,9 +32,9 @@ from typing import Any, Optional, Union
 import numpy as np
 
 from . import effects as fx
-from .errors import MagrsError
-from .io import Recording, RecordingWriter
-from .rig import Rig
+from ..errors import MagrsError
+from ..io import Recording, RecordingWriter
+from ..rig import Rig
 from .simulation import simulate
 
 PathLike = Union[str, Path]

@@ -35,11 +35,11 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from .errors import MagrsError
-from .io import Recording, read_recording, write_poses, write_recording
-from .localization import localize, pose_errors
-from .lut import LookupTable, build_lut
-from .rig import Rig
+from ..errors import MagrsError
+from ..io import Recording, read_recording, write_poses, write_recording
+from ..solve.localization import localize, pose_errors
+from ..solve.lut import LookupTable, build_lut
+from ..rig import Rig
 
 Log = Callable[[str], None]
 
@@ -56,7 +56,7 @@ def _err(msg: str) -> None:
 def subtract_background(rec: Recording, *fallbacks: Optional[np.ndarray]) -> tuple[np.ndarray, str]:
     """Readings minus the recording's mean background block, else the first
     available fallback; and a word on which was used."""
-    from .train import background_of
+    from ..learn.train import background_of
 
     bg = background_of(rec)
     if bg is not None:
@@ -69,35 +69,12 @@ def subtract_background(rec: Recording, *fallbacks: Optional[np.ndarray]) -> tup
     return rec.B.copy(), "none"
 
 
-def physics_of(
-    physics: Optional[dict[str, Any]], pirnet: Any, lut: Optional[LookupTable], rig: Rig
-) -> Optional[dict[str, Any]]:
-    """The calibrated model (``model.json`` document) shared by ``physics``,
-    a calibrated-base PIRNet and a physics table, checked against each other
-    and against ``rig``; None when none of them has one."""
-    from .pirnet import CalibratedBase
+def physics_of(physics: Any, pirnet: Any, lut: Optional[LookupTable], rig: Rig) -> Any:
+    """The calibrated model shared by ``physics``, a calibrated-base PIRNet and
+    a physics table, checked against each other and ``rig`` (the pipeline's check)."""
+    from ..pipeline import Tracker
 
-    docs: list[tuple[str, dict[str, Any]]] = []
-    if physics is not None:
-        docs.append(("the calibrated model", physics))
-    if pirnet is not None and getattr(pirnet, "base", None) is not None:
-        docs.append(("the physics + PIRNet model's base", pirnet.base.doc))
-    if lut is not None and lut.base_model is not None:
-        docs.append(("the physics lookup table's base", json.loads(lut.base_model)))
-    if not docs:
-        return None
-    for name, d in docs:
-        try:
-            CalibratedBase(d, rig)
-        except MagrsError as e:
-            raise MagrsError(f"{name}: {e}") from None
-    ref_name, ref = docs[0]
-    for name, d in docs[1:]:
-        if json.dumps(d["spec"], sort_keys=True) != json.dumps(ref["spec"], sort_keys=True):
-            raise MagrsError(
-                f"{name} differs from {ref_name}: they were made from different calibrated models (model.json)"
-            )
-    return ref
+    return Tracker(rig, model=physics, pirnet=pirnet, lut=lut).model
 
 
 def _known(rec: Recording) -> np.ndarray:
@@ -192,7 +169,7 @@ def evaluate(
     pe_d = oe_d = None
     direct: Optional[dict[str, np.ndarray]] = None
     if model is not None:
-        from .pirnet import localize_direct
+        from ..learn.pirnet import localize_direct
 
         t0 = time.perf_counter()
         direct = localize_direct(model, b, base.pose)
@@ -237,21 +214,21 @@ def _physics_rows(
 ) -> list[dict[str, Any]]:
     """The calibrated-physics rows of Table I, on the raw readings (the calibrated
     model holds the background): physics only, physics + PIRNet (direct, LUT)."""
-    from .diagnose import localize_with_model
+    from ..solve.calibrated import localize_calibrated
 
     raw, tt, n = test.B[ok], test.t[ok], int(ok.sum())
     rows = []
     t0 = time.perf_counter()
-    cal = localize_with_model(physics, raw, tt, init=start)
+    cal = localize_calibrated(physics, raw, tt, init=start)
     t_cal = time.perf_counter() - t0
-    pe_c, oe_c = pose_errors(cal["pose"], truth)
-    crb_c = np.sqrt(np.trace(cal["covariance"][:, :3, :3], axis1=1, axis2=2))
+    pe_c, oe_c = pose_errors(cal.pose, truth)
+    crb_c = cal.position_std_mm
     rows.append(_row("Calibrated physics (diagnose)", pe_c, oe_c, t_base + t_cal, n, crb_c, "physics"))
     if physics_pirnet is not None:
-        from .pirnet import localize_direct
+        from ..learn.pirnet import localize_direct
 
         t0 = time.perf_counter()
-        d = localize_direct(physics_pirnet, raw, cal["pose"], t=tt)
+        d = localize_direct(physics_pirnet, raw, cal.pose, t=tt)
         t_pd = time.perf_counter() - t0
         pe, oe = pose_errors(d["pose"], truth)
         rows.append(
@@ -259,7 +236,7 @@ def _physics_rows(
         )
     if physics_lut is not None:
         t0 = time.perf_counter()
-        corr, outside = physics_lut.apply(cal["pose"], threads=1)
+        corr, outside = physics_lut.apply(cal.pose, threads=1)
         t_pl = time.perf_counter() - t0
         pe, oe = pose_errors(corr, truth)
         rows.append(_row("Physics + PIRNet + LUT", pe, oe, t_base + t_cal + t_pl, n, crb_c, "physics+pirnet"))
@@ -309,7 +286,7 @@ def _dynamic(
         out[f"{name}_ori_mean_deg"], out[f"{name}_ori_max_deg"] = float(np.nanmean(oe)), float(np.nanmax(oe))
         out[f"{name}_pos_err"], out[f"{name}_ori_err"] = pe, oe
     if model is not None:
-        from .pirnet import localize_direct
+        from ..learn.pirnet import localize_direct
 
         d = localize_direct(model, b, tr.pose)["pose"]
         pe, oe = pose_errors(d, truth)
@@ -525,15 +502,15 @@ def _sim_from_file(path: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train import TrainConfig, train_pirnet
+    from ..learn.train import TrainConfig, train_pirnet
 
     rec = read_recording(args.real)
     sim = _sim_from_file(args.sim) if args.sim else None
     base = None
     if args.model:
-        from .diagnose import load_model
+        from ..physics.model import CalibratedModel
 
-        base = load_model(args.model)
+        base = CalibratedModel.load(args.model)
         physics_of(base, None, None, rec.rig)  # a model.json of another rig: a clear error now
     elif args.no_pretrain:
         raise MagrsError("--no-pretrain: only with --model DIR/model.json (the calibrated base)")
@@ -588,7 +565,7 @@ def _build(model: Any, step_mm: float, n_orientations: int, progress: bool) -> L
 
 
 def cmd_build_lut(args: argparse.Namespace) -> int:
-    from .pirnet import load_pirnet
+    from ..learn.pirnet import load_pirnet
 
     model = load_pirnet(args.pirnet)
     t0 = time.perf_counter()
@@ -602,100 +579,12 @@ def cmd_build_lut(args: argparse.Namespace) -> int:
     return 0
 
 
-def localize_with_pirnet(args: argparse.Namespace) -> int:
-    """``magrs localize REC --pirnet MODEL --lut LUT``: dipole LM + table
-    (with ``--lut``), or LM on the PIRNet model (``--pirnet`` alone). A
-    physics + PIRNet model or table (calibrated base) works on the raw
-    readings: the calibrated-model LM, then its table or LM on calibrated + ΔB."""
-    rec = read_recording(args.recording)
-    rig = rec.rig
-    model = None
-    if args.pirnet:
-        from .pirnet import load_pirnet
-
-        model = load_pirnet(args.pirnet)
-    lut = LookupTable.load(args.lut) if args.lut else None
-    for other, name in ((model, "--pirnet"), (lut, "--lut")):
-        if other is not None and other.rig.n_sensors != rig.n_sensors:
-            raise MagrsError(f"{name}: made for {other.rig.n_sensors} sensors, the recording has {rig.n_sensors}")
-    phys_model = model is not None and model.base is not None
-    phys_lut = lut is not None and lut.base_model is not None
-    if model is not None and lut is not None and phys_model != phys_lut:
-        raise MagrsError(
-            "--pirnet and --lut: one is for physics + PIRNet (calibrated base), the other for the dipole; "
-            "use a matching pair"
-        )
-    if phys_model or phys_lut:
-        return _localize_physics_pirnet(args, rec, model if phys_model else None, lut if phys_lut else None)
-    b, bg_used = subtract_background(
-        rec, None if lut is None else lut.background_uT, None if model is None else model.background_uT
-    )
-    t0 = time.perf_counter()
-    res = localize(b, rig, track=args.track, threads=args.threads)
-    pose = res.pose
-    label = "dipole"
-    outside = np.zeros(len(pose), dtype=bool)
-    if lut is not None:
-        pose, outside = lut.apply(pose, threads=args.threads)
-        label = "dipole + PIRNet lookup table"
-    elif model is not None:
-        from .pirnet import localize_direct
-
-        pose = localize_direct(model, b, pose)["pose"]
-        label = "LM on the PIRNet-corrected model"
-    dt = time.perf_counter() - t0
-    write_poses(args.out, pose, res.residual_uT, res.converged, covariance=res.covariance, model=label)
-    print(
-        f"{args.recording}: {rec.n_frames} frames ({label}; background: {bg_used}), {outside.sum()} outside the table"
-    )
-    print(f"  {dt / max(rec.n_frames, 1) * 1e6:.1f} us/frame")
-    from .cli import report_against_reference
-
-    report_against_reference(rec.pose, pose)
-    print(f"  wrote {args.out}")
-    return 0
-
-
-def _localize_physics_pirnet(args: argparse.Namespace, rec: Recording, model: Any, lut: Optional[LookupTable]) -> int:
-    """``magrs localize`` with a physics + PIRNet model or table (raw readings)."""
-    from .diagnose import localize_with_model
-
-    doc = physics_of(None, model, lut, rec.rig)
-    assert doc is not None
-    t0 = time.perf_counter()
-    cal = localize_with_model(doc, rec.B, rec.t)
-    pose = np.asarray(cal["pose"])
-    outside = np.zeros(len(pose), dtype=bool)
-    if lut is not None:
-        pose, outside = lut.apply(pose, threads=args.threads)
-        label = "calibrated physics + PIRNet lookup table"
-    else:
-        from .pirnet import localize_direct, require_torch
-
-        require_torch().set_num_threads(1)
-        pose = localize_direct(model, rec.B, pose, t=rec.t)["pose"]
-        label = "LM on the PIRNet-corrected calibrated model"
-    dt = time.perf_counter() - t0
-    frame = "reference frame" if doc.get("reference_frame") else "array frame"
-    write_poses(args.out, pose, cal["residual_uT"], cal["converged"], covariance=cal["covariance"], model=label)
-    print(
-        f"{args.recording}: {rec.n_frames} frames ({label}; raw readings, the calibrated model holds the "
-        f"background; poses in the {frame}), {outside.sum()} outside the table"
-    )
-    print(f"  {dt / max(rec.n_frames, 1) * 1e6:.1f} us/frame")
-    from .cli import report_against_reference
-
-    report_against_reference(rec.pose, pose)
-    print(f"  wrote {args.out}")
-    return 0
-
-
 def cmd_evaluate(args: argparse.Namespace) -> int:
     test = read_recording(args.test)
     lut = LookupTable.load(args.lut)
     model = phys_model = None
     if args.pirnet or args.pirnet_physics:
-        from .pirnet import load_pirnet, require_torch
+        from ..learn.pirnet import load_pirnet, require_torch
 
         model = load_pirnet(args.pirnet) if args.pirnet else None
         phys_model = load_pirnet(args.pirnet_physics) if args.pirnet_physics else None
@@ -717,9 +606,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     dyn = read_recording(args.dynamic) if args.dynamic else None
     physics = None
     if args.model:
-        from .diagnose import load_model
+        from ..physics.model import CalibratedModel
 
-        physics = load_model(args.model)
+        physics = CalibratedModel.load(args.model)
     out = Path(args.out_dir)
     res = evaluate(
         test,
@@ -756,10 +645,10 @@ def run_demo(
     ``seconds`` is the training budget of both networks together:
     ``1 − physics_share`` of it for the dipole-base PIRNet, ``physics_share``
     for the physics + PIRNet one (0 skips it)."""
-    from . import datasets as ds
-    from .effects import random_effects
-    from .pirnet import require_torch
-    from .train import TrainConfig, train_pirnet
+    from ..physics import datasets as ds
+    from ..physics.effects import random_effects
+    from ..learn.pirnet import require_torch
+    from ..learn.train import TrainConfig, train_pirnet
 
     torch = require_torch()
     t_start = time.perf_counter()
@@ -798,7 +687,7 @@ def run_demo(
         f"{time.perf_counter() - t0:.1f} s"
     )
     log("[4/6] diagnosing the measured recording (magrs diagnose)")
-    from .diagnose import diagnose
+    from ..diagnose.core import diagnose
 
     t0 = time.perf_counter()
     diag = diagnose(m.recording)

@@ -34,10 +34,10 @@ from typing import IO, Any, Callable, Optional
 
 import numpy as np
 
-from .errors import MagrsError
-from .rig import Rig
+from ..errors import MagrsError
+from ..rig import Rig
 from .serial import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED, cobs_encode, packet_payload
-from .simulation import simulate
+from ..physics.simulation import simulate
 
 TRAJECTORIES = ("circle", "random-walk", "static")
 """Trajectories of :class:`Emulator`."""

@@ -15,8 +15,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from .errors import MagrsError
-from .rig import Rig
+from ..errors import MagrsError
+from ..rig import Rig
 
 EXIT_PORT = 3
 """Exit status when the port was lost or stalled (the recording is still valid)."""
@@ -48,13 +48,13 @@ def _print_counters(res: Any, stats_json: Any) -> None:
 
 
 def cmd_emulate(args: argparse.Namespace) -> int:
-    from .emulator import run_emulator
+    from ..hardware.emulator import run_emulator
 
     return run_emulator(args)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from .serial import record
+    from ..hardware.serial import record
 
     rig = _rig(args)
     res = record(
@@ -77,27 +77,27 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    from .serial import latency_stats, track
+    from ..hardware.serial import latency_stats, track
 
     rig = _rig(args)
     lut = pirnet = calibrated = None
     model = args.model
     if args.lut:
-        from .lut import LookupTable
+        from ..solve.lut import LookupTable
 
         if not Path(args.lut).exists():
             raise MagrsError(f"--lut {args.lut}: no such file")
         lut = LookupTable.load(args.lut)
     if args.pirnet and lut is None:
-        from .pirnet import load_pirnet
+        from ..learn.pirnet import load_pirnet
 
         if not Path(args.pirnet).exists():
             raise MagrsError(f"--pirnet {args.pirnet}: no such file")
         pirnet = load_pirnet(args.pirnet)
     if model.endswith(".json"):
-        from .diagnose import load_model
+        from ..physics.model import CalibratedModel
 
-        calibrated = load_model(model)
+        calibrated = CalibratedModel.load(model)
         model = "dipole"
     for other, name in ((lut, "--lut"), (pirnet, "--pirnet")):
         if other is not None and other.rig.n_sensors != rig.n_sensors:

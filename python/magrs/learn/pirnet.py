@@ -44,8 +44,8 @@ from typing import Any, Callable, Optional, Union
 
 import numpy as np
 
-from .errors import MagrsError
-from .rig import Rig
+from ..errors import MagrsError
+from ..rig import Rig
 
 Tensor = Any
 """A ``torch.Tensor`` (torch is imported lazily, so annotations use this alias)."""
@@ -264,6 +264,12 @@ SHIFTS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 
 """Directions of the six shifted arrays of :func:`divergence`."""
 
 
+def _jsonable_model(model: Any) -> dict[str, Any]:
+    from ..physics.model import _jsonable
+
+    return dict(_jsonable(model.to_dict()))
+
+
 class CalibratedBase:
     """A calibrated forward model (``magrs diagnose``'s ``model.json``) as PIRNet's ``B_sim``.
 
@@ -284,12 +290,20 @@ class CalibratedBase:
     recording's reference poses when ``reference_frame`` is true).
     """
 
-    def __init__(self, model_doc: dict[str, Any], rig: Optional[Rig] = None) -> None:
-        from . import _core
+    def __init__(self, model_doc: Any, rig: Optional[Rig] = None) -> None:
+        from .. import _core
 
-        if not isinstance(model_doc, dict) or "spec" not in model_doc or "rig" not in model_doc:
+        from ..physics.model import CalibratedModel
+
+        if isinstance(model_doc, CalibratedModel):
+            self.model = model_doc
+        elif not isinstance(model_doc, dict) or "spec" not in model_doc or "rig" not in model_doc:
             raise MagrsError("base model: expected a magrs-model document (model.json) with 'spec' and 'rig'")
-        self.doc: dict[str, Any] = json.loads(json.dumps(model_doc))  # a private, JSON-clean copy
+        else:
+            self.model = CalibratedModel.from_dict(
+                {"format": "magrs-model", "version": 1, **model_doc}, where="base model"
+            )
+        self.doc: dict[str, Any] = json.loads(json.dumps(_jsonable_model(self.model)))  # a private, JSON-clean copy
         self.spec_json = json.dumps(self.doc["spec"])
         n = _core.check_model(self.spec_json)
         self.rig = Rig.from_dict(self.doc["rig"])
@@ -314,7 +328,7 @@ class CalibratedBase:
 
     def field(self, poses: Any, t: Any = None, *, spec_json: Optional[str] = None) -> np.ndarray:
         """Raw readings (P, N, 3) uT of the calibrated model at poses (P, 6) and times (P,) s (default 0)."""
-        from . import _core
+        from .. import _core
 
         p = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 6))
         tt = np.zeros(len(p)) if t is None else np.ascontiguousarray(np.asarray(t, dtype=np.float64).reshape(-1))
@@ -350,7 +364,7 @@ class CalibratedBase:
         (T, N, 3) uT from starts ``init`` (T, 6), in the reference frame unless
         ``init_in_array_frame``; weights as :meth:`weights`. Returns the core's
         dict (``pose`` (T, 6) in the reference frame, ``converged``, ...)."""
-        from . import _core
+        from .. import _core
 
         b = np.asarray(readings, dtype=np.float64).reshape(-1, self.n_sensors, 3)
         tt = np.zeros(len(b)) if t is None else np.asarray(t, dtype=np.float64).reshape(-1)
@@ -505,7 +519,7 @@ class PIRNet:
         p = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
         if self.base is not None:
             return self.base.field(p, t)
-        from .simulation import simulate
+        from ..physics.simulation import simulate
 
         return simulate(self.rig, p)
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from . import effects as fx
 from .datasets import MeasuredLike, measured_like
-from .rig import Rig
+from ..rig import Rig
 from .simulation import simulate
 
 OUTSIDE = ("sensor_nonlinearity", "induced_dipole", "crosstalk")

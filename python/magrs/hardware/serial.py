@@ -44,8 +44,8 @@ from typing import IO, Any, Callable, Optional, Union
 
 import numpy as np
 
-from .errors import MagrsError
-from .rig import Rig
+from ..errors import MagrsError
+from ..rig import Rig
 
 # ------------------------------------------------------------------ constants
 MAGIC = b"MG"
@@ -1196,7 +1196,7 @@ def record(
     -------
     RunResult
     """
-    from .io import RecordingWriter
+    from ..io import RecordingWriter
 
     _check_limits(frames, seconds)
     reader_kw = _reader_options(protocol, baudrate, rig, stall_timeout, reconnect, reconnect_timeout)
@@ -1326,19 +1326,18 @@ class TrackedPose:
 
 
 class Tracker:
-    """Warm-started localisation of a live stream, one frame at a time.
-
-    The first frame (and any after a frame without a solution) is solved
-    cold by multi-start; every other from the previous pose, with the
-    solver's multi-start fallback when the residual is abnormal.
+    """A live stream through :class:`magrs.Tracker` (the pipeline), one
+    :class:`Frame` at a time, with the packet-to-pose latency.
 
     Parameters
     ----------
     rig : Rig
     model : str
-        Source model for :func:`magrs.localize`.
+        Source model name (``"dipole"``, ``"octupole"``, ``"exact"``).
     min_components : int
         Frames with fewer usable components (finite, unsaturated) get a NaN pose.
+    lut, pirnet, calibrated :
+        The correction / calibrated base of :class:`magrs.Tracker`.
     """
 
     def __init__(
@@ -1349,80 +1348,24 @@ class Tracker:
         *,
         lut: Any = None,
         pirnet: Any = None,
-        calibrated: Optional[dict[str, Any]] = None,
+        calibrated: Any = None,
     ) -> None:
-        from .simulation import MODELS
+        from ..pipeline import Tracker as Pipeline
 
-        if model not in MODELS:
-            raise MagrsError(f"model: unknown model {model!r} (available: {', '.join(MODELS)})")
+        if model not in ("dipole", "octupole", "exact"):
+            raise MagrsError(f"model: unknown model {model!r} (available: dipole, octupole, exact)")
         self.rig = rig
-        self.model = model
-        self.min_components = int(min_components)
-        self.prev: Optional[np.ndarray] = None
-        self.lut = lut
-        self.pirnet = pirnet
-        # physics + PIRNet (a model or table with a calibrated base): raw readings, the calibrated LM first
-        self._phys_pirnet = getattr(pirnet, "base", None) is not None
-        self._phys_lut = getattr(lut, "base_model", None) is not None
-        if self._phys_pirnet or self._phys_lut:
-            from .pirnet_cli import physics_of
-
-            calibrated = physics_of(calibrated, pirnet, lut, rig)
-        self.calibrated = calibrated
-        # the paper's pipeline works on background-subtracted readings (stored with the table or model)
-        bg = getattr(lut, "background_uT", None)
-        if bg is None:
-            bg = getattr(pirnet, "background_uT", None)
-        self.background = None if bg is None else np.asarray(bg, dtype=np.float64)
-        self._dipole_prev: Optional[np.ndarray] = None
+        self.pipeline = Pipeline(
+            rig, source=model, model=calibrated, pirnet=pirnet, lut=lut, min_components=min_components
+        )
 
     def step(self, frame: Frame) -> TrackedPose:
         """Solve one frame; the latency is measured up to the return."""
-        from .localization import localize
-
-        b = frame.B
-        usable = int(np.sum(np.isfinite(b) & ~frame.saturated))
-        if usable < self.min_components:
-            pose = np.full(6, np.nan)
-            resid, conv = math.nan, False
-            self.prev = self._dipole_prev = None
-        elif self.calibrated is not None:
-            from .diagnose import localize_with_model
-
-            out = localize_with_model(
-                self.calibrated,
-                b,
-                np.array([frame.t]),
-                init=None if self.prev is None else self.prev[None],
-                init_in_array_frame=self.prev is None,
-            )
-            pose = out["pose"][0]
-            resid, conv = float(out["residual_uT"][0]), bool(out["converged"][0])
-            self.prev = pose if np.all(np.isfinite(pose)) and conv else None  # warm start: the calibrated estimate
-            if self._phys_lut:  # physics + PIRNet table
-                pose = self.lut.apply(pose[None], threads=1)[0][0]
-            elif self._phys_pirnet:  # LM on calibrated + ΔB
-                from .pirnet import localize_direct
-
-                pose = localize_direct(self.pirnet, b[None], pose[None], t=np.array([frame.t]))["pose"][0]
-        else:
-            if self.background is not None:
-                b = b - self.background
-            res = localize(b, self.rig, init=self._dipole_prev, model=self.model, threads=1)
-            est = res.pose[0]
-            resid, conv = float(res.residual_uT[0]), bool(res.converged[0])
-            self._dipole_prev = est if np.all(np.isfinite(est)) else None
-            pose = est
-            if self.lut is not None:
-                pose = self.lut.apply(est[None], threads=1)[0][0]
-            elif self.pirnet is not None:
-                from .pirnet import localize_direct
-
-                pose = localize_direct(self.pirnet, b[None], est[None])["pose"][0]
-            self.prev = pose if np.all(np.isfinite(pose)) else None
+        b = np.where(frame.saturated, np.nan, frame.B)
+        r = self.pipeline.step(b, frame.t)
         lat = (time.perf_counter() - frame.t_arrival) * 1e6
         return TrackedPose(
-            seq=frame.seq, t=frame.t, pose=pose, residual_uT=resid, converged=conv, latency_us=float(lat)
+            seq=frame.seq, t=frame.t, pose=r.pose, residual_uT=r.residual_uT, converged=r.converged, latency_us=lat
         )
 
 
@@ -1493,7 +1436,7 @@ class _PoseSink:
             self.conv.append(tp.converged)
 
     def close(self) -> None:
-        from .io import write_poses
+        from ..io import write_poses
 
         if self.csv is not None:
             self.csv.close()

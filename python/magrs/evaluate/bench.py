@@ -15,10 +15,10 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from . import _core
-from .localization import localize, pose_errors
-from .rig import Rig
-from .simulation import simulate
+from .. import _core
+from ..solve.localization import localize, pose_errors
+from ..rig import Rig
+from ..physics.simulation import simulate
 
 
 def trajectory(n_frames: int, rate_hz: float = 200.0, seed: int = 0) -> np.ndarray:

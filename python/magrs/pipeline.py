@@ -1,0 +1,412 @@
+"""The localisation pipeline: base physics + an optional correction.
+
+This module is the one place where magrs decides which localiser runs.
+``magrs localize``, ``magrs track``, ``magrs evaluate``, ``magrs demo`` and
+the serial tracker only build a :class:`Tracker` and call it.
+
+* **base physics**: a nominal source model (``source="dipole"``,
+  ``"octupole"``, ``"exact"``) or a calibrated model (``model=``: a
+  :class:`~magrs.physics.model.CalibratedModel` or a model.json path); a
+  PIRNet or table trained on a calibrated base brings that model along.
+* **correction**: none, the lookup table (``lut=``: the paper's method,
+  eq. 12-13), or LM on the PIRNet-corrected model (``pirnet=`` alone: the
+  direct variant).
+
+Combinations (docs/pipeline.md has the same table; a combination not listed
+is refused with a :class:`MagrsError` naming the option):
+
+=================  ==============  ====================  ====================================
+base               correction      fit_background /      readings
+                                   fit_strength
+=================  ==============  ====================  ====================================
+source             none            per frame             as given
+dipole             lut             per frame, then table minus the background block (1)
+dipole             pirnet          refused               minus the background block (1)
+calibrated         none            once per batch (2)    raw (the model holds the background)
+calibrated         lut / pirnet    refused (3)           raw
+=================  ==============  ====================  ====================================
+
+(1) the recording's magnet-removed mean (``background_uT=`` of
+:meth:`Tracker.localize`), else the one stored with the table, else the
+PIRNet's. With both ``pirnet`` and ``lut`` the table corrects (it was built
+from that PIRNet, which is checked to match) and the PIRNet's stored
+background is the last fallback. (2) the ambient field / magnet strength
+of the calibrated model re-fitted jointly with every pose
+(:func:`magrs.solve.calibrated.refit_calibrated`); per-frame ``step``
+refuses it (fit on a batch first: :meth:`Tracker.refit`). (3) the network
+learnt the residual of exactly that model.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, replace
+from typing import Any, Callable, Optional, Union
+
+import numpy as np
+
+from ._validate import poses_array, readings_array
+from .errors import MagrsError
+from .physics.model import CalibratedModel, as_calibrated
+from .physics.simulation import MODELS
+from .rig import Rig
+from .solve.calibrated import localize_calibrated, refit_calibrated
+from .solve.lut import LookupTable
+from .solve.result import Localization
+from .solve.source import localize_source
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """One frame of :meth:`Tracker.step`.
+
+    Attributes
+    ----------
+    pose : ndarray, shape (6,)
+        Centre x, y, z (mm) and unit north-pole axis; NaN when no solution.
+    residual_uT : float
+        RMS of measured minus modelled readings (of the base physics).
+    covariance : ndarray, shape (6, 6)
+        Cramér–Rao covariance of the base physics' solution.
+    converged : bool
+        The solver met its convergence test (it says nothing about the fit
+        being good: compare ``residual_uT`` with the noise).
+    """
+
+    pose: np.ndarray
+    residual_uT: float
+    covariance: np.ndarray
+    converged: bool
+
+
+_NO_STEP = StepResult(np.full(6, np.nan), math.nan, np.full((6, 6), np.nan), False)
+
+
+class Tracker:
+    """Base physics + optional correction, for batches and live frames.
+
+    Parameters
+    ----------
+    rig : Rig
+    source : str
+        Nominal source model (``"dipole"``, ``"octupole"``, ``"exact"``).
+    model : CalibratedModel or path, optional
+        A calibrated model (model.json of ``magrs diagnose``) as base physics.
+    pirnet : PIRNet or path, optional
+        A PIRNet (``.pt``): the direct variant alone, or the model the table was built from.
+    lut : LookupTable or path, optional
+        A lookup table (``.npz``) correcting the base estimates.
+    init : array_like, shape (6,), optional
+        First pose of a track (else the first frame is solved cold).
+    fit_background, fit_strength : bool
+        Estimate the ambient field / the magnet strength (see the module's table).
+    threads : int, optional
+        Worker threads of batch calls (``step`` uses one).
+    min_components : int
+        A frame with fewer usable reading components gets no solution (NaN).
+    """
+
+    def __init__(
+        self,
+        rig: Rig,
+        *,
+        source: str = "dipole",
+        model: Any = None,
+        pirnet: Any = None,
+        lut: Any = None,
+        init: Optional[Any] = None,
+        fit_background: bool = False,
+        fit_strength: bool = False,
+        threads: Optional[int] = None,
+        min_components: int = 5,
+    ) -> None:
+        if not isinstance(rig, Rig):
+            raise MagrsError(f"rig: expected a magrs.Rig, got {type(rig).__name__}")
+        if source not in MODELS:
+            raise MagrsError(f"source: unknown source model {source!r} (available: {', '.join(MODELS)})")
+        self.rig = rig
+        self.source = source
+        self.fit_background = bool(fit_background)
+        self.fit_strength = bool(fit_strength)
+        self.threads = threads
+        self.min_components = int(min_components) + 3 * self.fit_background + self.fit_strength
+        self.lut: Optional[LookupTable] = _load_lut(lut)
+        self.pirnet = _load_pirnet(pirnet)
+        self.model: Optional[CalibratedModel] = None if model is None else as_calibrated(model)
+        self._plan()
+        self._init = None if init is None else poses_array("init", init)[0]
+        self.reset()
+
+    # ------------------------------------------------------------ the choice
+    def _plan(self) -> None:
+        """Check that the pieces fit the rig and each other; fix base and correction."""
+        n = self.rig.n_sensors
+        for piece, name in ((self.model, "model"), (self.pirnet, "pirnet"), (self.lut, "lut")):
+            if piece is not None and piece.rig.n_sensors != n:
+                raise MagrsError(f"{name}: made for {piece.rig.n_sensors} sensors, the rig has {n}")
+        phys_pirnet = self.pirnet is not None and self.pirnet.base is not None
+        phys_lut = self.lut is not None and self.lut.base_model is not None
+        if self.pirnet is not None and self.lut is not None and phys_pirnet != phys_lut:
+            raise MagrsError(
+                "pirnet and lut: one is for physics + PIRNet (calibrated base), the other for the dipole; "
+                "use a matching pair"
+            )
+        self.model = self._calibrated_base(phys_pirnet, phys_lut)
+        self.correction = "lut" if self.lut is not None else "pirnet" if self.pirnet is not None else "none"
+        corrected = self.correction != "none"
+        if self.model is not None and self.source != "dipole":
+            raise MagrsError(f"source: {self.source!r} does not act with a calibrated model (it fixes its own source)")
+        if corrected and self.model is None and self.source != "dipole":
+            raise MagrsError(f"source: the {self.correction} corrects the dipole LM; {self.source!r} is refused with it")
+        fit = "fit_background" if self.fit_background else "fit_strength" if self.fit_strength else None
+        if fit and corrected and (self.model is not None or self.correction == "pirnet"):
+            what = "physics + PIRNet" if self.model is not None else "the PIRNet direct variant"
+            raise MagrsError(f"{fit}: {what} is trained on a fixed base and does not re-fit it")
+
+    def _calibrated_base(self, phys_pirnet: bool, phys_lut: bool) -> Optional[CalibratedModel]:
+        """The calibrated model shared by ``model``, a calibrated-base PIRNet and a physics table."""
+        found: list[tuple[str, CalibratedModel]] = []
+        if self.model is not None:
+            found.append(("the calibrated model", self.model))
+        if phys_pirnet:
+            found.append(("the physics + PIRNet model's base", self.pirnet.base.model))
+        if phys_lut:
+            assert self.lut is not None and self.lut.base_model is not None
+            found.append(("the physics lookup table's base", as_calibrated(json.loads(self.lut.base_model), where="lut")))
+        if not found:
+            return None
+        for name, m in found:
+            if not np.allclose(m.rig.sensor_positions, self.rig.sensor_positions, atol=1e-6):
+                raise MagrsError(f"{name}: its nominal sensor positions differ from the rig's (another rig?)")
+        ref_name, ref = found[0]
+        for name, m in found[1:]:
+            if json.dumps(m.spec, sort_keys=True) != json.dumps(ref.spec, sort_keys=True):
+                raise MagrsError(f"{name} differs from {ref_name}: they were made from different calibrated models")
+        return ref
+
+    # ------------------------------------------------------------ descriptions
+    @property
+    def base(self) -> str:
+        """``"calibrated"`` or the source model's name."""
+        return "calibrated" if self.model is not None else self.source
+
+    @property
+    def frame(self) -> str:
+        """``"reference"`` when the poses are in the recording's reference frame, else ``"array"``."""
+        return "reference" if self.model is not None and self.model.reference_frame else "array"
+
+    @property
+    def raw_readings(self) -> bool:
+        """The readings are used raw (True) or minus a magnet-removed background (False)."""
+        return self.model is not None or self.correction == "none"
+
+    @property
+    def label(self) -> str:
+        """What produced the poses (the poses file's ``model`` attribute)."""
+        base = f"calibrated ({self.model.describe()})" if self.model is not None else self.source
+        fits = (" +background" if self.fit_background else "") + (" +strength" if self.fit_strength else "")
+        corr = {"none": "", "lut": " + PIRNet lookup table", "pirnet": " + PIRNet (direct LM)"}[self.correction]
+        return base + fits + corr
+
+    def stored_background(self) -> Optional[np.ndarray]:
+        """The magnet-removed background stored with the table or the PIRNet (dipole base only)."""
+        for piece in (self.lut, self.pirnet):
+            bg = getattr(piece, "background_uT", None)
+            if bg is not None:
+                return np.asarray(bg, dtype=np.float64)
+        return None
+
+    # ------------------------------------------------------------ batch
+    def refit(self, readings: Any, t: Optional[Any] = None) -> None:
+        """Re-fit the calibrated model's ambient field / strength (as chosen) on a batch."""
+        if self.model is None:
+            raise MagrsError("refit: only a calibrated model is re-fitted (a source model fits per frame)")
+        self.model = refit_calibrated(
+            self.model, readings, t, background=self.fit_background, strength=self.fit_strength
+        )
+        self._refitted = True
+
+    def localize(
+        self,
+        readings: Any,
+        t: Optional[Any] = None,
+        track: bool = False,
+        *,
+        background_uT: Optional[Any] = None,
+        chunk: Optional[int] = None,
+        progress: Optional[Callable[[int], None]] = None,
+    ) -> Localization:
+        """Localise a batch (T, N, 3) uT; frames with too few usable readings get NaN rows.
+
+        ``background_uT`` (N, 3): the magnet-removed mean of the recording, subtracted
+        for the dipole-base corrections (see the module's table). ``chunk`` frames
+        are solved per call (tracking carries over), ``progress(n)`` after each.
+        """
+        b, _ = readings_array("readings", readings, self.rig.n_sensors)
+        tt = None if t is None else np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
+        if tt is not None and tt.shape[0] != b.shape[0]:
+            raise MagrsError(f"t: expected {b.shape[0]} times, got {tt.shape[0]}")
+        if not self.raw_readings:
+            b = b - self._background(background_uT)
+        elif background_uT is not None:
+            raise MagrsError("background_uT: only the dipole-base corrections subtract a background")
+        if self.model is not None and (self.fit_background or self.fit_strength) and not self._refitted:
+            self.refit(b, tt)
+        out = _empty(b.shape[0])
+        self.outside_table = 0
+        step = b.shape[0] if chunk is None else max(1, int(chunk))
+        prev = self._init
+        for s in range(0, b.shape[0], step):
+            e = min(b.shape[0], s + step)
+            idx = s + np.flatnonzero(self._enough(b[s:e]))
+            if idx.size:
+                warm = prev if track and self.model is None else None  # the calibrated LM starts from the nominal track
+                res = self._solve(b[idx], None if tt is None else tt[idx], warm, track)
+                _put(out, idx, res)
+                if track:
+                    last = res.pose[-1]
+                    prev = last if np.all(np.isfinite(last)) else None
+            if progress is not None:
+                progress(e - s)
+        return out
+
+    def _background(self, given: Optional[Any]) -> np.ndarray:
+        n = self.rig.n_sensors
+        bg = given if given is not None else self.stored_background()
+        if bg is None:
+            return np.zeros((n, 3))
+        arr = np.asarray(bg, dtype=np.float64)
+        if arr.shape != (n, 3) or not np.all(np.isfinite(arr)):
+            raise MagrsError(f"background_uT: expected finite values of shape ({n}, 3), got {arr.shape}")
+        return arr
+
+    def _enough(self, b: np.ndarray) -> np.ndarray:
+        usable = np.isfinite(b) & (np.abs(np.nan_to_num(b)) < self.rig.sensor.range_uT)
+        return np.sum(usable, axis=(1, 2)) >= self.min_components
+
+    def _solve(self, b: np.ndarray, t: Optional[np.ndarray], init: Optional[np.ndarray], track: bool) -> Localization:
+        """Base physics, then the correction: the only place the method is chosen."""
+        if self.model is not None:
+            res = localize_calibrated(self.model, b, t, init=init, init_in_array_frame=init is None, track=track,
+                                      threads=self.threads)  # fmt: skip
+        else:
+            fits = self.fit_background, self.fit_strength
+            res = localize_source(b, self.rig, init=init, track=track, model=self.source, fit_background=fits[0],
+                                  fit_strength=fits[1], threads=self.threads)  # fmt: skip
+        if self.correction == "lut":
+            assert self.lut is not None
+            res.pose, outside = self.lut.apply(res.pose, threads=self.threads)
+            self.outside_table += int(outside.sum())
+        elif self.correction == "pirnet":
+            from .learn.pirnet import localize_direct
+
+            d = localize_direct(self.pirnet, b, res.pose, t=t if self.model is not None else None)
+            res.pose, res.residual_uT = d["pose"], d["residual_uT"]
+        return res
+
+    # ------------------------------------------------------------ live
+    def reset(self) -> None:
+        """Forget the track: the next :meth:`step` starts from ``init`` (or cold)."""
+        self._prev: Optional[np.ndarray] = self._init
+        self._refitted = False
+        self.outside_table = 0  # queries clamped onto the table's grid in the last batch
+
+    def step(self, frame_uT: Any, t_s: Optional[float] = None) -> StepResult:
+        """Solve one live frame (N, 3) uT, warm-started from the previous one.
+
+        A frame with too few usable components gives a NaN pose and restarts
+        the track; so does one without a solution.
+        """
+        if self.model is not None and (self.fit_background or self.fit_strength) and not self._refitted:
+            name = "fit_background" if self.fit_background else "fit_strength"
+            raise MagrsError(f"{name}: with a calibrated model it is fitted on a batch; call Tracker.refit(B) first")
+        b = np.asarray(frame_uT, dtype=np.float64)
+        if b.shape != (self.rig.n_sensors, 3):
+            raise MagrsError(f"frame_uT: expected shape ({self.rig.n_sensors}, 3), got {b.shape}")
+        if not self.raw_readings:
+            b = b - self._background(None)
+        if not self._enough(b[None])[0]:
+            self._prev = None
+            return _NO_STEP
+        t = None if t_s is None else np.array([float(t_s)])
+        res = self._solve_step(b[None], t)
+        pose = res.pose[0]
+        self._prev = pose if np.all(np.isfinite(pose)) else None
+        return StepResult(pose, float(res.residual_uT[0]), res.covariance[0], bool(res.converged[0]))
+
+    def _solve_step(self, b: np.ndarray, t: Optional[np.ndarray]) -> Localization:
+        """One frame through :meth:`_solve`, warm-started on the base estimate of the previous frame."""
+        if self.correction == "none":
+            return self._solve(b, t, None if self._prev is None else self._prev[None], False)
+        saved, self.correction = self.correction, "none"
+        try:  # the track follows the base physics' estimate; the correction is applied on top
+            base = self._solve(b, t, self._base_prev(), False)
+        finally:
+            self.correction = saved
+        self._last_base = base.pose[0].copy()
+        corrected = replace(base, pose=base.pose.copy(), residual_uT=base.residual_uT.copy())
+        if self.correction == "lut":
+            assert self.lut is not None
+            corrected.pose = self.lut.apply(base.pose, threads=1)[0]
+        else:
+            from .learn.pirnet import localize_direct
+
+            d = localize_direct(self.pirnet, b, base.pose, t=t if self.model is not None else None)
+            corrected.pose, corrected.residual_uT = d["pose"], d["residual_uT"]
+        return corrected
+
+    def _base_prev(self) -> Optional[np.ndarray]:
+        last = getattr(self, "_last_base", None)
+        if self._prev is None or last is None or not np.all(np.isfinite(last)):
+            return None if self._prev is None else self._prev[None]
+        return last[None]
+
+
+def _empty(n: int) -> Localization:
+    return Localization(
+        pose=np.full((n, 6), np.nan),
+        residual_uT=np.full(n, np.nan),
+        converged=np.zeros(n, dtype=bool),
+        iterations=np.zeros(n, dtype=np.int64),
+        covariance=np.full((n, 6, 6), np.nan),
+        covariance_tangent=np.full((n, 9, 9), np.nan),
+        strength=np.full(n, np.nan),
+        background_uT=np.full((n, 3), np.nan),
+        termination_code=np.zeros(n, dtype=np.uint8),
+        multistart=np.zeros(n, dtype=bool),
+        n_used=np.zeros(n, dtype=np.int64),
+    )
+
+
+def _put(out: Localization, idx: np.ndarray, res: Localization) -> None:
+    for name in ("pose", "residual_uT", "converged", "iterations", "covariance", "covariance_tangent", "strength",
+                 "background_uT", "termination_code", "multistart", "n_used"):  # fmt: skip
+        getattr(out, name)[idx] = getattr(res, name)
+
+
+def _load_lut(lut: Any) -> Optional[LookupTable]:
+    if lut is None or isinstance(lut, LookupTable):
+        return lut
+    if isinstance(lut, (str, os.PathLike)):
+        if not os.path.exists(lut):
+            raise MagrsError(f"lut: {lut}: no such file")
+        return LookupTable.load(lut)
+    raise MagrsError(f"lut: expected a LookupTable or a .npz path, got {type(lut).__name__}")
+
+
+def _load_pirnet(pirnet: Any) -> Any:
+    if pirnet is None:
+        return None
+    if isinstance(pirnet, (str, os.PathLike)):
+        if not os.path.exists(pirnet):
+            raise MagrsError(f"pirnet: {pirnet}: no such file")
+        from .learn.pirnet import load_pirnet
+
+        return load_pirnet(pirnet)
+    if not hasattr(pirnet, "net") or not hasattr(pirnet, "rig"):
+        raise MagrsError(f"pirnet: expected a PIRNet or a .pt path, got {type(pirnet).__name__}")
+    return pirnet

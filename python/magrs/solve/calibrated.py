@@ -1,0 +1,191 @@
+"""Localisation with a calibrated forward model (model.json of ``magrs diagnose``).
+
+:func:`localize_calibrated` solves each frame with the composed model in
+Rust (``_core.localize_model``) and returns the same :class:`Localization` as
+:func:`magrs.localize`; :func:`refit_calibrated` re-fits the ambient field
+and/or the magnet strength of a calibrated model on a batch of frames, every
+frame's pose free (the joint Schur-complement LM of the diagnosis), for a rig
+that was moved or a magnet that was swapped after the diagnosis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any, Optional
+
+import numpy as np
+
+from .. import _core
+from .._validate import poses_array, readings_array
+from ..errors import MagrsError
+from ..physics.model import CalibratedModel, EffectSpecDict
+from .result import Localization
+from .source import localize_source
+
+REFIT_MAX_FRAMES = 1000
+"""At most this many frames (evenly spaced) enter a joint re-fit."""
+
+
+def _times(t: Optional[Any], n_frames: int) -> np.ndarray:
+    if t is None:
+        return np.zeros(n_frames)
+    tt = np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
+    if tt.shape[0] != n_frames:
+        raise MagrsError(f"t: expected {n_frames} times (one per frame), got {tt.shape[0]}")
+    return tt
+
+
+def localize_calibrated(
+    model: CalibratedModel,
+    readings: Any,
+    t: Optional[Any] = None,
+    *,
+    init: Optional[Any] = None,
+    init_in_array_frame: bool = True,
+    track: bool = False,
+    max_iterations: int = 100,
+    threads: Optional[int] = None,
+) -> Localization:
+    """Localise frames with a calibrated model.
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    readings : array_like, shape (T, N, 3) or (N, 3)
+        Raw readings, uT (the model holds the background and the sensor terms).
+    t : array_like, shape (T,), optional
+        Frame times, s (time-dependent terms: lag, drift); zeros by default.
+    init : array_like, shape (6,) or (T, 6), optional
+        Starting poses; by default the nominal localiser's (cold multi-start,
+        or warm-started along the batch with ``track=True``).
+    init_in_array_frame : bool
+        ``init`` is in the array frame (the nominal localiser's) rather than
+        the model's reference frame.
+    track : bool
+        Cold starts from the nominal localiser tracking along the batch
+        (cheaper than one multi-start per frame).
+
+    Returns
+    -------
+    Localization
+        Poses in the reference frame when ``model.reference_frame``, else the array frame.
+    """
+    b, _ = readings_array("readings", readings, model.n_sensors)
+    w = model.weights(b)
+    tt = _times(t, b.shape[0])
+    if init is None:
+        masked = np.where(w > 0, b, np.nan)
+        x0 = localize_source(masked, model.rig, model=model.nominal, fit_background=True, track=track, threads=threads).pose
+        init_in_array_frame = True
+    else:
+        x0 = poses_array("init", init)
+        if x0.shape[0] == 1 and b.shape[0] > 1:
+            x0 = np.repeat(x0, b.shape[0], axis=0)
+        if x0.shape[0] != b.shape[0]:
+            raise MagrsError(f"init: expected shape (6,) or ({b.shape[0]}, 6), got {x0.shape}")
+    bad = ~np.all(np.isfinite(x0), axis=1)
+    x0 = np.where(bad[:, None], np.array([0.0, 0.0, 100.0, 0.0, 0.0, 1.0]), x0)
+    out = _core.localize_model(
+        model.spec_json,
+        np.nan_to_num(b),
+        w,
+        np.ascontiguousarray(x0, dtype=np.float64),
+        tt,
+        init_in_array_frame=init_in_array_frame,
+        max_iterations=int(max_iterations),
+    )
+    res = _as_localization(out)
+    if bad.any():  # no usable start: no solution
+        res.pose[bad] = np.nan
+        res.converged[bad] = False
+    return res
+
+
+def _as_localization(out: dict[str, Any]) -> Localization:
+    return Localization(
+        pose=out["pose"],
+        residual_uT=out["residual_uT"],
+        converged=out["converged"],
+        iterations=out["iterations"],
+        covariance=out["covariance"],
+        covariance_tangent=out["covariance_tangent"],
+        strength=out["strength"],
+        background_uT=out["background_uT"],
+        termination_code=out["termination"],
+        multistart=out["multistart"],
+        n_used=out["n_used"],
+    )
+
+
+def _free_terms(model: CalibratedModel, background: bool, strength: bool) -> CalibratedModel:
+    """``model`` with the background and moment-scale terms present (neutral when added)."""
+    if background and model.effect("background_field") is None:
+        bg: EffectSpecDict = {"name": "background_field", "params": {"field_uT": [0.0, 0.0, 0.0]}}  # type: ignore[typeddict-unknown-key]
+        model = model.with_effect(bg)
+    if strength and model.effect("moment_scale") is None:
+        ms: EffectSpecDict = {"name": "moment_scale", "params": {"scale": 1.0}}  # type: ignore[typeddict-unknown-key]
+        model = model.with_effect(ms)
+    return model
+
+
+def refit_calibrated(
+    model: CalibratedModel,
+    readings: Any,
+    t: Optional[Any] = None,
+    *,
+    background: bool = True,
+    strength: bool = False,
+    max_frames: int = REFIT_MAX_FRAMES,
+) -> CalibratedModel:
+    """Re-fit the uniform background (``background_field``) and/or the magnet
+    strength (``moment_scale``) of ``model`` on these frames, every frame's
+    pose fitted jointly; the other terms stay as calibrated.
+
+    Returns
+    -------
+    CalibratedModel
+        A copy with the re-fitted terms (added at their neutral value first
+        when the model had none).
+    """
+    if not (background or strength):
+        return model
+    b, _ = readings_array("readings", readings, model.n_sensors)
+    tt = _times(t, b.shape[0])
+    pick = np.unique(np.linspace(0, b.shape[0] - 1, min(max_frames, b.shape[0])).round().astype(int))
+    b, tt = b[pick], tt[pick]
+    m = _free_terms(model, background, strength)
+    start = localize_calibrated(m, b, tt)
+    ok = np.all(np.isfinite(start.pose), axis=1)
+    if ok.sum() < 2:
+        raise MagrsError("readings: too few frames with a solution to re-fit the background/strength")
+    paths, steps = [], []
+    for k, e in enumerate(m.spec["effects"]):
+        if background and e["name"] == "background_field":
+            paths += [f"/effects/{k}/params/field_uT/{a}" for a in range(3)]
+            steps += [0.1, 0.1, 0.1]
+        if strength and e["name"] == "moment_scale":
+            paths.append(f"/effects/{k}/params/scale")
+            steps.append(1e-3)
+    out = _core.calibrate(
+        m.spec_json,
+        paths,
+        steps,
+        np.ascontiguousarray(start.pose[ok]),
+        tt[ok],
+        np.nan_to_num(b[ok]),
+        m.weights(b[ok]),
+        fit_poses=True,
+    )
+    effects = [dict(e) for e in m.spec["effects"]]
+    for path, value in zip(paths, np.asarray(out["theta"], dtype=float)):
+        _, _, k, _, name, *rest = path.split("/")
+        params = dict(effects[int(k)]["params"])  # type: ignore[typeddict-item]
+        if rest:
+            vec = list(params[name])
+            vec[int(rest[0])] = float(value)
+            params[name] = vec
+        else:
+            params[name] = float(value)
+        effects[int(k)] = {**effects[int(k)], "params": params}
+    spec = {**m.spec, "effects": effects}
+    return replace(m, spec=spec)  # type: ignore[arg-type]
