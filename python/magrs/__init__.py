@@ -33,10 +33,13 @@ from .io import (
 )
 from .solve.localization import TERMINATIONS, Localization, localize, pose_errors
 from .rig import Magnet, Rig, SensorModel, Workspace
+from .physics.model import CalibratedModel
 from .physics.simulation import MODELS, simulate
+from .pipeline import StepResult, Tracker
 
 __all__ = [
     "MODELS",
+    "CalibratedModel",
     "TERMINATIONS",
     "FormatError",
     "Localization",
@@ -47,6 +50,8 @@ __all__ = [
     "RecordingWriter",
     "Rig",
     "SensorModel",
+    "StepResult",
+    "Tracker",
     "Workspace",
     "__version__",
     "datasets",

@@ -28,9 +28,9 @@ calibrated         lut / pirnet    refused (3)           raw
 
 (1) the recording's magnet-removed mean (``background_uT=`` of
 :meth:`Tracker.localize`), else the one stored with the table, else the
-PIRNet's. With both ``pirnet`` and ``lut`` the table corrects (it was built
-from that PIRNet, which is checked to match) and the PIRNet's stored
-background is the last fallback. (2) the ambient field / magnet strength
+PIRNet's. With both ``pirnet`` and ``lut`` the table corrects (the paper's
+method: it is built from that PIRNet; both must have the same base) and the
+PIRNet's stored background is the last fallback. (2) the ambient field / magnet strength
 of the calibrated model re-fitted jointly with every pose
 (:func:`magrs.solve.calibrated.refit_calibrated`); per-frame ``step``
 refuses it (fit on a batch first: :meth:`Tracker.refit`). (3) the network
@@ -152,8 +152,14 @@ class Tracker:
         phys_lut = self.lut is not None and self.lut.base_model is not None
         if self.pirnet is not None and self.lut is not None and phys_pirnet != phys_lut:
             raise MagrsError(
-                "pirnet and lut: one is for physics + PIRNet (calibrated base), the other for the dipole; "
-                "use a matching pair"
+                "pirnet: the PIRNet and the lookup table do not pair: one is for physics + PIRNet "
+                "(calibrated base), the other for the dipole"
+            )
+        if self.model is not None and ((self.lut is not None and not phys_lut) or (self.pirnet is not None and not phys_pirnet)):
+            name = "lut" if self.lut is not None and not phys_lut else "pirnet"
+            raise MagrsError(
+                f"{name}: made for the dipole LM; with a calibrated model use one trained on it "
+                "(magrs train --model DIR/model.json, then magrs build-lut)"
             )
         self.model = self._calibrated_base(phys_pirnet, phys_lut)
         self.correction = "lut" if self.lut is not None else "pirnet" if self.pirnet is not None else "none"

@@ -58,7 +58,7 @@ class ModelSpecDict(TypedDict):
     effects: list[EffectSpecDict]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CalibratedModel:
     """A rig plus the forward-model terms fitted by ``magrs diagnose``.
 
@@ -109,6 +109,13 @@ class CalibratedModel:
         if self.clip_uT is not None and not (math.isfinite(self.clip_uT) and self.clip_uT > 0):
             raise MagrsError(f"model: clip_uT must be a finite positive number or null, got {self.clip_uT}")
         _core.check_model(self.spec_json)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, CalibratedModel):
+            return NotImplemented
+        return _canonical(self.to_dict()) == _canonical(other.to_dict())
+
+    __hash__ = None  # type: ignore[assignment]
 
     # ------------------------------------------------------------ views
     @property
@@ -233,6 +240,10 @@ def as_calibrated(model: Any, *, where: str = "model") -> CalibratedModel:
     if isinstance(model, (str, os.PathLike)):
         return CalibratedModel.load(model)
     raise MagrsError(f"{where}: expected a CalibratedModel, a model.json path or its document, got {type(model).__name__}")
+
+
+def _canonical(d: dict[str, Any]) -> str:
+    return json.dumps(_jsonable(d), sort_keys=True)
 
 
 def _jsonable(x: Any) -> Any:
