@@ -16,6 +16,7 @@ from typing import Optional
 
 import numpy as np
 
+from .. import __version__
 from ..errors import MagrsError
 from ..io import read_recording, write_poses
 from ..solve.localization import localize, pose_errors
@@ -252,6 +253,7 @@ def cmd_import_csv(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="magrs", description="Track a permanent magnet with a magnetometer array.")
+    p.add_argument("--version", action="version", version=f"magrs {__version__}", help="print the version and exit")
     sub = p.add_subparsers(dest="command", required=True)
 
     lo = sub.add_parser("localize", help="estimate the magnet pose of every frame of a recording")
