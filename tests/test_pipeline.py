@@ -101,7 +101,7 @@ def test_every_flag_acts_or_is_refused(world, capsys, flags, outcome, evidence):
 def test_refit_background_on_a_calibrated_model_acts(world):
     """A model.json re-used after the rig was moved (the ambient field changed):
     --fit-background re-fits the model's field and the poses recover."""
-    d, files, rig, truth = world
+    d, _files, rig, truth = world
     stale = _calibrated(rig, BG_uT + np.array([15.0, -10.0, 8.0]))
     rec = magrs.read_recording(d / "rec.h5")
     before = magrs.Tracker(rig, model=stale).localize(rec.B)
@@ -117,7 +117,7 @@ def test_refit_background_on_a_calibrated_model_acts(world):
 
 def test_step_follows_the_batch(world):
     """Live steps give the poses of the batch (same LM, warm-started)."""
-    d, files, rig, truth = world
+    d, files, rig, _truth = world
     rec = magrs.read_recording(d / "rec.h5")
     for kw in ({}, {"model": files["M"]}, {"lut": files["L"]}):
         tracker = magrs.Tracker(rig, **kw)
@@ -142,7 +142,7 @@ def test_step_without_enough_readings_restarts(world):
 
 
 def test_api_refusals_name_the_argument(world):
-    d, files, rig, _ = world
+    _d, files, rig, _ = world
     with pytest.raises(magrs.MagrsError, match="source"):
         magrs.Tracker(rig, source="nope")
     with pytest.raises(magrs.MagrsError, match="source"):

@@ -155,7 +155,9 @@ class Tracker:
                 "pirnet: the PIRNet and the lookup table do not pair: one is for physics + PIRNet "
                 "(calibrated base), the other for the dipole"
             )
-        if self.model is not None and ((self.lut is not None and not phys_lut) or (self.pirnet is not None and not phys_pirnet)):
+        if self.model is not None and (
+            (self.lut is not None and not phys_lut) or (self.pirnet is not None and not phys_pirnet)
+        ):
             name = "lut" if self.lut is not None and not phys_lut else "pirnet"
             raise MagrsError(
                 f"{name}: made for the dipole LM; with a calibrated model use one trained on it "
@@ -167,7 +169,9 @@ class Tracker:
         if self.model is not None and self.source != "dipole":
             raise MagrsError(f"source: {self.source!r} does not act with a calibrated model (it fixes its own source)")
         if corrected and self.model is None and self.source != "dipole":
-            raise MagrsError(f"source: the {self.correction} corrects the dipole LM; {self.source!r} is refused with it")
+            raise MagrsError(
+                f"source: the {self.correction} corrects the dipole LM; {self.source!r} is refused with it"
+            )
         fit = "fit_background" if self.fit_background else "fit_strength" if self.fit_strength else None
         if fit and corrected and (self.model is not None or self.correction == "pirnet"):
             what = "physics + PIRNet" if self.model is not None else "the PIRNet direct variant"
@@ -182,7 +186,9 @@ class Tracker:
             found.append(("the physics + PIRNet model's base", self.pirnet.base.model))
         if phys_lut:
             assert self.lut is not None and self.lut.base_model is not None
-            found.append(("the physics lookup table's base", as_calibrated(json.loads(self.lut.base_model), where="lut")))
+            found.append(
+                ("the physics lookup table's base", as_calibrated(json.loads(self.lut.base_model), where="lut"))
+            )
         if not found:
             return None
         for name, m in found:
@@ -400,7 +406,7 @@ def _load_lut(lut: Any) -> Optional[LookupTable]:
     if isinstance(lut, (str, os.PathLike)):
         if not os.path.exists(lut):
             raise MagrsError(f"lut: {lut}: no such file")
-        return LookupTable.load(lut)
+        return LookupTable.load(os.fspath(lut))
     raise MagrsError(f"lut: expected a LookupTable or a .npz path, got {type(lut).__name__}")
 
 
@@ -412,7 +418,7 @@ def _load_pirnet(pirnet: Any) -> Any:
             raise MagrsError(f"pirnet: {pirnet}: no such file")
         from .learn.pirnet import load_pirnet
 
-        return load_pirnet(pirnet)
+        return load_pirnet(os.fspath(pirnet))
     if not hasattr(pirnet, "net") or not hasattr(pirnet, "rig"):
         raise MagrsError(f"pirnet: expected a PIRNet or a .pt path, got {type(pirnet).__name__}")
     return pirnet

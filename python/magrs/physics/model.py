@@ -44,10 +44,11 @@ class SourceSpecDict(TypedDict):
     strength_uT_mm3: float  # k = mu0 m / 4 pi
 
 
-class EffectSpecDict(TypedDict, total=False):
+class EffectSpecDict(TypedDict):
     """One catalogue term: ``name`` plus its parameters (docs/formats.md section 3)."""
 
     name: str
+    params: dict[str, Any]
 
 
 class ModelSpecDict(TypedDict):
@@ -239,7 +240,9 @@ def as_calibrated(model: Any, *, where: str = "model") -> CalibratedModel:
         return CalibratedModel.from_dict(model, where=where)
     if isinstance(model, (str, os.PathLike)):
         return CalibratedModel.load(model)
-    raise MagrsError(f"{where}: expected a CalibratedModel, a model.json path or its document, got {type(model).__name__}")
+    raise MagrsError(
+        f"{where}: expected a CalibratedModel, a model.json path or its document, got {type(model).__name__}"
+    )
 
 
 def _canonical(d: dict[str, Any]) -> str:

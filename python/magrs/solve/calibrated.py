@@ -75,7 +75,9 @@ def localize_calibrated(
     tt = _times(t, b.shape[0])
     if init is None:
         masked = np.where(w > 0, b, np.nan)
-        x0 = localize_source(masked, model.rig, model=model.nominal, fit_background=True, track=track, threads=threads).pose
+        x0 = localize_source(
+            masked, model.rig, model=model.nominal, fit_background=True, track=track, threads=threads
+        ).pose
         init_in_array_frame = True
     else:
         x0 = poses_array("init", init)
@@ -120,10 +122,10 @@ def _as_localization(out: dict[str, Any]) -> Localization:
 def _free_terms(model: CalibratedModel, background: bool, strength: bool) -> CalibratedModel:
     """``model`` with the background and moment-scale terms present (neutral when added)."""
     if background and model.effect("background_field") is None:
-        bg: EffectSpecDict = {"name": "background_field", "params": {"field_uT": [0.0, 0.0, 0.0]}}  # type: ignore[typeddict-unknown-key]
+        bg: EffectSpecDict = {"name": "background_field", "params": {"field_uT": [0.0, 0.0, 0.0]}}
         model = model.with_effect(bg)
     if strength and model.effect("moment_scale") is None:
-        ms: EffectSpecDict = {"name": "moment_scale", "params": {"scale": 1.0}}  # type: ignore[typeddict-unknown-key]
+        ms: EffectSpecDict = {"name": "moment_scale", "params": {"scale": 1.0}}
         model = model.with_effect(ms)
     return model
 
@@ -158,14 +160,7 @@ def refit_calibrated(
     ok = np.all(np.isfinite(start.pose), axis=1)
     if ok.sum() < 2:
         raise MagrsError("readings: too few frames with a solution to re-fit the background/strength")
-    paths, steps = [], []
-    for k, e in enumerate(m.spec["effects"]):
-        if background and e["name"] == "background_field":
-            paths += [f"/effects/{k}/params/field_uT/{a}" for a in range(3)]
-            steps += [0.1, 0.1, 0.1]
-        if strength and e["name"] == "moment_scale":
-            paths.append(f"/effects/{k}/params/scale")
-            steps.append(1e-3)
+    paths, steps = _free_paths(m, background, strength)
     out = _core.calibrate(
         m.spec_json,
         paths,
@@ -176,16 +171,32 @@ def refit_calibrated(
         m.weights(b[ok]),
         fit_poses=True,
     )
-    effects = [dict(e) for e in m.spec["effects"]]
-    for path, value in zip(paths, np.asarray(out["theta"], dtype=float)):
-        _, _, k, _, name, *rest = path.split("/")
-        params = dict(effects[int(k)]["params"])  # type: ignore[typeddict-item]
-        if rest:
-            vec = list(params[name])
-            vec[int(rest[0])] = float(value)
-            params[name] = vec
+    return _with_values(m, paths, np.asarray(out["theta"], dtype=float))
+
+
+def _free_paths(m: CalibratedModel, background: bool, strength: bool) -> tuple[list[str], list[float]]:
+    """JSON pointers (and finite-difference steps) of the re-fitted parameters."""
+    paths: list[str] = []
+    steps: list[float] = []
+    for k, e in enumerate(m.spec["effects"]):
+        if background and e["name"] == "background_field":
+            paths += [f"/effects/{k}/params/field_uT/{a}" for a in range(3)]
+            steps += [0.1, 0.1, 0.1]
+        if strength and e["name"] == "moment_scale":
+            paths.append(f"/effects/{k}/params/scale")
+            steps.append(1e-3)
+    return paths, steps
+
+
+def _with_values(m: CalibratedModel, paths: list[str], theta: np.ndarray) -> CalibratedModel:
+    """A copy of ``m`` with the parameters at ``paths`` set to ``theta``."""
+    effects: list[EffectSpecDict] = [{"name": e["name"], "params": dict(e["params"])} for e in m.spec["effects"]]
+    for path, value in zip(paths, theta):
+        parts = path.split("/")  # "", "effects", k, "params", name[, component]
+        params = effects[int(parts[2])]["params"]
+        if len(parts) > 5:
+            comp = int(parts[5])
+            params[parts[4]] = [float(value) if a == comp else v for a, v in enumerate(params[parts[4]])]
         else:
-            params[name] = float(value)
-        effects[int(k)] = {**effects[int(k)], "params": params}
-    spec = {**m.spec, "effects": effects}
-    return replace(m, spec=spec)  # type: ignore[arg-type]
+            params[parts[4]] = float(value)
+    return replace(m, spec={**m.spec, "effects": effects})

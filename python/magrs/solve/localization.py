@@ -32,7 +32,7 @@ def localize(
     *,
     init: Optional[Any] = None,
     track: bool = False,
-    model: Union[str, CalibratedModel, "os.PathLike[str]", dict[str, Any]] = "dipole",
+    model: Union[str, CalibratedModel, os.PathLike[str], dict[str, Any]] = "dipole",
     fit_strength: bool = False,
     fit_background: bool = False,
     sigma_uT: Optional[float] = None,
@@ -77,16 +77,22 @@ def localize(
             threads=threads,
         )
     cal = as_calibrated(model)
-    given = dict(sigma_uT=sigma_uT, drop_saturated=drop_saturated, n_starts=n_starts, grid=tuple(grid), restart_rms_uT=restart_rms_uT)
+    given = dict(
+        sigma_uT=sigma_uT,
+        drop_saturated=drop_saturated,
+        n_starts=n_starts,
+        grid=tuple(grid),
+        restart_rms_uT=restart_rms_uT,
+    )
     for name, default in _SOURCE_ONLY.items():
         if given[name] != default:
-            raise MagrsError(f"{name}: only acts with a source model; a calibrated model fixes its own noise and starts")
+            raise MagrsError(
+                f"{name}: only acts with a source model; a calibrated model fixes its own noise and starts"
+            )
     if not isinstance(rig, Rig):
         raise MagrsError(f"rig: expected a magrs.Rig, got {type(rig).__name__}")
     if rig.n_sensors != cal.n_sensors:
         raise MagrsError(f"model: made for {cal.n_sensors} sensors, the rig has {rig.n_sensors}")
     if fit_background or fit_strength:
         cal = refit_calibrated(cal, readings, t, background=fit_background, strength=fit_strength)
-    return localize_calibrated(
-        cal, readings, t, init=init, track=track, max_iterations=max_iterations, threads=threads
-    )
+    return localize_calibrated(cal, readings, t, init=init, track=track, max_iterations=max_iterations, threads=threads)

@@ -40,10 +40,10 @@ from typing import Any, Optional, Union
 import numpy as np
 
 from .. import _core
-from ..physics.datasets import fibonacci_sphere
 from ..errors import MagrsError
-from .localization import localize
+from ..physics.datasets import fibonacci_sphere
 from ..rig import Rig
+from .localization import localize
 
 LUT_FORMAT = "magrs-lut"
 LUT_VERSION = 1

@@ -75,7 +75,6 @@ class Localization:
         return int(self.pose.shape[0])
 
 
-
 def pose_errors(estimate: Any, truth: Any) -> tuple[np.ndarray, np.ndarray]:
     """Position error (mm) and orientation error (deg) per frame.
 
