@@ -11,7 +11,7 @@ from ._core import MagrsError
 
 
 class FormatError(MagrsError):
-    """A file does not follow the magrs interchange formats (FORMAT.md)."""
+    """A file does not follow the magrs interchange formats (docs/formats.md)."""
 
 
 __all__ = ["FormatError", "MagrsError"]

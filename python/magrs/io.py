@@ -1,4 +1,4 @@
-"""Files: the recording (FORMAT.md section 1) and pose estimates (section 4).
+"""Files: the recording (docs/formats.md section 1) and pose estimates (section 4).
 
 Both are HDF5. Readers validate everything the format asks for and raise a
 :class:`~magrs.errors.FormatError` (a ``ValueError``) naming the missing or
@@ -250,7 +250,7 @@ def _open(path: PathLike, mode: str, where: str) -> h5py.File:
 
 # ----------------------------------------------------------------- recordings
 def read_recording(path: PathLike) -> Recording:
-    """Read and validate a recording (FORMAT.md section 1)."""
+    """Read and validate a recording (docs/formats.md section 1)."""
     where = str(path)
     with _open(path, "r", where) as f:
         _check_header(f, RECORDING_FORMAT, where)
@@ -278,7 +278,7 @@ def read_recording(path: PathLike) -> Recording:
 
 
 def write_recording(path: PathLike, rec: Recording) -> None:
-    """Write a whole recording (FORMAT.md section 1)."""
+    """Write a whole recording (docs/formats.md section 1)."""
     with RecordingWriter(
         path,
         rec.rig,
@@ -424,7 +424,7 @@ class RecordingWriter:
 # --------------------------------------------------------------------- poses
 @dataclass
 class PoseEstimates:
-    """Pose estimates in memory (FORMAT.md section 4)."""
+    """Pose estimates in memory (docs/formats.md section 4)."""
 
     pose: np.ndarray
     residual_uT: np.ndarray
@@ -442,7 +442,7 @@ def write_poses(
     covariance: Any = None,
     model: str = "dipole",
 ) -> None:
-    """Write pose estimates (FORMAT.md section 4); NaN rows where no solution."""
+    """Write pose estimates (docs/formats.md section 4); NaN rows where no solution."""
     p = np.asarray(pose, dtype=np.float64)
     t = p.shape[0] if p.ndim == 2 else -1
     if p.ndim != 2 or p.shape[1] != 6:
@@ -467,7 +467,7 @@ def write_poses(
 
 
 def read_poses(path: PathLike) -> PoseEstimates:
-    """Read and validate pose estimates (FORMAT.md section 4)."""
+    """Read and validate pose estimates (docs/formats.md section 4)."""
     where = str(path)
     with _open(path, "r", where) as f:
         _check_header(f, POSES_FORMAT, where)

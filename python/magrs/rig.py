@@ -2,7 +2,7 @@
 
 Units: millimetres, microtesla, tesla for remanence. A rig loads from and
 saves to TOML (:meth:`Rig.load`, :meth:`Rig.save`) and travels inside every
-recording file (FORMAT.md section 1).
+recording file (docs/formats.md section 1).
 
 Sensor order of :meth:`Rig.default`: row-major over the 5x5 grid, x fastest,
 ``index = iy * 5 + ix`` with ``x = -80 + 40 ix`` and ``y = -80 + 40 iy`` (mm).

@@ -270,7 +270,7 @@ def read_truth(path: PathLike) -> dict[str, Any]:
 def write_simulated_set(
     path: PathLike, rig: Rig, poses: np.ndarray, b: np.ndarray, *, progress: bool = False, chunk: int = 8192
 ) -> None:
-    """Write a simulated set as a recording (FORMAT.md section 1, source "simulated"),
+    """Write a simulated set as a recording (docs/formats.md section 1, source "simulated"),
     with the poses as reference poses and one configuration per sample."""
     from tqdm import tqdm
 
