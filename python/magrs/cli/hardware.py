@@ -2,9 +2,10 @@
 
 magrs emulate [PORT] [--trajectory circle|random-walk|static] [--rate HZ] ...
 magrs record PORT --out REC.h5 [--frames N | --seconds S] [--rig RIG.toml] [--reconnect]
-magrs track PORT [--model M] [--out POSES.h5|.csv] [--json] [--view]
+magrs track PORT [--model M|model.json] [--pirnet P] [--lut L] [--out POSES.h5|.csv] [--json] [--view]
 
-:func:`add_serial_commands` adds them to the parser of :mod:`magrs.cli`.
+:func:`add_serial_commands` adds them to the parser of :mod:`magrs.cli.main`; ``track`` builds its
+pipeline with :func:`magrs.cli.pipeline_flags.build_tracker`, so ``--model/--pirnet/--lut`` act as in ``localize``.
 """
 
 from __future__ import annotations
@@ -13,9 +14,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, Optional
 
-from ..errors import MagrsError
 from ..rig import Rig
 
 EXIT_PORT = 3
@@ -48,13 +48,47 @@ def _print_counters(res: Any, stats_json: Any) -> None:
 
 
 def cmd_emulate(args: argparse.Namespace) -> int:
-    from ..hardware.emulator import run_emulator
+    from ..hardware.emulator import Emulator, Faults, run_emulator
 
-    return run_emulator(args)
+    rig = _rig(args)
+    fault_seed = args.fault_seed if args.fault_seed is not None else (None if args.seed is None else args.seed + 1)
+    faults = Faults(
+        bit_flips=args.bit_flips,
+        drop_bytes=args.drop_bytes,
+        truncate=args.truncate,
+        garbage=args.garbage,
+        seq_jump=args.seq_jump,
+        seed=fault_seed,
+    )
+    emu = Emulator(
+        rig,
+        trajectory=args.trajectory,
+        rate_hz=args.rate,
+        seed=args.seed,
+        protocol=args.protocol,
+        model=args.model,
+        noise_uT=args.noise,
+        faults=faults,
+        skip=args.skip,
+        seq_start=args.seq_start,
+        t_start_us=args.t_start_us,
+        clock_ppm=args.clock_ppm,
+        period_s=args.period,
+    )
+    return run_emulator(
+        emu,
+        args.port,
+        baudrate=args.baud,
+        frames=args.frames,
+        seconds=args.seconds,
+        fault_log=args.fault_log,
+        wait=not args.no_wait,
+        linger_s=args.linger,
+    )
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from ..hardware.serial import record
+    from ..hardware.record import record
 
     rig = _rig(args)
     res = record(
@@ -76,45 +110,28 @@ def cmd_record(args: argparse.Namespace) -> int:
     return _exit_status(res, "record")
 
 
+def _display(args: argparse.Namespace) -> Optional[IO[str]]:
+    """The terminal for the live status line: stderr, else stdout without ``--json``; none with ``--no-display``."""
+    if args.no_display:
+        return None
+    if sys.stderr.isatty():
+        return sys.stderr
+    if sys.stdout.isatty() and not args.json:
+        return sys.stdout
+    return None
+
+
 def cmd_track(args: argparse.Namespace) -> int:
-    from ..hardware.serial import latency_stats, track
+    from ..hardware.live import track
+    from ..hardware.record import latency_stats
+    from .pipeline_flags import build_tracker
 
     rig = _rig(args)
-    lut = pirnet = calibrated = None
-    model = args.model
-    if args.lut:
-        from ..solve.lut import LookupTable
-
-        if not Path(args.lut).exists():
-            raise MagrsError(f"--lut {args.lut}: no such file")
-        lut = LookupTable.load(args.lut)
-    if args.pirnet and lut is None:
-        from ..learn.pirnet import load_pirnet
-
-        if not Path(args.pirnet).exists():
-            raise MagrsError(f"--pirnet {args.pirnet}: no such file")
-        pirnet = load_pirnet(args.pirnet)
-    if model.endswith(".json"):
-        from ..physics.model import CalibratedModel
-
-        calibrated = CalibratedModel.load(model)
-        model = "dipole"
-    for other, name in ((lut, "--lut"), (pirnet, "--pirnet")):
-        if other is not None and other.rig.n_sensors != rig.n_sensors:
-            raise MagrsError(f"{name}: made for {other.rig.n_sensors} sensors, the rig has {rig.n_sensors}")
-    display = None
-    if not args.no_display:
-        if sys.stderr.isatty():
-            display = sys.stderr
-        elif sys.stdout.isatty() and not args.json:
-            display = sys.stdout
+    tracker = build_tracker(rig, args)  # --model/--pirnet/--lut exactly as magrs localize reads them
     res = track(
         args.port,
         rig,
-        model=model,
-        lut=lut,
-        pirnet=pirnet,
-        calibrated=calibrated,
+        tracker=tracker,
         frames=args.frames,
         seconds=args.seconds,
         protocol=args.protocol,
@@ -124,12 +141,12 @@ def cmd_track(args: argparse.Namespace) -> int:
         reconnect_timeout=args.reconnect_timeout,
         out=args.out,
         json_out=sys.stdout if args.json else None,
-        display=display,
+        display=_display(args),
         view=args.view,
     )
     info = sys.stderr if args.json else sys.stdout
     lat = latency_stats(res.latency_us)
-    msg = f"magrs track: {res.frames} frames tracked ({res.reason})"
+    msg = f"magrs track: {res.frames} frames tracked ({res.reason}; {tracker.label}, {tracker.frame} frame)"
     if lat.get("n"):
         msg += f"; latency us mean {lat['mean']:.0f} p50 {lat['p50']:.0f} p99 {lat['p99']:.0f} max {lat['max']:.0f}"
     print(msg, file=info)
@@ -188,7 +205,7 @@ def add_serial_commands(sub: Any) -> None:
 
     rc = sub.add_parser("record", help="record frames from a serial port into a recording (HDF5)")
     _port_options(rc)
-    rc.add_argument("--out", required=True, help="recording to write (HDF5, FORMAT.md section 1)")
+    rc.add_argument("--out", required=True, help="recording to write (HDF5, docs/formats.md section 1)")
     rc.set_defaults(func=cmd_record)
 
     tr = sub.add_parser("track", help="live magnet poses from a serial port")
@@ -198,9 +215,13 @@ def add_serial_commands(sub: Any) -> None:
         default="dipole",
         help="source model: dipole (default), octupole, exact, or a calibrated model.json from magrs diagnose",
     )
-    tr.add_argument("--pirnet", help="PIRNet model (magrs train); alone: LM on the PIRNet-corrected model")
-    tr.add_argument("--lut", help="lookup table (magrs build-lut) applied to the dipole estimate")
-    tr.add_argument("--out", help="poses to write: .csv (incremental) or HDF5 (FORMAT.md section 4)")
+    tr.add_argument(
+        "--pirnet",
+        help="PIRNet model (magrs train): alone, LM on the PIRNet-corrected model; with --lut, checked to match "
+        "the table and its stored background used",
+    )
+    tr.add_argument("--lut", help="lookup table (magrs build-lut) correcting the dipole estimate")
+    tr.add_argument("--out", help="poses to write: .csv (incremental) or HDF5 (docs/formats.md section 4)")
     tr.add_argument("--json", action="store_true", help="one JSON object per frame on stdout")
     tr.add_argument("--view", action="store_true", help="live 3D view (matplotlib)")
     tr.add_argument("--no-display", action="store_true", help="no live status line on the terminal")

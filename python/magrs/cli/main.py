@@ -19,12 +19,11 @@ import numpy as np
 from .. import __version__
 from ..errors import MagrsError
 from ..io import read_recording, write_poses
-from ..solve.localization import localize, pose_errors
-from ..evaluate.pirnet_eval import add_pirnet_commands
-from ..pipeline import Tracker
 from ..rig import Rig
+from ..solve.localization import pose_errors
 from .hardware import add_serial_commands
-from ..physics.simulation import MODELS
+from .ml import add_pirnet_commands
+from .pipeline_flags import build_tracker, flag_errors
 
 
 def report_against_reference(reference: Optional[np.ndarray], poses: np.ndarray) -> None:
@@ -44,37 +43,6 @@ def _progress(total: int, desc: str):  # type: ignore[no-untyped-def]
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="frame", disable=None, file=sys.stderr, leave=False)
-
-
-_FLAGS = {"model": "--model", "pirnet": "--pirnet", "lut": "--lut", "source": "--model",
-          "fit_background": "--fit-background", "fit_strength": "--fit-strength", "init": "--init"}  # fmt: skip
-
-
-def flag_errors(err: MagrsError) -> MagrsError:
-    """A pipeline error worded with the command-line flag instead of the keyword."""
-    msg = str(err)
-    head, sep, rest = msg.partition(":")
-    return MagrsError(f"{_FLAGS[head]}{sep}{rest}") if head in _FLAGS else err
-
-
-def build_tracker(rig: Rig, args: argparse.Namespace) -> Tracker:
-    """The :class:`magrs.Tracker` that ``--model/--pirnet/--lut/--fit-*`` describe."""
-    name = str(args.model)
-    if name not in MODELS and not (name.endswith(".json") or Path(name).exists()):
-        raise MagrsError(f"--model: unknown model {name!r} (available: {', '.join(MODELS)} or a model.json)")
-    try:
-        return Tracker(
-            rig,
-            source=name if name in MODELS else "dipole",
-            model=None if name in MODELS else name,
-            pirnet=getattr(args, "pirnet", None),
-            lut=getattr(args, "lut", None),
-            fit_background=bool(getattr(args, "fit_background", False)),
-            fit_strength=bool(getattr(args, "fit_strength", False)),
-            threads=getattr(args, "threads", None),
-        )
-    except MagrsError as e:
-        raise flag_errors(e) from None
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
@@ -172,9 +140,9 @@ def cmd_rig(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from ..io import write_recording
     from ..physics import datasets as ds
     from ..physics.effects import random_effects
-    from ..io import write_recording
 
     rig = Rig.load(args.rig) if args.rig else Rig.default()
     t0 = time.perf_counter()
@@ -238,8 +206,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_import_csv(args: argparse.Namespace) -> int:
-    from ..physics.datasets import import_csv
     from ..io import write_recording
+    from ..physics.datasets import import_csv
 
     rig = Rig.load(args.rig) if args.rig else Rig.default()
     rec = import_csv(args.csv, rig, units=args.units, counts=args.counts)

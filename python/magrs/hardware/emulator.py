@@ -4,11 +4,11 @@
 magnet along a trajectory, computes the readings with :func:`magrs.simulate`
 (plus the sensor noise), quantises them to counts with the rig's LSB, clips
 them to the range with overflow flags, and streams binary v1 packets
-(FORMAT.md section 2) or text v1 lines (``docs/serial.md``) paced on a
+(``docs/formats.md`` section 2) or text v1 lines (``docs/serial.md``) paced on a
 deadline schedule. It backs ``magrs emulate``.
 
 Fault injection is designed so that every injected fault is exactly one
-counted event of :class:`magrs.serial.Counters` (the mapping is in
+counted event of :class:`magrs.hardware.protocol.Counters` (the mapping is in
 ``docs/serial.md``): at most one corruption per packet, never on the first
 packet (nor on the last one when the frame count is known), garbage only
 between packets and terminated by its own delimiter. :class:`EmulatorReport`
@@ -30,14 +30,15 @@ import time
 import tty
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
-from typing import IO, Any, Callable, Optional
+from pathlib import Path
+from typing import IO, Any, Callable, Optional, Union
 
 import numpy as np
 
 from ..errors import MagrsError
-from ..rig import Rig
-from .serial import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED, cobs_encode, packet_payload
 from ..physics.simulation import simulate
+from ..rig import Rig
+from .protocol import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED, cobs_encode, packet_payload
 
 TRAJECTORIES = ("circle", "random-walk", "static")
 """Trajectories of :class:`Emulator`."""
@@ -156,7 +157,7 @@ class EmulatorReport:
         return (n - 1) / self.elapsed_s if self.elapsed_s > 0 and n > 1 else math.nan
 
     def expected_counters(self) -> dict[str, int]:
-        """The :class:`magrs.serial.Counters` values of a reader that read
+        """The :class:`magrs.hardware.protocol.Counters` values of a reader that read
         everything written, from the first byte."""
         lost = gaps = 0
         s = self.intact_seqs
@@ -372,45 +373,59 @@ class Emulator:
             Inject nothing into this frame (the first and the last).
         """
         fl = self.faults
-        r = self.report
-        rng = self._frng
-        u = rng.random() if fl.any and not protect else 2.0
-        kind = None
+        kind = self._pick_fault(protect)
+        out = self._binary_wire(f, kind) if self.protocol == "binary" else self._text_wire(f, kind)
+        self._count(f, kind)
+        if not protect and fl.garbage and self._frng.random() < fl.garbage:
+            out += self._garbage()
+        self.report.packets += 1
+        return out
+
+    def _pick_fault(self, protect: bool) -> Optional[str]:
+        """``"bit_flip"``, ``"drop_bytes"``, ``"truncate"`` or ``None`` (one draw per packet)."""
+        fl = self.faults
+        u = self._frng.random() if fl.any and not protect else 2.0
         if u < fl.bit_flips:
-            kind = "bit_flip"
-        elif u < fl.bit_flips + fl.drop_bytes:
-            kind = "drop_bytes"
-        elif u < fl.bit_flips + fl.drop_bytes + fl.truncate:
-            kind = "truncate"
-        if self.protocol == "binary":
-            payload = packet_payload(f.seq, f.t_us, self.lsb_uT, f.counts, f.status)
-            if kind == "bit_flip":
-                buf = bytearray(payload)
-                i = int(rng.integers(4, len(buf)))
-                buf[i] ^= 1 << int(rng.integers(0, 8))
-                out = cobs_encode(bytes(buf)) + b"\x00"
-            else:
-                enc = cobs_encode(payload)
-                if kind == "drop_bytes":
-                    k = 1 + len(payload) // 254
-                    drop = set(rng.choice(np.arange(5, len(enc)), size=k, replace=False).tolist())
-                    enc = bytes(b for j, b in enumerate(enc) if j not in drop)
-                elif kind == "truncate":
-                    enc = enc[: int(rng.integers(1, len(payload) + 1))]
-                out = enc + b"\x00"
-        else:
-            body, tail = self._text_line(f)
-            if kind == "bit_flip":
-                buf = bytearray(body)
-                buf[int(rng.integers(1, len(buf)))] ^= 1 << int(rng.integers(0, 8))
-                out = bytes(buf) + tail
-            elif kind == "drop_bytes":
-                j = int(rng.integers(1, len(body)))
-                out = body[:j] + body[j + 1 :] + tail
-            elif kind == "truncate":
-                out = body[: int(rng.integers(1, len(body)))] + b"\r\n"
-            else:
-                out = body + tail
+            return "bit_flip"
+        if u < fl.bit_flips + fl.drop_bytes:
+            return "drop_bytes"
+        if u < fl.bit_flips + fl.drop_bytes + fl.truncate:
+            return "truncate"
+        return None
+
+    def _binary_wire(self, f: EmittedFrame, kind: Optional[str]) -> bytes:
+        rng = self._frng
+        payload = packet_payload(f.seq, f.t_us, self.lsb_uT, f.counts, f.status)
+        if kind == "bit_flip":
+            buf = bytearray(payload)
+            i = int(rng.integers(4, len(buf)))
+            buf[i] ^= 1 << int(rng.integers(0, 8))
+            return cobs_encode(bytes(buf)) + b"\x00"
+        enc = cobs_encode(payload)
+        if kind == "drop_bytes":
+            k = 1 + len(payload) // 254
+            drop = set(rng.choice(np.arange(5, len(enc)), size=k, replace=False).tolist())
+            enc = bytes(b for j, b in enumerate(enc) if j not in drop)
+        elif kind == "truncate":
+            enc = enc[: int(rng.integers(1, len(payload) + 1))]
+        return enc + b"\x00"
+
+    def _text_wire(self, f: EmittedFrame, kind: Optional[str]) -> bytes:
+        rng = self._frng
+        body, tail = self._text_line(f)
+        if kind == "bit_flip":
+            buf = bytearray(body)
+            buf[int(rng.integers(1, len(buf)))] ^= 1 << int(rng.integers(0, 8))
+            return bytes(buf) + tail
+        if kind == "drop_bytes":
+            j = int(rng.integers(1, len(body)))
+            return body[:j] + body[j + 1 :] + tail
+        if kind == "truncate":
+            return body[: int(rng.integers(1, len(body)))] + b"\r\n"
+        return body + tail
+
+    def _count(self, f: EmittedFrame, kind: Optional[str]) -> None:
+        r = self.report
         if kind == "bit_flip":
             r.bit_flips += 1
         elif kind == "drop_bytes":
@@ -422,10 +437,6 @@ class Emulator:
             r.intact_seqs.append(f.seq)
             r.saturated += int(((f.status & STATUS_OVERFLOW) != 0).sum())
             r.skipped += int(((f.status & STATUS_SKIPPED) != 0).sum())
-        if not protect and fl.garbage and rng.random() < fl.garbage:
-            out += self._garbage()
-        r.packets += 1
-        return out
 
     def _garbage(self) -> bytes:
         rng = self._frng
@@ -506,21 +517,13 @@ class Emulator:
         ev = stop or threading.Event()
         r = self.report
         it = self.frames()
-        period = 1.0 / self.rate_hz
         t0 = time.perf_counter()
+        pace = _Schedule(self.rate_hz, ev, r, t0) if realtime else None
         k = 0
         first_heard = True  # the first frame a (re)connected reader hears is never corrupted
         while not ev.is_set() and (frames is None or k < frames):
-            if realtime:
-                due = t0 + k * period
-                now = time.perf_counter()
-                if now < due:
-                    ev.wait(due - now)
-                    if ev.is_set():
-                        break
-                elif now - due > 1.0:
-                    t0 = now - k * period
-                    r.late_rebases += 1
+            if pace is not None and not pace.wait(k):
+                break
             last = frames is not None and k == frames - 1
             if k > 0:
                 self._maybe_jump(last)
@@ -530,24 +533,55 @@ class Emulator:
                 r.unheard += 1
                 first_heard = True
                 continue
-            before = (r.bit_flips, r.drop_bytes, r.truncated, r.garbage_bursts)
-            data = self.wire(f, protect=first_heard or last)
-            if self.protocol == "text" and (first_heard or f.index % max(1, round(self.rate_hz)) == 0):
-                data = self.header() + data  # first, then once a second for late listeners
+            data, intact = self._framed(f, first_heard=first_heard, last=last, fault_log=fault_log)
             first_heard = False
-            intact = (r.bit_flips, r.drop_bytes, r.truncated) == before[:3]
-            if fault_log is not None:
-                after = (r.bit_flips, r.drop_bytes, r.truncated, r.garbage_bursts)
-                for name, a, b in zip(("bit_flip", "drop_bytes", "truncate", "garbage"), before, after):
-                    if b > a:
-                        fault_log.write(json.dumps({"seq": f.seq, "index": f.index, "fault": name}) + "\n")
-                fault_log.flush()
             write(data)
             r.bytes += len(data)
             if on_frame is not None:
                 on_frame(f, intact)
-        r.elapsed_s = time.perf_counter() - t0
+        r.elapsed_s = time.perf_counter() - (pace.t0 if pace is not None else t0)  # from the re-based start
         return r
+
+    def _framed(
+        self, f: EmittedFrame, *, first_heard: bool, last: bool, fault_log: Optional[IO[str]]
+    ) -> tuple[bytes, bool]:
+        """The bytes :meth:`stream` writes for ``f`` (text: a header first, then once a second) and
+        whether it went out intact; each injected fault is logged to ``fault_log``."""
+        r = self.report
+        before = (r.bit_flips, r.drop_bytes, r.truncated, r.garbage_bursts)
+        data = self.wire(f, protect=first_heard or last)
+        if self.protocol == "text" and (first_heard or f.index % max(1, round(self.rate_hz)) == 0):
+            data = self.header() + data  # first, then once a second for late listeners
+        after = (r.bit_flips, r.drop_bytes, r.truncated, r.garbage_bursts)
+        if fault_log is not None:
+            for name, a, b in zip(("bit_flip", "drop_bytes", "truncate", "garbage"), before, after):
+                if b > a:
+                    fault_log.write(json.dumps({"seq": f.seq, "index": f.index, "fault": name}) + "\n")
+            fault_log.flush()
+        return data, after[:3] == before[:3]
+
+
+class _Schedule:
+    """Deadline pacing: frame k is due at ``t0 + k / rate_hz``; more than 1 s
+    behind, the schedule is re-based (counted in ``report.late_rebases``) instead of bursting."""
+
+    def __init__(self, rate_hz: float, stop: threading.Event, report: EmulatorReport, t0: float) -> None:
+        self.period = 1.0 / rate_hz
+        self.stop = stop
+        self.report = report
+        self.t0 = t0
+
+    def wait(self, k: int) -> bool:
+        """Sleep until frame ``k`` is due; ``False`` when stopped meanwhile."""
+        due = self.t0 + k * self.period
+        now = time.perf_counter()
+        if now < due:
+            self.stop.wait(due - now)
+            return not self.stop.is_set()
+        if now - due > 1.0:
+            self.t0 = now - k * self.period
+            self.report.late_rebases += 1
+        return True
 
 
 # ------------------------------------------------------------------- ports
@@ -603,85 +637,68 @@ def wire_bytes_per_frame(rig: Rig, protocol: str) -> int:
     return 24 + 3 * n * 6
 
 
-def run_emulator(args: Any, out: IO[str] = sys.stdout, err: IO[str] = sys.stderr) -> int:
-    """``magrs emulate`` (``args`` from its argparse parser)."""
-    rig = Rig.load(args.rig) if args.rig else Rig.default()
-    faults = Faults(
-        bit_flips=args.bit_flips,
-        drop_bytes=args.drop_bytes,
-        truncate=args.truncate,
-        garbage=args.garbage,
-        seq_jump=args.seq_jump,
-        seed=args.fault_seed if args.fault_seed is not None else (None if args.seed is None else args.seed + 1),
-    )
-    emu = Emulator(
-        rig,
-        trajectory=args.trajectory,
-        rate_hz=args.rate,
-        seed=args.seed,
-        protocol=args.protocol,
-        model=args.model,
-        noise_uT=args.noise,
-        faults=faults,
-        skip=args.skip,
-        seq_start=args.seq_start,
-        t_start_us=args.t_start_us,
-        clock_ppm=args.clock_ppm,
-        period_s=args.period,
-    )
-    need = wire_bytes_per_frame(rig, args.protocol) * 10 * args.rate
-    if need > args.baud:
-        print(
-            f"magrs emulate: warning: {args.rate:g} Hz of {args.protocol} frames needs about {need:.0f} baud, "
-            f"more than --baud {args.baud}: a real UART would fall behind",
-            file=err,
-        )
+def run_emulator(
+    emulator: Emulator,
+    port: Optional[str] = None,
+    *,
+    baudrate: int = 921600,
+    frames: Optional[int] = None,
+    seconds: Optional[float] = None,
+    fault_log: Optional[Union[str, Path]] = None,
+    wait: bool = True,
+    linger_s: float = 2.0,
+    out: IO[str] = sys.stdout,
+    err: IO[str] = sys.stderr,
+) -> int:
+    """``magrs emulate``: stream ``emulator`` into ``port`` or a new pseudo-terminal.
+
+    Prints ``PORT <path>`` as the first line of ``out`` (flushed), streams
+    until ``frames`` / ``seconds`` or SIGINT/SIGTERM, and prints a summary of
+    what was sent and injected on ``err``.
+
+    Parameters
+    ----------
+    emulator : Emulator
+        The firmware to play (rig, trajectory, rate, protocol, faults).
+    port : str, optional
+        A pyserial URL or device to write to; default: a new pseudo-terminal.
+    baudrate : int
+        Line speed of ``port``; a warning goes to ``err`` when the rate needs more.
+    frames, seconds : optional
+        Stop after this many frames / this long (s); default: until a signal.
+    fault_log : path, optional
+        One JSON line per injected fault, then a ``{"summary": ...}`` line.
+    wait : bool
+        Pseudo-terminal: wait until a reader opens it before streaming.
+    linger_s : float
+        Pseudo-terminal: at the end, keep it open this long (s) for the reader to drain it.
+    out, err : text streams
+
+    Returns
+    -------
+    int
+        The exit status (0).
+    """
+    _warn_baud(emulator, baudrate, err)
     stop = threading.Event()
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    log = open(args.fault_log, "w") if args.fault_log else None
-    port: Any = None
-    pty: Optional[PtyPort] = None
-    try:
-        if args.port:
-            import serial
-
-            try:
-                port = serial.serial_for_url(args.port, baudrate=args.baud, write_timeout=5.0)
-            except (serial.SerialException, OSError, ValueError) as e:
-                raise MagrsError(f"cannot open {args.port} ({e})") from None
-            print(f"PORT {args.port}", file=out, flush=True)
-            write: Callable[[bytes], Any] = port.write
-            connected = None
-        else:
-            pty = PtyPort()
-            print(f"PORT {pty.name}", file=out, flush=True)
-            write = pty.write
-            connected = pty.connected
-            if not args.no_wait and not pty.wait_connected(stop):
-                return 0
+    log_cm = open(fault_log, "w") if fault_log else contextlib.nullcontext(None)
+    with _stop_on_signals(stop), log_cm as log, _Output(port, baudrate) as dest:
+        print(f"PORT {dest.name}", file=out, flush=True)
+        if dest.pty is not None and wait and not dest.pty.wait_connected(stop):
+            return 0
         try:
-            rep = emu.stream(
-                write,
-                frames=args.frames,
-                seconds=args.seconds,
-                stop=stop,
-                connected=connected,
-                fault_log=log,
+            rep = emulator.stream(
+                dest.write, frames=frames, seconds=seconds, stop=stop, connected=dest.connected, fault_log=log
             )
         except OSError as e:
-            raise MagrsError(f"writing to {args.port or (pty.name if pty else '?')} failed ({e})") from None
-        if pty is not None and not stop.is_set():
+            raise MagrsError(f"writing to {dest.name} failed ({e})") from None
+        if dest.pty is not None and not stop.is_set():
             # let the reader drain what is buffered before the pseudo-terminal goes away
-            t_end = time.perf_counter() + args.linger
-            while time.perf_counter() < t_end and pty.connected() and not stop.is_set():
+            t_end = time.perf_counter() + linger_s
+            while time.perf_counter() < t_end and dest.pty.connected() and not stop.is_set():
                 stop.wait(0.02)
-        summary = rep.as_dict()
         if log is not None:
-            log.write(json.dumps({"summary": summary}) + "\n")
+            log.write(json.dumps({"summary": rep.as_dict()}) + "\n")
         print(
             f"magrs emulate: {rep.packets} packets ({rep.intact} intact, {rep.unheard} unheard) at "
             f"{rep.rate_hz:.2f} Hz; injected bit_flips={rep.bit_flips} drop_bytes={rep.drop_bytes} "
@@ -689,18 +706,69 @@ def run_emulator(args: Any, out: IO[str] = sys.stdout, err: IO[str] = sys.stderr
             file=err,
             flush=True,
         )
-        return 0
+    return 0
+
+
+def _warn_baud(emulator: Emulator, baudrate: int, err: IO[str]) -> None:
+    need = wire_bytes_per_frame(emulator.rig, emulator.protocol) * 10 * emulator.rate_hz
+    if need > baudrate:
+        print(
+            f"magrs emulate: warning: {emulator.rate_hz:g} Hz of {emulator.protocol} frames needs about "
+            f"{need:.0f} baud, more than --baud {baudrate}: a real UART would fall behind",
+            file=err,
+        )
+
+
+@contextlib.contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """Within the block SIGINT/SIGTERM set ``stop`` (main thread only); the old handlers come back after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
     finally:
-        if log is not None:
-            log.close()
-        if port is not None:
-            with contextlib.suppress(Exception):
-                port.flush()
-                port.close()
-        if pty is not None:
-            pty.close()
         for s, h in old.items():
             signal.signal(s, h)
+
+
+class _Output:
+    """Where :func:`run_emulator` writes: a pyserial URL or device, or a new :class:`PtyPort`."""
+
+    def __init__(self, port: Optional[str], baudrate: int) -> None:
+        self.pty: Optional[PtyPort] = None
+        self.port: Any = None
+        self.connected: Optional[Callable[[], bool]] = None
+        if port:
+            import serial
+
+            try:
+                self.port = serial.serial_for_url(port, baudrate=baudrate, write_timeout=5.0)
+            except (serial.SerialException, OSError, ValueError) as e:
+                raise MagrsError(f"cannot open {port} ({e})") from None
+            self.name: str = port
+            self.write: Callable[[bytes], Any] = self.port.write
+        else:
+            self.pty = PtyPort()
+            self.name = self.pty.name
+            self.write = self.pty.write
+            self.connected = self.pty.connected
+
+    def __enter__(self) -> _Output:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.port is not None:
+            with contextlib.suppress(Exception):
+                self.port.flush()
+                self.port.close()
+        if self.pty is not None:
+            self.pty.close()
 
 
 __all__ = [

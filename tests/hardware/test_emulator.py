@@ -1,4 +1,4 @@
-"""The microcontroller emulator (magrs.emulator) and ``magrs emulate``."""
+"""The microcontroller emulator (magrs.hardware.emulator) and ``magrs emulate``."""
 
 import json
 import os
@@ -11,7 +11,10 @@ import pytest
 
 import magrs
 from magrs.hardware.emulator import CIRCLE_RADIUS_MM, Emulator, Faults, PtyPort
-from magrs.hardware.serial import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED, Acquisition, SerialReader
+from magrs.hardware.port import Acquisition, SerialReader
+from magrs.hardware.protocol import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED
+
+from ._support import emulator
 
 pytest.importorskip("serial")
 
@@ -154,8 +157,6 @@ def test_acquisition_of_emulated_circle_localises(tmp_path):
 
 
 def test_emulate_fault_log_lines(tmp_path):
-    from test_serial import emulator
-
     log = tmp_path / "f.jsonl"
     with emulator("--frames", "50", "--rate", "500", "--bit-flips", "0.2", "--fault-log", str(log), "--no-wait") as (
         p,

@@ -1,0 +1,419 @@
+"""The port side of acquisition: bytes to :class:`Frame` objects.
+
+:class:`Acquisition` sits on top of a decoder of :mod:`magrs.hardware.protocol`
+(or detects which one the device speaks): it tracks sequence gaps, unwraps
+the microcontroller clock, relates it to the host clock (:class:`ClockSync`)
+and converts counts to microtesla with saturation and missing-data flags.
+:class:`SerialReader` opens a port with :func:`serial.serial_for_url`
+(``/dev/tty*``, ``loop://``, ``socket://``), handles stalls, losses and
+reconnects, and yields frames.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import select
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import numpy as np
+
+from ..errors import MagrsError
+from ..rig import Rig
+from .protocol import (
+    _HALF,
+    _U32,
+    PROTOCOLS,
+    STATUS_READY,
+    STATUS_SKIPPED,
+    AutoDecoder,
+    BinaryDecoder,
+    Counters,
+    Packet,
+    counts_to_uT,
+    make_decoder,
+)
+
+
+# ---------------------------------------------------------------- clock sync
+class ClockSync:
+    """Relate the microcontroller clock to the host clock.
+
+    The host time of arrival is ``t_host = offset + (1 + drift) t_mcu +
+    delay`` with a positive, random transport delay. The lower envelope of
+    ``t_host - t_mcu`` is the delay-free relation: the minimum of each
+    ``window_s`` window is kept (the last ``n_windows``) and a straight line
+    fitted through those minima gives ``offset`` and ``drift``.
+
+    Parameters
+    ----------
+    window_s : float
+        Width of the windows whose minimum offset is kept (s of MCU time).
+    n_windows : int
+        Windows kept for the fit.
+    """
+
+    def __init__(self, window_s: float = 1.0, n_windows: int = 120) -> None:
+        self.window_s = float(window_s)
+        self._mins: deque[tuple[float, float]] = deque(maxlen=int(n_windows))
+        self._cur: Optional[tuple[float, float]] = None
+        self._cur_start = 0.0
+        self.offset_s = math.nan
+        self.drift = 0.0
+        self._t_ref = 0.0
+
+    def update(self, t_mcu: float, t_host: float) -> None:
+        """Add one (MCU time, host time) pair, both in s."""
+        o = t_host - t_mcu
+        if self._cur is not None and (t_mcu - self._cur_start >= self.window_s or t_mcu < self._cur_start):
+            self._mins.append(self._cur)
+            self._cur = None
+            self._fit()
+        if self._cur is None:
+            self._cur = (t_mcu, o)
+            self._cur_start = t_mcu
+        elif o < self._cur[1]:
+            self._cur = (t_mcu, o)
+        if not self._mins:  # no full window yet: the running minimum, no drift
+            self._t_ref, self.offset_s = self._cur
+
+    def _fit(self) -> None:
+        pts = list(self._mins)
+        if len(pts) == 1:
+            self._t_ref, self.offset_s = pts[0]
+            self.drift = 0.0
+            return
+        t = np.array([p[0] for p in pts])
+        o = np.array([p[1] for p in pts])
+        tr = float(t.mean())
+        slope, icpt = np.polyfit(t - tr, o, 1)
+        self.drift = float(slope)
+        self._t_ref = tr
+        self.offset_s = float(icpt)
+
+    def host_time(self, t_mcu: float) -> float:
+        """Estimated delay-free host time (s) of an MCU time (s)."""
+        return t_mcu + self.offset_s + self.drift * (t_mcu - self._t_ref)
+
+    @property
+    def drift_ppm(self) -> float:
+        """MCU clock rate error against the host, parts per million (positive: MCU slow)."""
+        return self.drift * 1e6
+
+    def as_dict(self) -> dict[str, float]:
+        return {
+            "offset_s": float(self.offset_s),
+            "drift_ppm": float(self.drift_ppm),
+            "reference_mcu_s": float(self._t_ref),
+        }
+
+
+# --------------------------------------------------------------------- frames
+@dataclass
+class Frame:
+    """One frame ready for use.
+
+    Attributes
+    ----------
+    seq : int
+        Frame counter (u32).
+    t : float
+        Unwrapped microcontroller clock, s (the recording's frame time).
+    B : ndarray, shape (N, 3)
+        Readings, uT; NaN for skipped sensors, ±range_uT where saturated.
+    saturated : ndarray of bool, shape (N, 3)
+    t_arrival : float
+        Host ``time.perf_counter()`` (s) when the packet's last byte was read.
+    t_host : float
+        Estimated host wall-clock time of the sample (UNIX s, via :class:`ClockSync`).
+    packet : Packet
+        The raw packet.
+    """
+
+    seq: int
+    t: float
+    B: np.ndarray
+    saturated: np.ndarray
+    t_arrival: float
+    t_host: float
+    packet: Packet
+
+
+class Acquisition:
+    """Bytes in, frames out: decoding, sequence and clock tracking, unit conversion.
+
+    Parameters
+    ----------
+    protocol : str
+        ``"auto"`` (detect), ``"binary"`` or ``"text"``.
+    range_uT : float
+        Full-scale range (saturation level), uT.
+    lsb_uT : float
+        Counts-to-uT for text lines before a header gives it.
+    n_sensors : int, optional
+        Sensors expected from text lines before a header gives it.
+    counters : Counters, optional
+        Shared counters (default: new ones).
+    """
+
+    def __init__(
+        self,
+        protocol: str = "auto",
+        *,
+        range_uT: float = 800.0,
+        lsb_uT: float = 100.0 / 3000.0,
+        n_sensors: Optional[int] = None,
+        counters: Optional[Counters] = None,
+    ) -> None:
+        if not (math.isfinite(range_uT) and range_uT > 0):
+            raise MagrsError(f"range_uT: must be finite and > 0, got {range_uT!r}")
+        self.counters = counters if counters is not None else Counters()
+        self.decoder = make_decoder(protocol, self.counters, lsb_uT=lsb_uT, n_sensors=n_sensors)
+        self.range_uT = float(range_uT)
+        self.clock = ClockSync()
+        self._last_seq: Optional[int] = None
+        self._last_raw_t: Optional[int] = None
+        self._t_unwrapped = 0
+        self._wall_minus_perf = time.time() - time.perf_counter()
+
+    @property
+    def protocol(self) -> Optional[str]:
+        """The protocol spoken (``None`` while auto-detection has not decided)."""
+        d = self.decoder
+        if isinstance(d, AutoDecoder):
+            return d.protocol
+        return "binary" if isinstance(d, BinaryDecoder) else "text"
+
+    def resync(self) -> None:
+        """Drop partial input (after a reconnect)."""
+        self.decoder.resync()
+
+    def feed(self, data: bytes, t_arrival: Optional[float] = None) -> list[Frame]:
+        """Consume bytes read at host time ``t_arrival`` (``perf_counter`` s);
+        return the frames they complete. Never raises on bad data."""
+        ta = time.perf_counter() if t_arrival is None else t_arrival
+        self.counters.bytes += len(data)
+        return [self._frame(p) for p in self.decoder.feed(data, ta)]
+
+    def _frame(self, p: Packet) -> Frame:
+        c = self.counters
+        c.frames += 1
+        if self._last_seq is not None:
+            d = (p.seq - self._last_seq) % _U32
+            if d == 0 or d >= _HALF:
+                c.seq_resets += 1
+                self.clock = ClockSync()  # a restarted device restarts its clock too
+            elif d > 1:
+                c.lost_frames += d - 1
+                c.sequence_gaps += 1
+        self._last_seq = p.seq
+        if self._last_raw_t is None:
+            self._t_unwrapped = p.t_us
+        else:
+            dt = (p.t_us - self._last_raw_t) % _U32
+            self._t_unwrapped += dt if dt < _HALF else dt - _U32
+        self._last_raw_t = p.t_us
+        t = self._t_unwrapped * 1e-6
+        self.clock.update(t, p.t_arrival + self._wall_minus_perf)
+        b, sat = counts_to_uT(p.counts, p.status, p.lsb_uT, self.range_uT)
+        if p.status.min() != STATUS_READY or p.status.max() != STATUS_READY:
+            c.skipped += int(((p.status & STATUS_SKIPPED) != 0).sum())
+            c.not_ready += int(((p.status & (STATUS_READY | STATUS_SKIPPED)) == 0).sum())
+        if sat.any():
+            c.saturated += int(sat.any(axis=1).sum())
+        return Frame(
+            seq=p.seq, t=t, B=b, saturated=sat, t_arrival=p.t_arrival, t_host=self.clock.host_time(t), packet=p
+        )
+
+
+# --------------------------------------------------------------------- reader
+class SerialPortError(MagrsError):
+    """The serial port could not be opened, vanished or stalled."""
+
+
+class SerialReader:
+    """Read frames from a serial port (or anything :func:`serial.serial_for_url` opens).
+
+    Parameters
+    ----------
+    port : str or serial.SerialBase
+        ``/dev/ttyUSB0``, ``/dev/pts/7``, ``loop://``, ``socket://host:port``,
+        ...; or an already-open pyserial port (not re-opened on loss).
+    baudrate : int
+        Line speed (ignored by pseudo-terminals and sockets).
+    protocol : str
+        ``"auto"``, ``"binary"`` or ``"text"``.
+    rig : Rig, optional
+        Gives the saturation range and, for text lines without a header, the
+        counts-to-uT factor and the sensor count (default: the paper's rig values).
+    timeout : float
+        Longest a single :meth:`read` blocks, s (keeps Ctrl-C and stall checks responsive).
+    stall_timeout : float, optional
+        No byte for this long (s) is a stall: an error, or a reconnect.
+    reconnect : bool
+        On loss or stall, re-open the same URL with exponential backoff
+        (0.1 s doubling to 2 s) instead of raising.
+    reconnect_timeout : float, optional
+        Give up reconnecting after this long (s); default: keep trying until stopped.
+    """
+
+    def __init__(
+        self,
+        port: Any,
+        *,
+        baudrate: int = 921600,
+        protocol: str = "auto",
+        rig: Optional[Rig] = None,
+        timeout: float = 0.05,
+        stall_timeout: Optional[float] = None,
+        reconnect: bool = False,
+        reconnect_timeout: Optional[float] = None,
+    ) -> None:
+        if protocol not in PROTOCOLS:
+            raise MagrsError(f"protocol: expected one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+        if stall_timeout is not None and not stall_timeout > 0:
+            raise MagrsError(f"stall_timeout: must be > 0 s, got {stall_timeout!r}")
+        if not timeout > 0:
+            raise MagrsError(f"timeout: must be > 0 s, got {timeout!r}")
+        r = rig if rig is not None else Rig.default()
+        self.acq = Acquisition(
+            protocol,
+            range_uT=r.sensor.range_uT,
+            lsb_uT=r.sensor.lsb_uT,
+            n_sensors=r.n_sensors if rig is not None else None,
+        )
+        self.counters = self.acq.counters
+        self.baudrate = int(baudrate)
+        self.timeout = float(timeout)
+        self.stall_timeout = stall_timeout
+        self.reconnect = bool(reconnect)
+        self.reconnect_timeout = reconnect_timeout
+        self._stop = threading.Event()
+        self._queue: deque[Frame] = deque()
+        self._owned = isinstance(port, str)
+        self.url = port if isinstance(port, str) else str(getattr(port, "port", None) or repr(port))
+        self._port: Any = None if self._owned else port
+        self._fd: Optional[int] = None
+        self._last_data = time.perf_counter()
+        if self._owned:
+            self._port = self._open()
+
+    def _open(self) -> Any:
+        import serial
+
+        try:
+            port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=self.timeout)
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise SerialPortError(f"serial port {self.url}: cannot open ({e})") from None
+        self._fd = None
+        with contextlib.suppress(Exception):
+            fd = port.fileno()
+            if isinstance(fd, int) and fd >= 0:
+                # wait with select() here and read whatever is there without blocking:
+                # one read per burst, on device files and sockets alike
+                port.timeout = 0
+                self._fd = fd
+        return port
+
+    @property
+    def protocol(self) -> Optional[str]:
+        return self.acq.protocol
+
+    def stop(self) -> None:
+        """Ask a blocking :meth:`read` or a reconnect loop to return (thread- and signal-safe)."""
+        self._stop.set()
+
+    @property
+    def stopped(self) -> bool:
+        return self._stop.is_set()
+
+    def close(self) -> None:
+        """Close the port (if this reader opened it)."""
+        if self._owned and self._port is not None:
+            with contextlib.suppress(Exception):
+                self._port.close()
+        self._port = None
+
+    def __enter__(self) -> SerialReader:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def read(self, max_frames: Optional[int] = None) -> list[Frame]:
+        """Frames available now, after blocking at most ``timeout`` s for bytes.
+
+        Raises
+        ------
+        SerialPortError
+            The port vanished or stalled and ``reconnect`` is off (or gave up).
+        """
+        if not self._queue and not self._stop.is_set():
+            self._fill()
+        k = len(self._queue) if max_frames is None else min(max_frames, len(self._queue))
+        return [self._queue.popleft() for _ in range(k)]
+
+    def __iter__(self) -> Iterator[Frame]:
+        while not self._stop.is_set():
+            yield from self.read()
+
+    def _fill(self) -> None:
+        import serial
+
+        try:
+            if self._port is None:
+                raise serial.SerialException("port is closed")
+            if self._fd is not None:
+                ready, _, _ = select.select([self._fd], [], [], self.timeout)
+                data = self._port.read(65536) if ready else b""
+                if ready and not data:
+                    raise serial.SerialException("device reports readiness to read but returned no data")
+            else:
+                n = self._port.in_waiting
+                data = self._port.read(n if n else 1)
+                if data and not n:
+                    more = self._port.in_waiting
+                    if more:
+                        data += self._port.read(more)
+        except (serial.SerialException, OSError) as e:
+            self._lost(f"lost ({e})")
+            return
+        now = time.perf_counter()
+        if data:
+            self._last_data = now
+            self._queue.extend(self.acq.feed(data, now))
+        elif self.stall_timeout is not None and now - self._last_data > self.stall_timeout:
+            self._lost(f"stalled (no data for {self.stall_timeout:g} s)")
+
+    def _lost(self, why: str) -> None:
+        if not (self.reconnect and self._owned):
+            self.close()
+            raise SerialPortError(f"serial port {self.url}: {why}")
+        self.close()
+        t0 = time.perf_counter()
+        delay = 0.1
+        while not self._stop.is_set():
+            try:
+                self._port = self._open()
+            except SerialPortError as e:
+                if self.reconnect_timeout is not None and time.perf_counter() - t0 > self.reconnect_timeout:
+                    raise SerialPortError(
+                        f"serial port {self.url}: {why}; gave up reconnecting after {self.reconnect_timeout:g} s ({e})"
+                    ) from None
+                self._stop.wait(delay)
+                delay = min(2.0, delay * 2)
+                continue
+            self.counters.reconnects += 1
+            self.acq.resync()
+            self._last_data = time.perf_counter()
+            print(f"magrs: serial port {self.url}: {why}; reconnected", file=sys.stderr, flush=True)
+            return
+
+
+__all__ = ["Acquisition", "ClockSync", "Frame", "SerialPortError", "SerialReader"]

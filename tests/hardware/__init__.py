@@ -1,0 +1,1 @@
+"""Tests of magrs.hardware (a package so its modules share ``_support``)."""

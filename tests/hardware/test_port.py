@@ -1,0 +1,215 @@
+"""Acquisition and the port reader (magrs.hardware.port): sequence and clock tracking, protocol
+detection, real pseudo-terminals, loop:// and socket:// URLs."""
+
+import os
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import magrs
+from magrs.hardware.emulator import Emulator, Faults
+from magrs.hardware.port import Acquisition, ClockSync, SerialPortError, SerialReader
+from magrs.hardware.protocol import (
+    STATUS_SKIPPED,
+    AutoDecoder,
+    cobs_encode,
+    counts_to_uT,
+    crc16_ccitt_false,
+    encode_packet,
+    packet_payload,
+)
+
+from ._support import open_pty, writer
+
+serial = pytest.importorskip("serial")
+
+
+@given(st.binary(max_size=3000), st.lists(st.integers(1, 300), max_size=20))
+def test_arbitrary_bytes_never_raise_nor_yield_bad_packets(data, cuts):
+    """Fuzz: whatever arrives, no exception, and every packet that comes out
+    was literally on the wire with a valid CRC."""
+    for proto in ("binary", "text", "auto"):
+        acq = Acquisition(proto)
+        frames = []
+        i = 0
+        for c in [*cuts, len(data)]:
+            frames += acq.feed(data[i : i + c])
+            i += c
+        frames += acq.feed(data[i:])
+        for f in frames:
+            p = f.packet
+            if proto == "binary" or acq.protocol == "binary":
+                payload = packet_payload(p.seq, p.t_us, p.lsb_uT, p.counts, p.status)
+                assert crc16_ccitt_false(payload[:-2]) == struct.unpack("<H", payload[-2:])[0]
+                assert cobs_encode(payload) in data
+
+
+def test_first_partial_segment_is_a_sync_discard():
+    wire = encode_packet(5, 0, 0.1, np.ones((4, 3), np.int16))
+    acq = Acquisition("binary")
+    frames = acq.feed(wire[40:] + wire + wire.replace(b"\x00", b"") + b"\x00")
+    assert [f.seq for f in frames] == [5, 5]
+    c = acq.counters
+    assert (c.sync_discards, c.framing_errors, c.seq_resets) == (1, 0, 1)
+
+
+def test_sequence_gaps_wrap_and_resets():
+    acq = Acquisition("binary")
+    c0 = np.zeros((1, 3), np.int16)
+    seqs = [2**32 - 2, 2**32 - 1, 0, 1, 5, 6, 2, 3]
+    for s in seqs:
+        acq.feed(encode_packet(s, 0, 1.0, c0))
+    c = acq.counters
+    assert (c.frames, c.lost_frames, c.sequence_gaps, c.seq_resets) == (8, 3, 1, 1)
+
+
+def test_clock_unwraps_and_syncs_with_drift():
+    rng = np.random.default_rng(1)
+    acq = Acquisition("binary")
+    c0 = np.zeros((1, 3), np.int16)
+    t_true = np.arange(0, 30, 0.005)  # host seconds
+    drift = 120e-6  # the MCU clock runs 120 ppm slow
+    t_us = (2**32 - 3_000_000 + np.round(t_true * (1 - drift) * 1e6).astype(np.int64)) % 2**32
+    delay = 200e-6 + rng.exponential(300e-6, size=t_true.size)
+    frames = []
+    for k, (tu, th, d) in enumerate(zip(t_us, t_true, delay)):
+        frames += acq.feed(encode_packet(k, int(tu), 1.0, c0), t_arrival=1000.0 + th + d)
+    t = np.array([f.t for f in frames])
+    assert np.allclose(np.diff(t), 0.005 * (1 - drift), atol=2e-6)  # unwrapped through the 2^32 wrap
+    assert t[0] == pytest.approx((2**32 - 3_000_000) * 1e-6)
+    clk = acq.clock
+    assert clk.drift_ppm == pytest.approx(120.0, abs=10.0)
+    # the estimated host time of the sample: true time plus the minimum transport delay (200 us)
+    wall = 1000.0 + acq._wall_minus_perf + t_true[-1] + 200e-6
+    assert abs(frames[-1].t_host - wall) < 50e-6
+
+
+def test_clock_sync_tracks_a_linear_relation():
+    cs = ClockSync(window_s=0.5)
+    for k in range(2000):
+        t = k * 0.01
+        cs.update(t, 50.0 + t * (1 + 30e-6) + 1e-4 * (k % 7))
+    assert cs.drift_ppm == pytest.approx(30.0, abs=1.0)
+    assert cs.host_time(20.0) == pytest.approx(50.0 + 20.0 * (1 + 30e-6), abs=1e-5)
+
+
+def test_auto_detects_either_protocol():
+    rig = magrs.Rig.default()
+    for proto in ("binary", "text"):
+        emu = Emulator(rig, protocol=proto, seed=3)
+        acq = Acquisition("auto")
+        frames = [f for _, b in emu.packets(50) for f in acq.feed(b)]
+        assert acq.protocol == proto and len(frames) == 50
+        assert isinstance(acq.decoder, AutoDecoder)
+        assert acq.counters.crc_failures + acq.counters.framing_errors + acq.counters.sync_discards == 0
+
+
+@pytest.mark.parametrize("protocol", ["binary", "text"])
+def test_emulated_faults_match_the_counters_exactly(protocol):
+    rig = magrs.Rig.default()
+    rig.sensor.range_uT = 150.0  # the random walk then saturates some sensors
+    faults = Faults(bit_flips=0.04, drop_bytes=0.04, truncate=0.04, garbage=0.05, seq_jump=0.02, seed=11)
+    emu = Emulator(
+        rig,
+        trajectory="random-walk",
+        protocol=protocol,
+        faults=faults,
+        skip=0.01,
+        seed=5,
+        seq_start=2**32 - 300,
+        t_start_us=2**32 - 500_000,
+    )
+    acq = Acquisition(protocol, range_uT=150.0)
+    frames = [f for _, b in emu.packets(1500) for f in acq.feed(b)]
+    rep = emu.report
+    assert min(rep.bit_flips, rep.drop_bytes, rep.truncated, rep.garbage_bursts, rep.seq_jumps) > 5
+    got = acq.counters.as_dict()
+    assert {k: got[k] for k in rep.expected_counters()} == rep.expected_counters()
+    assert [f.seq for f in frames] == rep.intact_seqs
+    assert rep.saturated > 100 and rep.skipped > 100
+
+
+@pytest.mark.parametrize("protocol", ["binary", "text"])
+def test_pty_frames_bit_exact_in_order_and_counters_exact(protocol):
+    rig = magrs.Rig.default()
+    rig.sensor.range_uT = 200.0
+    master, slave, name = open_pty()
+    emitted = []
+    faults = Faults(bit_flips=0.03, drop_bytes=0.03, truncate=0.03, garbage=0.03, seq_jump=0.02, seed=2)
+    emu = Emulator(rig, trajectory="random-walk", protocol=protocol, faults=faults, skip=0.005, seed=9, rate_hz=2000)
+    n = 1500
+    with SerialReader(name, protocol=protocol, rig=rig) as rd:
+        th = threading.Thread(
+            target=emu.stream,
+            args=(writer(master),),
+            kwargs={"frames": n, "realtime": False, "on_frame": lambda f, ok: emitted.append((f, ok))},
+        )
+        th.start()
+        got = []
+        t_end = time.monotonic() + 30
+        while len(got) < emu.report.intact or th.is_alive():
+            got += rd.read()
+            assert time.monotonic() < t_end
+        th.join()
+    os.close(master)
+    os.close(slave)
+    intact = [f for f, ok in emitted if ok]
+    assert len(got) == len(intact) == emu.report.intact
+    for fr, ef in zip(got, intact):
+        p = fr.packet
+        assert (p.seq, p.t_us) == (ef.seq, ef.t_us)
+        assert np.array_equal(p.status & 0x07, ef.status) or protocol == "text"
+        skipped = (ef.status & STATUS_SKIPPED) != 0
+        assert np.array_equal(np.asarray(p.counts)[~skipped], ef.counts[~skipped])
+        b, _ = counts_to_uT(ef.counts, ef.status, p.lsb_uT, 200.0)
+        assert np.array_equal(fr.B, b, equal_nan=True)
+    got_c = rd.counters.as_dict()
+    exp = emu.report.expected_counters()
+    assert {k: got_c[k] for k in exp} == exp
+
+
+def test_loop_and_socket_urls():
+    rig = magrs.Rig.default()
+    emu = Emulator(rig, seed=1)
+    wire = b"".join(b for _, b in emu.packets(30))
+    port = serial.serial_for_url("loop://", timeout=0.05)
+    th = threading.Thread(target=port.write, args=(wire,))  # the loop holds 4 kB: write while reading
+    th.start()
+    with SerialReader(port) as rd:
+        frames = []
+        while len(frames) < 30:
+            frames += rd.read()
+    th.join()
+    assert [f.seq for f in frames] == list(range(30)) and rd.protocol == "binary"
+    # socket://: the device side is a TCP server here
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+
+    def serve():
+        conn, _ = srv.accept()
+        time.sleep(0.2)  # pyserial discards what is there when it opens (reset_input_buffer)
+        conn.sendall(wire)
+        time.sleep(0.5)
+        conn.close()
+
+    th = threading.Thread(target=serve)
+    th.start()
+    with SerialReader(f"socket://127.0.0.1:{srv.getsockname()[1]}", protocol="binary") as rd:
+        frames = []
+        while len(frames) < 30:
+            frames += rd.read()
+    th.join()
+    srv.close()
+    assert [f.seq for f in frames] == list(range(30))
+
+
+def test_clear_error_for_a_missing_port(tmp_path):
+    with pytest.raises(SerialPortError, match="cannot open"):
+        SerialReader(str(tmp_path / "no-such-tty"))

@@ -1,0 +1,223 @@
+"""The wire protocols (magrs.hardware.protocol): CRC, COBS, the packet codec, the stream decoders,
+the fault -> counter mapping and the counts-to-uT rules."""
+
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import magrs
+from magrs.hardware.protocol import (
+    STATUS_OVERFLOW,
+    STATUS_READY,
+    STATUS_SKIPPED,
+    BinaryDecoder,
+    Counters,
+    PacketError,
+    TextDecoder,
+    cobs_decode,
+    cobs_encode,
+    counts_to_uT,
+    crc16_ccitt_false,
+    decode_packet,
+    encode_packet,
+    packet_payload,
+    packet_size,
+)
+
+serial = pytest.importorskip("serial")
+
+
+def crc_reference(data: bytes) -> int:
+    """Bit-by-bit CRC-16/CCITT-FALSE, straight from its definition."""
+    crc = 0xFFFF
+    for b in data:
+        crc ^= b << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else crc << 1
+            crc &= 0xFFFF
+    return crc
+
+
+def test_crc_check_value():
+    assert crc16_ccitt_false(b"123456789") == 0x29B1
+    assert crc_reference(b"123456789") == 0x29B1
+
+
+@given(st.binary(max_size=600))
+def test_crc_matches_the_definition(data):
+    assert crc16_ccitt_false(data) == crc_reference(data)
+
+
+@given(st.binary(max_size=1200))
+def test_cobs_round_trip(data):
+    enc = cobs_encode(data)
+    assert 0 not in enc
+    assert len(enc) <= len(data) + 1 + len(data) // 254
+    assert cobs_decode(enc) == data
+
+
+packets = st.integers(1, 40).flatmap(
+    lambda n: st.tuples(
+        st.integers(0, 2**32 - 1),
+        st.integers(0, 2**32 - 1),
+        st.floats(0.0625, 8.0, width=32),
+        st.lists(st.integers(-32768, 32767), min_size=3 * n, max_size=3 * n),
+        st.lists(st.integers(0, 255), min_size=n, max_size=n),
+    )
+)
+
+
+@given(packets)
+def test_packet_round_trip(p):
+    seq, t_us, lsb, counts, status = p
+    c = np.array(counts, dtype=np.int16).reshape(-1, 3)
+    s = np.array(status, dtype=np.uint8)
+    wire = encode_packet(seq, t_us, lsb, c, s)
+    assert wire.endswith(b"\x00") and 0 not in wire[:-1]
+    assert len(cobs_decode(wire[:-1])) == packet_size(c.shape[0])
+    out = decode_packet(wire[:-1])
+    assert (out.seq, out.t_us, out.lsb_uT) == (seq, t_us, lsb)
+    assert out.counts.dtype == np.int16 and np.array_equal(out.counts, c)
+    assert np.array_equal(out.status, s)
+    # the same through the stream decoder, byte by byte
+    dec = BinaryDecoder(Counters())
+    got = [q for b in wire for q in dec.feed(bytes([b]))]
+    assert len(got) == 1 and np.array_equal(got[0].counts, c)
+
+
+@given(
+    st.lists(st.tuples(st.binary(max_size=400), st.integers(0, 2**32 - 1)), min_size=1, max_size=8),
+    st.integers(1, 64),
+)
+def test_valid_packets_survive_any_junk_between_them(items, chunk):
+    """Packets separated by arbitrary junk (each junk run closed by a 0x00) all
+    arrive, bit-exact and in order, however the stream is chunked."""
+    rng = np.random.default_rng(len(items))
+    stream = b""
+    sent = []
+    for junk, seq in items:
+        c = rng.integers(-32768, 32768, size=(3, 3)).astype(np.int16)
+        stream += junk + b"\x00" + encode_packet(seq, seq ^ 0xABCDEF, 0.5, c)
+        sent.append((seq, c))
+    dec = BinaryDecoder(Counters(), max_segment=256)
+    got = []
+    for i in range(0, len(stream), chunk):
+        got += dec.feed(stream[i : i + chunk])
+    assert [(p.seq, p.counts.tolist()) for p in got] == [(s, c.tolist()) for s, c in sent]
+
+
+def test_runaway_stream_is_bounded_and_resynchronises():
+    c = Counters()
+    dec = BinaryDecoder(c, max_segment=2048)
+    rng = np.random.default_rng(0)
+    for _ in range(200):  # 1.6 MB without a delimiter
+        assert dec.feed(rng.integers(1, 256, size=8192, dtype=np.uint8).tobytes()) == []
+        assert len(dec._buf) <= 2048
+    assert c.framing_errors + c.sync_discards == 1
+    pk = dec.feed(b"\x00" + encode_packet(7, 1, 0.1, np.zeros((2, 3), np.int16)))
+    assert [p.seq for p in pk] == [7]
+
+
+def _reframe(payload: bytes, fix_crc: bool = True) -> bytes:
+    if fix_crc:
+        payload = payload[:-2] + struct.pack("<H", crc16_ccitt_false(payload[:-2]))
+    return cobs_encode(payload) + b"\x00"
+
+
+def test_each_bad_packet_kind_is_dropped_and_counted():
+    good = packet_payload(1, 0, 0.1, np.ones((4, 3), np.int16))
+    cases = {
+        "bad magic": (_reframe(b"MX" + good[2:]), "framing_errors"),
+        "unknown version": (_reframe(good[:2] + b"\x02" + good[3:]), "framing_errors"),
+        "wrong length": (_reframe(good[:3] + b"\x05" + good[4:]), "framing_errors"),
+        "short": (_reframe(good[:10], fix_crc=False), "framing_errors"),
+        "bad cobs": (b"\x09\x01\x02\x00", "framing_errors"),
+        "bad crc": (_reframe(good[:-1] + bytes([good[-1] ^ 1]), fix_crc=False), "crc_failures"),
+    }
+    for name, (wire, counter) in cases.items():
+        c = Counters()
+        dec = BinaryDecoder(c)
+        dec.feed(encode_packet(0, 0, 0.1, np.ones((4, 3), np.int16)))  # past the lenient first segment
+        assert dec.feed(wire) == [], name
+        assert getattr(c, counter) == 1, name
+        assert c.crc_failures + c.framing_errors == 1, name
+        assert c.sync_discards == 0
+
+
+@pytest.mark.parametrize("n", [1, 25, 40])
+def test_emulator_fault_kinds_map_to_one_counter_exhaustively(n):
+    """Every possible drop position and truncation length is one framing
+    error, every bit flip past byte 4 one CRC failure (the fault mapping)."""
+    rig = magrs.Rig.grid(1, n, 10.0)
+    counts = np.random.default_rng(n).integers(-24000, 24000, size=(n, 3)).astype(np.int16)
+    counts[0, 0] = 0  # zeros inside, so COBS has several blocks
+    payload = packet_payload(3, 4, rig.sensor.lsb_uT, counts)
+    enc = cobs_encode(payload)
+    k = 1 + len(payload) // 254
+    for j in range(5, len(enc) - k + 1):
+        with pytest.raises(PacketError) as e:
+            decode_packet(enc[:j] + enc[j + k :])
+        assert e.value.kind == "framing"
+    for m in range(1, len(payload) + 1):
+        with pytest.raises(PacketError) as e:
+            decode_packet(enc[:m])
+        assert e.value.kind == "framing"
+    for i in range(4, len(payload)):
+        for bit in (0, 3, 7):
+            buf = bytearray(payload)
+            buf[i] ^= 1 << bit
+            with pytest.raises(PacketError) as e:
+                decode_packet(cobs_encode(bytes(buf)))
+            assert e.value.kind == "crc"
+
+
+def test_counts_to_uT_saturation_and_skips():
+    counts = np.array([[100, -200, 300], [24000, 5, -24000], [1, 2, 3], [32767, 0, 0], [7, 8, 9]], np.int16)
+    status = np.array([1, 1 | STATUS_OVERFLOW, 1 | STATUS_OVERFLOW, 1, STATUS_SKIPPED], np.uint8)
+    b, sat = counts_to_uT(counts, status, 1 / 30, 800.0)
+    assert np.allclose(b[0], [100 / 30, -200 / 30, 10.0]) and not sat[0].any()
+    assert sat[1].tolist() == [True, False, True] and b[1].tolist() == [800.0, 5 / 30, -800.0]
+    assert sat[2].all() and b[2].tolist() == [800.0, 800.0, 800.0]  # flagged, no axis at range: all three
+    assert sat[3].tolist() == [True, False, False] and b[3, 0] == 800.0
+    assert np.isnan(b[4]).all() and not sat[4].any()
+    rec = magrs.Recording(rig=magrs.Rig.grid(1, 5, 10.0), t=np.zeros(1), B=b[None])
+    assert rec.saturated[0].tolist() == sat.tolist()  # FORMAT.md: readings at +-range are saturated
+
+
+def _xor(body: bytes) -> bytes:
+    x = 0
+    for b in body:
+        x ^= b
+    return body + b"*%02X\r\n" % x
+
+
+def test_text_protocol_lines():
+    c = Counters()
+    dec = TextDecoder(c)
+    data = (
+        b"# a comment from setup()\n"
+        b"# magrs text v1 n_sensors=2 lsb_uT=0.5 checksum=xor8\r\n"
+        + _xor(b"7,1000,1,2,3,-4,-5,-6")
+        + _xor(b"8,2000,,,,10,20,30")  # sensor 0 skipped
+        + b"9,3000,1,2,3,4,5,6\r\n"  # checksum required: missing -> crc failure
+        + _xor(b"10,4000,1,2,3")[:-5]
+        + b"00\r\n"  # wrong checksum
+        + _xor(b"11,5000,1,2,3")  # wrong field count -> framing
+        + b"\xff\xfe garbage\n"
+        + b"\n"
+    )
+    pk = dec.feed(data)
+    assert [p.seq for p in pk] == [7, 8]
+    assert pk[0].counts.tolist() == [[1, 2, 3], [-4, -5, -6]] and pk[0].lsb_uT == 0.5
+    assert pk[1].status.tolist() == [STATUS_SKIPPED, STATUS_READY]
+    assert (c.crc_failures, c.framing_errors) == (2, 2)
+    # microtesla values and no header: the sensor count comes from the first line
+    d2 = TextDecoder(Counters())
+    d2.feed(b"# magrs text v1 n_sensors=1 units=uT\n")
+    (p,) = d2.feed(b"1,2,0.5,-1.25,800\n")
+    assert p.lsb_uT == 1.0 and p.counts.tolist() == [[0.5, -1.25, 800.0]]
+    d3 = TextDecoder(Counters())
+    assert d3.feed(b"1,2,3,4,5,6,7,8\n")[0].counts.shape == (2, 3)
