@@ -50,7 +50,7 @@ import numpy as np
 from ._validate import poses_array, readings_array
 from .errors import MagrsError
 from .physics.model import CalibratedModel, as_calibrated
-from .physics.simulation import MODELS
+from .physics.sources import MODELS
 from .rig import Rig
 from .solve.calibrated import localize_calibrated, refit_calibrated
 from .solve.lut import LookupTable

@@ -11,33 +11,10 @@ from .. import _core
 from .._validate import poses_array
 from ..errors import MagrsError
 from ..rig import Rig
+from .effects import model_json
+from .sources import MODELS, source_kwargs
 
-MODELS = ("dipole", "octupole", "exact")
-"""Source models available to :func:`simulate` and :func:`magrs.localize`:
-
-* ``"dipole"``: the point dipole of the paper (eq. 1-6), strength from the magnet;
-* ``"octupole"``: dipole plus the octupole fixed by the ring/cylinder geometry,
-  ``q = [L² − 3(a1² + a2²)]/4`` (a cheap near-field model, no free parameter);
-* ``"exact"``: the exact field of the rig's magnet body (ring or cylinder:
-  Derby & Olbert / Caciagli closed forms; sphere: exactly a dipole outside).
-"""
-
-
-def source_kwargs(rig: Rig, model: str) -> dict[str, Any]:
-    """Keyword arguments describing the rig's magnet for the core's field
-    and localisation functions."""
-    if model not in MODELS:
-        raise MagrsError(f"model: unknown model {model!r} (available: {', '.join(MODELS)})")
-    m = rig.magnet
-    return {
-        "strength": m.strength_uT_mm3,
-        "model": model,
-        "shape": m.shape,
-        "inner_radius_mm": float(m.inner_radius_mm if m.shape == "ring" else 0.0),
-        "outer_radius_mm": float(m.outer_radius_mm),
-        "length_mm": float(m.length_mm),
-    }
-
+__all__ = ["MODELS", "TIME_EFFECTS", "simulate", "source_kwargs"]
 
 TIME_EFFECTS = ("time_lag", "offset_drift")
 
@@ -91,27 +68,46 @@ def simulate(
     """
     if not isinstance(rig, Rig):
         raise MagrsError(f"rig: expected a magrs.Rig, got {type(rig).__name__}")
-    kw = source_kwargs(rig, model)
     p = poses_array("poses", poses)
-    if effects:
-        from .effects import model_json
+    b = _noiseless(rig, p, model, effects, t)
+    sigma = _sigma(rig, noise)
+    if np.any(sigma > 0):
+        gen = rng if rng is not None else np.random.default_rng(seed)
+        b = b + gen.normal(0.0, 1.0, size=b.shape) * sigma
+    if quantize:
+        lsb = rig.sensor.lsb_uT
+        b = np.round(b / lsb) * lsb
+    if effects and (np.any(sigma > 0) or quantize):
+        _reclip_saturated(b, effects)
+    if clip:
+        r = rig.sensor.range_uT
+        b = np.clip(b, -r, r)
+    return b
 
-        names = [getattr(e, "name", "") for e in effects]
-        if t is None:
-            if any(n in TIME_EFFECTS for n in names):
-                raise MagrsError(f"t: frame times are needed by {', '.join(n for n in names if n in TIME_EFFECTS)}")
-            tt = np.zeros(p.shape[0])
-        else:
-            tt = np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
-            if tt.shape != (p.shape[0],):
-                raise MagrsError(f"t: expected shape ({p.shape[0]},), got {np.shape(t)}")
-        b = _core.simulate_model(model_json(rig, model, list(effects)), p, tt)
+
+def _noiseless(rig: Rig, p: np.ndarray, model: str, effects: Optional[Sequence[Any]], t: Any) -> np.ndarray:
+    """The readings (T, N, 3) uT of the source model (plus the effects) at poses ``p``."""
+    kw = source_kwargs(rig, model)
+    if not effects:
+        return _core.field_batch(rig.sensor_positions, p, **kw)
+    names = [getattr(e, "name", "") for e in effects]
+    if t is None:
+        if any(n in TIME_EFFECTS for n in names):
+            raise MagrsError(f"t: frame times are needed by {', '.join(n for n in names if n in TIME_EFFECTS)}")
+        tt = np.zeros(p.shape[0])
     else:
-        b = _core.field_batch(rig.sensor_positions, p, **kw)
+        tt = np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
+        if tt.shape != (p.shape[0],):
+            raise MagrsError(f"t: expected shape ({p.shape[0]},), got {np.shape(t)}")
+    return _core.simulate_model(model_json(rig, model, list(effects)), p, tt)
+
+
+def _sigma(rig: Rig, noise: Any) -> np.ndarray:
+    """The noise sigma as an array broadcasting against (T, N, 3), uT."""
     if noise is True:
-        sigma: Any = rig.sensor.noise_uT
+        sigma = np.asarray(rig.sensor.noise_uT, dtype=np.float64)
     elif noise is False:
-        sigma = 0.0
+        sigma = np.asarray(0.0)
     else:
         sigma = np.asarray(noise, dtype=np.float64)
         if sigma.ndim == 1:
@@ -120,22 +116,15 @@ def simulate(
             sigma = sigma[None, :, None]
         elif sigma.ndim != 0:
             raise MagrsError(f"noise: expected a bool, a sigma or ({rig.n_sensors},) sigmas, got shape {sigma.shape}")
-    if np.any(~np.isfinite(sigma)) or np.any(np.asarray(sigma) < 0):
+    if np.any(~np.isfinite(sigma)) or np.any(sigma < 0):
         raise MagrsError(f"noise: sigma must be finite and >= 0, got {noise!r}")
-    if np.any(np.asarray(sigma) > 0):
-        gen = rng if rng is not None else np.random.default_rng(seed)
-        b = b + gen.normal(0.0, 1.0, size=b.shape) * sigma
-    if quantize:
-        lsb = rig.sensor.lsb_uT
-        b = np.round(b / lsb) * lsb
-    if effects and (np.any(np.asarray(sigma) > 0) or quantize):
-        # a saturated sensor outputs its rail value, noise-free: re-clip after the noise
-        for e in effects:
-            if getattr(e, "name", "") == "saturation":
-                lim = float(e.range_uT)
-                idx = list(e.confined_to()) or slice(None)
-                b[:, idx] = np.clip(b[:, idx], -lim, lim)
-    if clip:
-        r = rig.sensor.range_uT
-        b = np.clip(b, -r, r)
-    return b
+    return sigma
+
+
+def _reclip_saturated(b: np.ndarray, effects: Sequence[Any]) -> None:
+    """A saturated sensor outputs its rail value, noise-free: re-clip after the noise (in place)."""
+    for e in effects:
+        if getattr(e, "name", "") == "saturation":
+            lim = float(e.range_uT)
+            idx = list(e.confined_to()) or slice(None)
+            b[:, idx] = np.clip(b[:, idx], -lim, lim)

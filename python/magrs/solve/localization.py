@@ -15,7 +15,7 @@ from typing import Any, Optional, Union
 
 from ..errors import MagrsError
 from ..physics.model import CalibratedModel, as_calibrated
-from ..physics.simulation import MODELS
+from ..physics.sources import MODELS
 from ..rig import Rig
 from .calibrated import localize_calibrated, refit_calibrated
 from .result import TERMINATIONS, Localization, pose_errors

@@ -8,7 +8,7 @@ from typing import Any, Optional
 from .. import _core
 from .._validate import poses_array, readings_array
 from ..errors import MagrsError
-from ..physics.simulation import source_kwargs
+from ..physics.sources import source_kwargs
 from ..rig import Rig
 from .result import Localization
 
