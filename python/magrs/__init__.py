@@ -16,10 +16,7 @@ from __future__ import annotations
 
 import sys
 
-
 from . import diagnose
-from .physics import datasets, effects, scenarios
-
 from ._core import __version__
 from .errors import FormatError, MagrsError
 from .io import (
@@ -31,16 +28,17 @@ from .io import (
     write_poses,
     write_recording,
 )
-from .solve.localization import TERMINATIONS, Localization, localize, pose_errors
-from .rig import Magnet, Rig, SensorModel, Workspace
+from .physics import datasets, effects, scenarios
 from .physics.model import CalibratedModel
 from .physics.simulation import MODELS, simulate
 from .pipeline import StepResult, Tracker
+from .rig import Magnet, Rig, SensorModel, Workspace
+from .solve.localization import TERMINATIONS, Localization, localize, pose_errors
 
 __all__ = [
     "MODELS",
-    "CalibratedModel",
     "TERMINATIONS",
+    "CalibratedModel",
     "FormatError",
     "Localization",
     "Magnet",

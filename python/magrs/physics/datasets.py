@@ -31,10 +31,10 @@ from typing import Any, Optional, Union
 
 import numpy as np
 
-from . import effects as fx
 from ..errors import MagrsError
 from ..io import Recording, RecordingWriter
 from ..rig import Rig
+from . import effects as fx
 from .simulation import simulate
 
 PathLike = Union[str, Path]
@@ -303,70 +303,85 @@ Empty cells or NaN mean "no reading"."""
 UNIT_TO_UT = {"uT": 1.0, "mT": 1000.0, "G": 100.0, "gauss": 100.0, "nT": 1e-3}
 
 
-def import_csv(path: PathLike, rig: Rig, *, units: str = "uT", counts: bool = False) -> Recording:
-    """Read a user's CSV log (see :data:`CSV_DOC`) into a validated recording.
+POSE_COLUMNS = ("x", "y", "z", "mx", "my", "mz")
 
-    ``counts=True`` reads the readings as raw counts, scaled by ``rig.sensor.lsb_uT``.
-    """
-    if counts:
-        scale = rig.sensor.lsb_uT
-    else:
-        if units not in UNIT_TO_UT:
-            raise MagrsError(f"units: expected one of {', '.join(UNIT_TO_UT)}, got {units!r}")
-        scale = UNIT_TO_UT[units]
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise MagrsError(f"{path}: empty file") from None
-        rows = list(reader)
-    col = {h: i for i, h in enumerate(header)}
-    n = rig.n_sensors
-    need = ["t"] + [f"b{i}_{a}" for i in range(n) for a in "xyz"]
-    missing = [c for c in need if c not in col]
-    if missing:
-        more = f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
-        raise MagrsError(f"{path}: missing column(s) {', '.join(missing[:5])}{more} for {n} sensors")
-    rows = [r for r in rows if any(c.strip() for c in r)]
-    if not rows:
-        raise MagrsError(f"{path}: no data rows")
 
-    def num(r: list[str], line: int, name: str) -> float:
+class _CsvTable:
+    """The rows of a CSV log and its column index; every error names the line and column."""
+
+    def __init__(self, path: PathLike) -> None:
+        self.path = path
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            try:
+                header = [h.strip() for h in next(reader)]
+            except StopIteration:
+                raise MagrsError(f"{path}: empty file") from None
+            # (line number, cells) of the non-empty data rows; line 1 is the header
+            self.rows = [(k + 2, r) for k, r in enumerate(reader) if any(c.strip() for c in r)]
+        self.col = {h: i for i, h in enumerate(header)}
+
+    def require(self, names: list[str], what: str) -> None:
+        missing = [c for c in names if c not in self.col]
+        if missing:
+            more = f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
+            raise MagrsError(f"{self.path}: missing column(s) {', '.join(missing[:5])}{more} for {what}")
+        if not self.rows:
+            raise MagrsError(f"{self.path}: no data rows")
+
+    def num(self, r: list[str], line: int, name: str) -> float:
         try:
-            v = r[col[name]].strip()
+            v = r[self.col[name]].strip()
         except IndexError:
-            raise MagrsError(f"{path}: line {line}: too few columns (no {name!r})") from None
+            raise MagrsError(f"{self.path}: line {line}: too few columns (no {name!r})") from None
         if v == "" or v.lower() == "nan":
             return float("nan")
         try:
             return float(v)
         except ValueError:
-            raise MagrsError(f"{path}: line {line}, column {name!r}: {v!r} is not a number") from None
+            raise MagrsError(f"{self.path}: line {line}, column {name!r}: {v!r} is not a number") from None
 
-    t = np.empty(len(rows))
-    b = np.empty((len(rows), n, 3))
-    has_pose = all(f"pose_{k}" in col for k in ("x", "y", "z", "mx", "my", "mz"))
-    pose = np.full((len(rows), 6), np.nan) if has_pose else None
-    config = np.empty(len(rows), dtype=np.int64) if "config" in col else None
-    for k, r in enumerate(rows):
-        line = k + 2
-        t[k] = num(r, line, "t")
-        if not np.isfinite(t[k]):
-            raise MagrsError(f"{path}: line {line}: the time 't' is missing")
-        for i in range(n):
-            for a, ax in enumerate("xyz"):
-                b[k, i, a] = num(r, line, f"b{i}_{ax}") * scale
-        if pose is not None:
-            pose[k] = [num(r, line, f"pose_{c}") for c in ("x", "y", "z", "mx", "my", "mz")]
-        if config is not None:
-            c = num(r, line, "config")
+    def column(self, name: str) -> np.ndarray:
+        return np.array([self.num(r, line, name) for line, r in self.rows])
+
+    def integers(self, name: str) -> np.ndarray:
+        out = np.empty(len(self.rows), dtype=np.int64)
+        for k, (line, r) in enumerate(self.rows):
+            c = self.num(r, line, name)
             if not np.isfinite(c) or c != int(c):
-                raise MagrsError(f"{path}: line {line}, column 'config': expected an integer")
-            config[k] = int(c)
-    if pose is not None:
+                raise MagrsError(f"{self.path}: line {line}, column {name!r}: expected an integer")
+            out[k] = int(c)
+        return out
+
+
+def _csv_scale(rig: Rig, units: str, counts: bool) -> float:
+    if counts:
+        return float(rig.sensor.lsb_uT)
+    if units not in UNIT_TO_UT:
+        raise MagrsError(f"units: expected one of {', '.join(UNIT_TO_UT)}, got {units!r}")
+    return float(UNIT_TO_UT[units])
+
+
+def import_csv(path: PathLike, rig: Rig, *, units: str = "uT", counts: bool = False) -> Recording:
+    """Read a user's CSV log (see :data:`CSV_DOC`) into a validated recording.
+
+    ``counts=True`` reads the readings as raw counts, scaled by ``rig.sensor.lsb_uT``.
+    """
+    scale = _csv_scale(rig, units, counts)
+    table = _CsvTable(path)
+    n = rig.n_sensors
+    table.require(["t"] + [f"b{i}_{a}" for i in range(n) for a in "xyz"], f"{n} sensors")
+    t = table.column("t")
+    for (line, _), v in zip(table.rows, t):
+        if not np.isfinite(v):
+            raise MagrsError(f"{path}: line {line}: the time 't' is missing")
+    b = np.stack([table.column(f"b{i}_{ax}") for i in range(n) for ax in "xyz"], axis=1).reshape(-1, n, 3) * scale
+    pose = None
+    if all(f"pose_{k}" in table.col for k in POSE_COLUMNS):
+        pose = np.stack([table.column(f"pose_{c}") for c in POSE_COLUMNS], axis=1)
         known = ~np.any(np.isnan(pose), axis=1)
         pose[known, 3:] /= np.linalg.norm(pose[known, 3:], axis=1, keepdims=True)
+    config = table.integers("config") if "config" in table.col else None
     return Recording(
         rig=rig, t=t, B=b, pose=pose, config=config, source="measured", description=f"imported from {Path(path).name}"
     )
