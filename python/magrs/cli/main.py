@@ -12,7 +12,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -219,11 +219,7 @@ def cmd_import_csv(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="magrs", description="Track a permanent magnet with a magnetometer array.")
-    p.add_argument("--version", action="version", version=f"magrs {__version__}", help="print the version and exit")
-    sub = p.add_subparsers(dest="command", required=True)
-
+def _add_localize(sub: Any) -> None:
     lo = sub.add_parser("localize", help="estimate the magnet pose of every frame of a recording")
     lo.add_argument("recording", help="recording file (HDF5, FORMAT.md section 1)")
     lo.add_argument("--out", required=True, help="pose estimates to write (HDF5, FORMAT.md section 4)")
@@ -241,6 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--chunk", type=int, default=4096, help="frames per batch (progress granularity)")
     lo.set_defaults(func=cmd_localize)
 
+
+def _add_bench(sub: Any) -> None:
     be = sub.add_parser("bench", help="time the localiser against scipy on the same frames")
     be.add_argument("--frames", type=int, default=2000)
     be.add_argument("--scipy-frames", type=int, default=200)
@@ -248,8 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--json", help="also write the figures as JSON")
     be.set_defaults(func=cmd_bench)
 
-    from ..physics.datasets import CSV_DOC
 
+def _add_simulate(sub: Any) -> None:
     si = sub.add_parser(
         "simulate",
         help="generate datasets: the paper's simulated set, measured-like recordings, trajectories",
@@ -285,6 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--revolutions", type=float, default=1.0, help="circle: turns over the duration")
     si.set_defaults(func=cmd_simulate)
 
+
+def _add_import_csv(sub: Any) -> None:
+    from ..physics.datasets import CSV_DOC
+
     ic = sub.add_parser(
         "import-csv",
         help="convert a CSV log into a recording",
@@ -298,6 +300,8 @@ def build_parser() -> argparse.ArgumentParser:
     ic.add_argument("--counts", action="store_true", help="readings are raw counts (scaled by the rig's lsb_uT)")
     ic.set_defaults(func=cmd_import_csv)
 
+
+def _add_diagnose(sub: Any) -> None:
     dg = sub.add_parser(
         "diagnose",
         help="locate the sim-vs-real mismatch, name the physics left out, model it, show the fit improve",
@@ -311,9 +315,24 @@ def build_parser() -> argparse.ArgumentParser:
     dg.add_argument("--quiet", action="store_true", help="no progress messages")
     dg.set_defaults(func=cmd_diagnose)
 
+
+def _add_rig(sub: Any) -> None:
     rg = sub.add_parser("rig", help="print or write the paper's default rig as TOML")
     rg.add_argument("--out", help="file to write")
     rg.set_defaults(func=cmd_rig)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="magrs", description="Track a permanent magnet with a magnetometer array.")
+    p.add_argument("--version", action="version", version=f"magrs {__version__}", help="print the version and exit")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    _add_localize(sub)
+    _add_bench(sub)
+    _add_simulate(sub)
+    _add_import_csv(sub)
+    _add_diagnose(sub)
+    _add_rig(sub)
     add_serial_commands(sub)
     add_pirnet_commands(sub)
     return p
