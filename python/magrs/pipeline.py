@@ -297,8 +297,9 @@ class Tracker:
         return arr
 
     def _enough(self, b: np.ndarray) -> np.ndarray:
-        usable = np.isfinite(b) & (np.abs(np.nan_to_num(b)) < self.rig.sensor.range_uT)
-        return np.sum(usable, axis=(1, 2)) >= self.min_components
+        with np.errstate(invalid="ignore"):
+            usable = np.abs(b) < self.rig.sensor.range_uT  # False for NaN and inf
+        return np.count_nonzero(usable, axis=(1, 2)) >= self.min_components
 
     def _solve(self, b: np.ndarray, t: Optional[np.ndarray], init: Optional[np.ndarray], track: bool) -> Localization:
         """Base physics, then the correction: the only place the method is chosen."""

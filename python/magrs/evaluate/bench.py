@@ -16,9 +16,10 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from .. import _core
-from ..solve.localization import localize, pose_errors
-from ..rig import Rig
 from ..physics.simulation import simulate
+from ..pipeline import Tracker
+from ..rig import Rig
+from ..solve.localization import localize, pose_errors
 
 
 def trajectory(n_frames: int, rate_hz: float = 200.0, seed: int = 0) -> np.ndarray:
@@ -105,18 +106,23 @@ def run(
     rig = Rig.default()
     truth = trajectory(n_frames, seed=seed)
     b = simulate(rig, truth, noise=True, seed=seed + 1)
-    ncpu = _core.num_threads()
     say = echo or (lambda s: None)
     say(
         f"magrs bench: {n_frames} noisy frames (sigma {rig.sensor.noise_uT} uT) on the paper's rig, "
-        f"{ncpu} worker threads, {os.cpu_count()} CPUs"
+        f"{_core.num_threads()} worker threads, {os.cpu_count()} CPUs"
     )
+    fig = _measure(rig, b, truth, min(scipy_frames, n_frames))
+    _print(fig, say)
+    return fig
 
+
+def _measure(rig: Rig, b: np.ndarray, truth: np.ndarray, ns: int) -> dict[str, Any]:
+    """Every timing of the table on the same frames, and the accuracy figures."""
+    n_frames = len(b)
     t_cold1, cold = _timeit(lambda: localize(b, rig, threads=1))
     t_warm1, warm = _timeit(lambda: localize(b, rig, track=True, init=truth[0], threads=1))
     t_coldn, _ = _timeit(lambda: localize(b, rig))
     t_warmn, _ = _timeit(lambda: localize(b, rig, track=True, init=truth[0]))
-
     n_single = min(n_frames, 500)
 
     def per_call() -> np.ndarray:
@@ -127,18 +133,21 @@ def run(
             prev = out[i] = r.pose[0]
         return out
 
+    def per_step() -> None:
+        tracker = Tracker(rig, init=truth[0])
+        for i in range(n_single):
+            tracker.step(b[i])
+
     t_call, _ = _timeit(per_call)
-
-    ns = min(scipy_frames, n_frames)
+    t_step, _ = _timeit(per_step)
     t_scipy, sp = _timeit(lambda: scipy_localize(b[:ns], rig, truth[0]), repeat=1)
-
     pe_cold, _ = pose_errors(cold.pose, truth)
     pe_warm, oe_warm = pose_errors(warm.pose, truth)
     diff_pos, diff_ori = pose_errors(sp, warm.pose[:ns])
     us = 1e6
-    fig = {
+    return {
         "frames": n_frames,
-        "threads": ncpu,
+        "threads": _core.num_threads(),
         "cold_1thread_us": t_cold1 / n_frames * us,
         "warm_1thread_us": t_warm1 / n_frames * us,
         "cold_allcores_us": t_coldn / n_frames * us,
@@ -146,6 +155,7 @@ def run(
         "cold_allcores_fps": n_frames / t_coldn,
         "warm_allcores_fps": n_frames / t_warmn,
         "warm_per_call_us": t_call / n_single * us,
+        "tracker_step_us": t_step / n_single * us,
         "scipy_lm_us": t_scipy / ns * us,
         "scipy_frames": ns,
         "speedup_warm_vs_scipy": (t_scipy / ns) / (t_warm1 / n_frames),
@@ -159,12 +169,17 @@ def run(
         "scipy_vs_magrs_pos_mm_max": float(np.max(diff_pos)),
         "scipy_vs_magrs_ori_deg_max": float(np.max(diff_ori)),
     }
+
+
+def _print(fig: dict[str, Any], say: Callable[[str], None]) -> None:
+    ncpu, ns = fig["threads"], fig["scipy_frames"]
     rows = [
         ("Rust LM, warm start (tracking), 1 thread", fig["warm_1thread_us"], "<= 20 us"),
         ("Rust LM, cold multi-start, 1 thread", fig["cold_1thread_us"], "<= 200 us"),
         (f"Rust LM, warm start, batch on {ncpu} threads", fig["warm_allcores_us"], ""),
         (f"Rust LM, cold multi-start, batch on {ncpu} threads", fig["cold_allcores_us"], ""),
         ("Rust LM, warm, one frame per Python call", fig["warm_per_call_us"], ""),
+        ("magrs.Tracker.step, one frame per call", fig["tracker_step_us"], ""),
         (f"scipy least_squares(method='lm'), warm ({ns} frames)", fig["scipy_lm_us"], ""),
     ]
     say("")
@@ -187,4 +202,3 @@ def run(
         f"scipy vs magrs on the same frames: max {fig['scipy_vs_magrs_pos_mm_max']:.2e} mm, "
         f"{fig['scipy_vs_magrs_ori_deg_max']:.2e} deg"
     )
-    return fig
