@@ -2,7 +2,7 @@
 
 Runs ``magrs emulate`` (a separate process, like a real microcontroller) at
 ``--rate`` Hz on the paper's circle into a new pseudo-terminal, tracks it
-in this process with :func:`magrs.serial.track` (warm-started LM, first
+in this process with :func:`magrs.hardware.live.track` (the pipeline: warm-started LM, first
 frame cold) and prints the latency distribution, measured from the read that
 completed each packet (its ``0x00`` delimiter) to the pose, and the frames lost.
 
@@ -21,7 +21,7 @@ import sys
 import numpy as np
 
 import magrs
-from magrs.hardware.serial import latency_stats, track
+from magrs.hardware import latency_stats, track
 
 
 def main() -> int:

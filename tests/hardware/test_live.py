@@ -165,22 +165,61 @@ def test_track_with_the_lookup_table(tmp_path):
     assert err["lut"] < 0.5 * err["dipole"], err
 
 
+def _small_lut(path):
+    """A coarse dipole table (quick to build), without a stored background."""
+    from magrs.solve.lut import build_lut
+
+    rig = magrs.Rig.default()
+    build_lut(lambda p: magrs.simulate(rig, p), rig, step_mm=40.0, n_orientations=8).save(path)
+    return path
+
+
 def test_track_command_clear_errors(tmp_path):
-    p = subprocess.run(
-        magrs_cmd("track", "loop://", "--pirnet", "c.pt", "--lut", str(tmp_path / "l.npz")),
-        capture_output=True,
-        text=True,
-    )
-    assert p.returncode == 2 and "l.npz" in p.stderr and "Traceback" not in p.stderr
-    p = subprocess.run(
-        magrs_cmd("track", "loop://", "--view", "--frames", "1"),
-        capture_output=True,
-        text=True,
-        env={k: v for k, v in os.environ.items() if k != "DISPLAY"},
-    )
+    """Every pipeline flag acts or fails with exit 2 naming it (never silently dropped)."""
+
+    def run(*args, env=None):
+        return subprocess.run(magrs_cmd("track", "loop://", *args), capture_output=True, text=True, env=env)
+
+    p = run("--pirnet", "c.pt", "--lut", str(tmp_path / "l.npz"))
+    assert p.returncode == 2 and "--lut" in p.stderr and "l.npz" in p.stderr and "Traceback" not in p.stderr
+    lut = _small_lut(tmp_path / "ok.npz")
+    p = run("--pirnet", str(tmp_path / "c.pt"), "--lut", str(lut))  # the table exists: the PIRNet is read too
+    assert p.returncode == 2 and "--pirnet" in p.stderr and "c.pt: no such file" in p.stderr, p.stderr
+    p = run("--model", "nope")
+    assert p.returncode == 2 and "--model: unknown model 'nope'" in p.stderr and "Traceback" not in p.stderr
+    p = run("--model", "octupole", "--lut", str(lut))
+    assert p.returncode == 2 and "--model" in p.stderr and "Traceback" not in p.stderr
+    p = run("--view", "--frames", "1", env={k: v for k, v in os.environ.items() if k != "DISPLAY"})
     assert p.returncode == 2 and "--view" in p.stderr and "Traceback" not in p.stderr
     p = subprocess.run(magrs_cmd("record", "/dev/no-such-tty", "--out", "x.h5"), capture_output=True, text=True)
     assert p.returncode == 2 and "cannot open" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_track_pirnet_with_lut_supplies_the_stored_background(tmp_path):
+    """``--pirnet P --lut L``: the table corrects and the PIRNet, checked against it,
+    supplies the background it stores (the table has none): a 40 uT stored background
+    moves the poses (here by about 1 mm in z), so the PIRNet is not dropped."""
+    pytest.importorskip("torch")
+    from magrs.learn.pirnet import Normalization, PIRNet, PIRNetConfig
+
+    rig = magrs.Rig.default()
+    small = PIRNetConfig(rows=5, cols=5, features=8, blocks=1)
+    bg = np.tile([0.0, 0.0, 40.0], (25, 1))
+    PIRNet(small, rig, Normalization.for_rig(rig, 100.0, 5.0), background_uT=bg).save(tmp_path / "P.pt")
+    lut = _small_lut(tmp_path / "L.npz")
+    z = {}
+    for name, extra in (
+        ("lut", ["--lut", str(lut)]),
+        ("both", ["--lut", str(lut), "--pirnet", str(tmp_path / "P.pt")]),
+    ):
+        out = tmp_path / f"{name}.h5"
+        with emulator("--rate", "200", "--trajectory", "circle", "--seed", "3") as (_emu, port):
+            p = subprocess.run(magrs_cmd("track", port, "--frames", "40", "--out", str(out), *extra),
+                               capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert p.returncode == 0, p.stderr
+        assert "lookup table" in p.stdout, p.stdout
+        z[name] = np.nanmean(magrs.read_poses(out).pose[:, 2])
+    assert abs(z["lut"] - 100.0) < 0.2 and abs(z["both"] - z["lut"]) > 0.5, z  # 1.1 mm when written
 
 
 def test_sustained_200hz_tracking_loses_no_frames():
