@@ -239,7 +239,10 @@ def as_calibrated(model: Any, *, where: str = "model") -> CalibratedModel:
     if isinstance(model, dict):
         return CalibratedModel.from_dict(model, where=where)
     if isinstance(model, (str, os.PathLike)):
-        return CalibratedModel.load(model)
+        try:
+            return CalibratedModel.load(model)
+        except MagrsError as e:
+            raise MagrsError(f"{where}: {e}") from None
     raise MagrsError(
         f"{where}: expected a CalibratedModel, a model.json path or its document, got {type(model).__name__}"
     )
