@@ -34,12 +34,14 @@ from typing import Any
 import numpy as np
 
 import magrs
-from magrs.physics import datasets as ds
 from magrs.diagnose import diagnose
-from magrs.physics.effects import random_effects
-from magrs.evaluate.pirnet_eval import DEMO_EFFECTS, DEMO_SEED, _build, _jsonable, evaluate, format_table
-from magrs.physics.scenarios import OUTSIDE, _outside, apply_outside
+from magrs.evaluate.demo import DEMO_EFFECTS, DEMO_SEED
+from magrs.evaluate.lut_build import build_lut_for
+from magrs.evaluate.table import evaluate, format_table, jsonable
 from magrs.learn.train import TrainConfig, train_pirnet
+from magrs.physics import datasets as ds
+from magrs.physics.effects import random_effects
+from magrs.physics.scenarios import OUTSIDE, _outside, apply_outside
 
 
 def make_data(seed: int, outside_kind: str, n_configs: int, repeats: int) -> tuple[Any, dict[str, Any], list[Any]]:
@@ -56,7 +58,33 @@ def make_data(seed: int, outside_kind: str, n_configs: int, repeats: int) -> tup
     return m, outside, effects
 
 
-def main(argv: list[str] | None = None) -> int:
+def compare_pretrain(m: Any, diag: Any, lut: Any, h_phys: Any, t_phys: float, quiet: dict[str, Any]) -> dict[str, Any]:
+    """Physics + PIRNet trained again without its pretraining (same budget): validation RMS and direct errors."""
+    log = quiet["log"]
+    t0 = time.perf_counter()
+    phys2, h2 = train_pirnet(
+        m.recording,
+        None,
+        config=TrainConfig(seed=0, max_seconds=t_phys, pretrain_calibrated=False),
+        base=diag.model,
+        **quiet,
+    )
+    t_p2 = time.perf_counter() - t0
+    r2 = evaluate(m.test, lut, None, physics=diag.model, physics_pirnet=phys2, speed_frames=10, log=log)
+    row = next(r for r in r2["table"] if r["method"] == "Physics + PIRNet (direct)")
+    return {
+        "with": {"val_rms_uT": h_phys.best_val_rms_uT, "seconds": h_phys.seconds},
+        "without": {
+            "val_rms_uT": h2.best_val_rms_uT,
+            "seconds": t_p2,
+            "direct_pos_mm": row["pos_mm"],
+            "direct_ori_deg": row["ori_deg"],
+        },
+    }
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The benchmark's options."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=160.0, help="training budget of both networks together (s)")
     ap.add_argument("--physics-share", type=float, default=0.5, help="share of --seconds for physics + PIRNet")
@@ -69,7 +97,11 @@ def main(argv: list[str] | None = None) -> int:
         "--compare-pretrain", action="store_true", help="also train physics + PIRNet without its pretraining"
     )
     ap.add_argument("--out-dir", default="bench-physics-pirnet", help="models, tables, table1.json")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
 
     import torch
 
@@ -108,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         times[f"train_{name}_s"] = time.perf_counter() - t0
         net.save(out / ("pirnet.pt" if base is None else "pirnet_physics.pt"))
         t0 = time.perf_counter()
-        table = _build(net, 20.0, args.orientations, False)
+        table = build_lut_for(net, step_mm=20.0, n_orientations=args.orientations)
         times[f"lut_{name}_s"] = time.perf_counter() - t0
         table.save(out / ("lut.npz" if base is None else "lut_physics.npz"))
         return net, hist, table
@@ -132,27 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     res["timings"] = times
     res["outside"] = outside
     if args.compare_pretrain:
-        t0 = time.perf_counter()
-        phys2, h2 = train_pirnet(
-            m.recording,
-            None,
-            config=TrainConfig(seed=0, max_seconds=t_phys, pretrain_calibrated=False),
-            base=diag.model,
-            **quiet,
-        )
-        t_p2 = time.perf_counter() - t0
-        r2 = evaluate(m.test, lut, None, physics=diag.model, physics_pirnet=phys2, speed_frames=10, log=log)
-        row = next(r for r in r2["table"] if r["method"] == "Physics + PIRNet (direct)")
-        res["pretrain_comparison"] = {
-            "with": {"val_rms_uT": h_phys.best_val_rms_uT, "seconds": h_phys.seconds},
-            "without": {
-                "val_rms_uT": h2.best_val_rms_uT,
-                "seconds": t_p2,
-                "direct_pos_mm": row["pos_mm"],
-                "direct_ori_deg": row["ori_deg"],
-            },
-        }
-
+        res["pretrain_comparison"] = compare_pretrain(m, diag, lut, h_phys, t_phys, quiet)
     print()
     print(f"TABLE I, {args.outside} outside the catalogue ({res['n_frames']} test frames)")
     print(format_table(res))
@@ -170,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{c['without']['val_rms_uT']:.3f} uT validation RMS (direct {c['without']['direct_pos_mm']:.3f} mm / "
             f"{c['without']['direct_ori_deg']:.3f} deg without pretraining)"
         )
-    (out / "table1.json").write_text(json.dumps(_jsonable(res), indent=2))
+    (out / "table1.json").write_text(json.dumps(jsonable(res), indent=2))
     print(f"wrote {out}/table1.json")
     return 0
 

@@ -131,10 +131,10 @@ def test_localize_command_applies_the_table(tmp_path, rig):
 def test_evaluate_adds_the_calibrated_physics_row(tmp_path, rig):
     """Table I with the calibrated physics of magrs diagnose beside the baseline
     and the table (no torch needed)."""
+    from magrs.diagnose import diagnose
+    from magrs.evaluate.table import evaluate
     from magrs.physics import effects as fx
     from magrs.physics.datasets import measured_like
-    from magrs.diagnose import diagnose
-    from magrs.evaluate.pirnet_eval import evaluate
 
     m = measured_like(rig, [fx.BackgroundField([15.0, -5.0, 20.0]), fx.MomentScale(0.95)], seed=3, repeats=5, n_test=30)
     lut = build_lut(lambda p: magrs.simulate(rig, p, model="exact"), rig, n_orientations=40)

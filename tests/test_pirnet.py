@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import magrs
+from magrs.learn.train import split_by_config
 from magrs.physics import datasets as ds
 from magrs.physics import effects as fx
-from magrs.learn.train import split_by_config
 
 torch = pytest.importorskip("torch")
 

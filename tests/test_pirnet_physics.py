@@ -15,8 +15,8 @@ from magrs.physics.scenarios import apply_outside
 torch = pytest.importorskip("torch")
 
 from magrs.cli import main  # noqa: E402
-from magrs.diagnose import diagnose
-from magrs.solve.calibrated import localize_calibrated  # noqa: E402
+from magrs.diagnose import diagnose  # noqa: E402
+from magrs.evaluate.lut_build import build_lut_for  # noqa: E402
 from magrs.learn.pirnet import (  # noqa: E402
     SHIFTS,
     CalibratedBase,
@@ -26,8 +26,8 @@ from magrs.learn.pirnet import (  # noqa: E402
     load_pirnet,
     localize_direct,
 )
-from magrs.evaluate.pirnet_eval import _build  # noqa: E402
 from magrs.learn.train import TrainConfig, pairs_from_recording, train_pirnet  # noqa: E402
+from magrs.solve.calibrated import localize_calibrated  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -178,7 +178,7 @@ def test_evaluate_and_localize_commands_with_physics_plus_pirnet(world, tmp_path
     magrs.write_recording(tmp_path / "test.h5", m.test)
     diag.write(tmp_path / "diag")
     model.save(tmp_path / "phys.pt")
-    plut = _build(model, 40.0, 24, False)
+    plut = build_lut_for(model, step_mm=40.0, n_orientations=24)
     assert plut.base_model is not None and "calibrated" in plut.model
     plut.save(tmp_path / "lut_phys.npz")
     from magrs.solve.lut import build_lut
@@ -213,7 +213,8 @@ def test_evaluate_and_localize_commands_with_physics_plus_pirnet(world, tmp_path
     # magrs localize --pirnet with a calibrated base: raw readings, calibrated LM, then calibrated + ΔB
     assert main(["localize", str(tmp_path / "test.h5"), "--pirnet", str(tmp_path / "phys.pt"),
                  "--out", str(tmp_path / "o.h5")]) == 0  # fmt: skip
-    assert "calibrated model" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "calibrated (" in text and "+ PIRNet (direct LM)" in text and "raw readings" in text, text
     est = magrs.read_poses(tmp_path / "o.h5")
     pe, _ = magrs.pose_errors(est.pose, m.test.pose)
     assert pe.mean() < 0.9 * rows["Calibrated physics (diagnose)"]["pos_mm"] + 0.05

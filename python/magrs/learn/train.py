@@ -1,6 +1,6 @@
 """Training of PIRNet (the seed paper's two-phase strategy, section II-B 3).
 
-1. **Pretrain** on the simulated set (:func:`magrs.datasets.paper_simulated_set`:
+1. **Pretrain** on the simulated set (:func:`magrs.physics.datasets.paper_simulated_set`:
    58,320 noisy point-dipole samples): ``B_real`` is the noisy reading, so
    the network learns the dipole prior (``ΔB ≈ 0``) and its input scales.
 2. **Fine-tune** on a measured recording with reference poses, split by
@@ -12,7 +12,7 @@
 Loss (eq. 11), in normalised units: ``(1 − λ) mean_w[(B_sim + ΔB − B_real)²] / s²
 + λ mean[(L ∇·ΔB)²] / s²`` with ``s`` the output scale, ``L`` = 10 mm, the
 data term over unsaturated, finite components only and the divergence from
-six shifted arrays (:func:`magrs.pirnet.divergence`) on a sub-batch.
+six shifted arrays (:func:`magrs.learn.pirnet.divergence`) on a sub-batch.
 
 Early stopping on the validation RMS (uT), the best weights kept; seeds for
 torch and NumPy; a wall-clock budget (default 270 s on one CPU thread: on a
@@ -39,15 +39,16 @@ import copy
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any, Optional
+from typing import Any, Optional, Union
 
 import numpy as np
 
 from ..errors import MagrsError
 from ..io import Recording
-from .pirnet import CalibratedBase, Normalization, PIRNet, PIRNetConfig, divergence, grid_of, require_torch
-from ..rig import Rig
+from ..physics.model import CalibratedModel
 from ..physics.simulation import simulate
+from ..rig import Rig
+from .pirnet import CalibratedBase, Normalization, PIRNet, PIRNetConfig, divergence, grid_of, require_torch
 
 DIV_LENGTH_MM = 10.0
 """Length that makes the divergence dimensionless in the loss (mm)."""
@@ -338,64 +339,43 @@ def _phase(
     model.net.eval()
 
 
-def train_pirnet(
-    real: Recording,
-    sim: Optional[tuple[np.ndarray, np.ndarray]] = None,
-    *,
-    model_config: Optional[PIRNetConfig] = None,
-    config: Optional[TrainConfig] = None,
-    progress: bool = True,
-    log: Callable[[str], None] = print,
-    base: Optional[dict[str, Any]] = None,
-) -> tuple[PIRNet, History]:
-    """Pretrain on a simulated set, fine-tune on a measured recording.
+@dataclass
+class _Sets:
+    """The training sets of a run: real train / validation (split by
+    configuration), simulated train / validation (1 in 20 held out) and the
+    whole simulated set, and the background (N, 3) uT subtracted from the
+    real readings (dipole base only)."""
 
-    Parameters
-    ----------
-    real : Recording
-        Measured recording with reference poses (and ideally ``/frames/config``
-        and a background block). Its rig (with ``grid_shape``) is the model's.
-    sim : (poses (M, 6), readings (M, N, 3)), optional
-        The simulated set; default: :func:`magrs.datasets.paper_simulated_set`
-        for the recording's rig (58,320 samples). With a calibrated ``base``
-        its readings must be raw readings of that model; by default the set
-        is simulated from the calibrated model at the paper grid's poses, and
-        ``config.pretrain_calibrated = False`` skips pretraining.
-    model_config : PIRNetConfig, optional
-        Architecture (rows/cols are taken from the rig).
-    config : TrainConfig, optional
-    progress : bool
-        tqdm bars and per-epoch lines.
-    log : callable
-        Where progress lines go.
-    base : dict, optional
-        A calibrated model (``model.json`` of ``magrs diagnose``, loaded) as
-        ``B_sim``: physics + PIRNet. Its rig must match the recording's.
+    real_train: PairSet
+    real_val: PairSet
+    sim_train: PairSet
+    sim_val: PairSet
+    sim: PairSet
+    background_uT: Optional[np.ndarray]
 
-    Returns
-    -------
-    (PIRNet, History)
-    """
+
+def _seed_torch(cfg: TrainConfig) -> None:
     torch = require_torch()
-    cfg = config or TrainConfig()
-    rig = real.rig
-    rows, cols = grid_of(rig)
-    mc = copy.deepcopy(model_config) if model_config is not None else PIRNetConfig()
-    mc.rows, mc.cols = rows, cols
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(max(1, int(cfg.threads)))  # 1: OpenMP threads stall on a busy machine
     torch.set_flush_denormal(True)
-    t0 = time.perf_counter()
-    cb = None if base is None else CalibratedBase(base, rig)
-    pretrain = cb is None or cfg.pretrain_calibrated
-    if sim is None and pretrain:
-        from ..physics.datasets import paper_grid, paper_simulated_set
 
-        if cb is None:
-            sim = paper_simulated_set(rig, seed=cfg.seed)
-        else:
-            grid = paper_grid(rig)
-            sim = (grid, calibrated_simulated_set(cb, grid, seed=cfg.seed))
+
+def _default_simulated_set(rig: Rig, cb: Optional[CalibratedBase], seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's simulated set for the dipole base; the paper grid simulated from the calibrated model otherwise."""
+    from ..physics.datasets import paper_grid, paper_simulated_set
+
+    if cb is None:
+        return paper_simulated_set(rig, seed=seed)
+    grid = paper_grid(rig)
+    return grid, calibrated_simulated_set(cb, grid, seed=seed)
+
+
+def _training_sets(
+    real: Recording, sim: Optional[tuple[np.ndarray, np.ndarray]], cb: Optional[CalibratedBase], cfg: TrainConfig
+) -> _Sets:
+    """Pairs of the real recording (split by configuration) and of the simulated set (5 % held out)."""
+    rig = real.rig
     # background: subtracted for the dipole; a calibrated base models it (raw readings, counted once)
     bg = background_of(real) if cb is None else None
     rp = pairs_from_recording(real, bg, cb)
@@ -408,61 +388,55 @@ def train_pirnet(
     rng = np.random.default_rng(cfg.seed)
     perm = rng.permutation(len(sp))
     n_sv = max(1, len(sp) // 20) if len(sp) else 0
-    s_va, s_tr = sp.subset(perm[:n_sv]), sp.subset(perm[n_sv:])
-    # normalisation: input scale from the simulated readings (else the real B_sim), output scale from the real residual
-    ref = sp if len(sp) else rtr
+    return _Sets(rtr, rva, sp.subset(perm[n_sv:]), sp.subset(perm[:n_sv]), sp, bg)
+
+
+def _normalization(rig: Rig, sets: _Sets) -> Normalization:
+    """Input scale from the simulated readings (else the real ``B_sim``), output scale from the real residual."""
+    rtr = sets.real_train
+    ref = sets.sim if len(sets.sim) else rtr
     b_scale = float(np.sqrt(np.mean(np.where(ref.mask, ref.b_sim, 0.0) ** 2)))
     res = (rtr.b_real - rtr.b_sim)[rtr.mask]
     d_scale = float(np.sqrt(np.mean(res**2))) if res.size else 1.0
-    norm = Normalization.for_rig(rig, b_scale, max(d_scale, 1e-3))
-    model = PIRNet(mc, rig, norm, background_uT=bg, base=cb)
-    base_word = "dipole" if cb is None else "calibrated-physics"
+    return Normalization.for_rig(rig, b_scale, max(d_scale, 1e-3))
+
+
+def _history(sets: _Sets) -> History:
+    """A fresh history with the set sizes and the base-only validation RMS (uT)."""
+    rtr, rva = sets.real_train, sets.real_val
     hist = History(
         n_train=len(rtr),
         n_val=len(rva),
         n_train_configs=len(np.unique(rtr.config)),
         n_val_configs=len(np.unique(rva.config)),
     )
-    va_t = _tensors(rva) if len(rva) else _tensors(rtr)
     hist.baseline_val_rms_uT = float(np.sqrt(np.mean(((rva.b_real - rva.b_sim)[rva.mask]) ** 2))) if len(rva) else 0.0
-    log(
-        f"PIRNet {rows}x{cols} on the {base_word} base, {model.n_parameters()} parameters; "
-        f"simulated set {len(sp)} samples{'' if pretrain else ' (no pretraining)'}; "
-        f"real {len(rtr)} train / {len(rva)} val frames "
-        f"({hist.n_train_configs} / {hist.n_val_configs} configurations); "
-        f"{base_word}-only validation RMS {hist.baseline_val_rms_uT:.3f} uT"
-    )
-    budget = float(cfg.max_seconds) - (time.perf_counter() - t0)
+    return hist
+
+
+def _run_phases(
+    model: PIRNet,
+    sets: _Sets,
+    va_t: tuple[Any, ...],
+    cfg: TrainConfig,
+    pretrain: bool,
+    budget_s: float,
+    hist: History,
+    progress: bool,
+    log: Callable[[str], None],
+) -> None:
+    """Pretraining (when on, within ``pretrain_share`` of the budget) then fine-tuning, until ``budget_s`` is spent."""
     t1 = time.perf_counter()
+    common: dict[str, Any] = dict(cfg=cfg, hist=hist, progress=progress, log=log)
     if pretrain:
-        _phase(
-            model,
-            "pretrain",
-            _tensors(s_tr),
-            _tensors(s_va),
-            epochs=cfg.pretrain_epochs,
-            lr=cfg.lr_pretrain,
-            cfg=cfg,
-            deadline=t1 + budget * cfg.pretrain_share,
-            hist=hist,
-            progress=progress,
-            log=log,
-        )
-    _phase(
-        model,
-        "finetune",
-        _tensors(rtr),
-        va_t,
-        epochs=cfg.finetune_epochs,
-        lr=cfg.lr_finetune,
-        cfg=cfg,
-        deadline=t1 + budget,
-        hist=hist,
-        progress=progress,
-        log=log,
-    )
-    hist.seconds = time.perf_counter() - t0
-    hist.best_val_rms_uT = _val_rms(model, va_t)
+        _phase(model, "pretrain", _tensors(sets.sim_train), _tensors(sets.sim_val), epochs=cfg.pretrain_epochs,
+               lr=cfg.lr_pretrain, deadline=t1 + budget_s * cfg.pretrain_share, **common)  # fmt: skip
+    _phase(model, "finetune", _tensors(sets.real_train), va_t, epochs=cfg.finetune_epochs, lr=cfg.lr_finetune,
+           deadline=t1 + budget_s, **common)  # fmt: skip
+
+
+def _record_info(model: PIRNet, hist: History, cfg: TrainConfig, calibrated: bool, pretrain: bool) -> None:
+    """The training summary stored with the model (``model.info``)."""
     model.info = {
         "trained_s": hist.seconds,
         "val_rms_uT": hist.best_val_rms_uT,
@@ -471,9 +445,78 @@ def train_pirnet(
         "n_val_frames": hist.n_val,
         "train_config": asdict(cfg),
     }
-    if cb is not None:  # the baseline of this run is the calibrated physics, not the dipole
+    if calibrated:  # the baseline of this run is the calibrated physics, not the dipole
         del model.info["dipole_val_rms_uT"]
         model.info.update(base="calibrated", calibrated_val_rms_uT=hist.baseline_val_rms_uT, pretrained=pretrain)
+
+
+def train_pirnet(
+    real: Recording,
+    sim: Optional[tuple[np.ndarray, np.ndarray]] = None,
+    *,
+    model_config: Optional[PIRNetConfig] = None,
+    config: Optional[TrainConfig] = None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+    base: Union[CalibratedModel, dict[str, Any], None] = None,
+) -> tuple[PIRNet, History]:
+    """Pretrain on a simulated set, fine-tune on a measured recording.
+
+    Parameters
+    ----------
+    real : Recording
+        Measured recording with reference poses (and ideally ``/frames/config``
+        and a background block). Its rig (with ``grid_shape``) is the model's.
+    sim : (poses (M, 6), readings (M, N, 3)), optional
+        The simulated set; default: :func:`magrs.physics.datasets.paper_simulated_set`
+        for the recording's rig (58,320 samples). With a calibrated ``base``
+        its readings must be raw readings of that model; by default the set
+        is simulated from the calibrated model at the paper grid's poses, and
+        ``config.pretrain_calibrated = False`` skips pretraining.
+    model_config : PIRNetConfig, optional
+        Architecture (rows/cols are taken from the rig).
+    config : TrainConfig, optional
+    progress : bool
+        tqdm bars and per-epoch lines.
+    log : callable
+        Where progress lines go.
+    base : CalibratedModel or dict, optional
+        A calibrated model (``model.json`` of ``magrs diagnose``) as
+        ``B_sim``: physics + PIRNet. Its rig must match the recording's.
+
+    Returns
+    -------
+    (PIRNet, History)
+    """
+    require_torch()
+    cfg = config or TrainConfig()
+    rig = real.rig
+    rows, cols = grid_of(rig)
+    mc = copy.deepcopy(model_config) if model_config is not None else PIRNetConfig()
+    mc.rows, mc.cols = rows, cols
+    _seed_torch(cfg)
+    t0 = time.perf_counter()
+    cb = None if base is None else CalibratedBase(base, rig)
+    pretrain = cb is None or cfg.pretrain_calibrated
+    if sim is None and pretrain:
+        sim = _default_simulated_set(rig, cb, cfg.seed)
+    sets = _training_sets(real, sim, cb, cfg)
+    model = PIRNet(mc, rig, _normalization(rig, sets), background_uT=sets.background_uT, base=cb)
+    base_word = "dipole" if cb is None else "calibrated-physics"
+    hist = _history(sets)
+    va_t = _tensors(sets.real_val) if len(sets.real_val) else _tensors(sets.real_train)
+    log(
+        f"PIRNet {rows}x{cols} on the {base_word} base, {model.n_parameters()} parameters; "
+        f"simulated set {len(sets.sim)} samples{'' if pretrain else ' (no pretraining)'}; "
+        f"real {hist.n_train} train / {hist.n_val} val frames "
+        f"({hist.n_train_configs} / {hist.n_val_configs} configurations); "
+        f"{base_word}-only validation RMS {hist.baseline_val_rms_uT:.3f} uT"
+    )
+    _run_phases(model, sets, va_t, cfg, pretrain, float(cfg.max_seconds) - (time.perf_counter() - t0), hist,
+                progress, log)  # fmt: skip
+    hist.seconds = time.perf_counter() - t0
+    hist.best_val_rms_uT = _val_rms(model, va_t)
+    _record_info(model, hist, cfg, cb is not None, pretrain)
     log(
         f"trained in {hist.seconds:.0f} s: validation RMS {hist.best_val_rms_uT:.3f} uT "
         f"({base_word} alone {hist.baseline_val_rms_uT:.3f} uT)"
