@@ -2,8 +2,9 @@
 //! a cold multi-start solve. Run with `cargo bench -p magrs-core --bench core`.
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
-use magrs_core::fields::{dipole_field, Dipole};
-use magrs_core::localize::{frame_weights, localize_cold, localize_from, Frame, LocalizeOptions, PoseState};
+use magrs_core::geometry::PoseState;
+use magrs_core::physics::fields::{dipole_field, Dipole};
+use magrs_core::solve::localize::{frame_weights, localize_cold, localize_from, Frame, LocalizeOptions};
 use nalgebra::Vector3;
 
 fn rig() -> Vec<Vector3<f64>> {

@@ -1,7 +1,7 @@
 //! Criterion benchmarks of the exact ring / cylinder field kernels.
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
-use magrs_core::exact::{ring_field, ring_field_and_gradient};
+use magrs_core::physics::exact::{ring_field, ring_field_and_gradient};
 use nalgebra::Vector3;
 
 /// Deterministic points around a ring (a1 = 2, a2 = 5, L = 4 mm), outside

@@ -1,5 +1,5 @@
 //! The one error type of the core. The Python bindings map every variant to
-//! `magrs.MagrsError` (a `ValueError`), see `bindings.rs`.
+//! `magrs.MagrsError` (a `ValueError`), see `bindings/mod.rs`.
 
 use thiserror::Error;
 

@@ -30,39 +30,11 @@
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use crate::effects::slerp;
 use crate::error::{Error, Result};
+use crate::geometry::{minimal_rotation, rotate, slerp};
 
 /// A position (mm) and a unit axis.
 pub type PosAxis = (Vector3<f64>, Vector3<f64>);
-
-/// Rotation vector (rad) of the minimal rotation taking unit `a` onto unit `b`.
-pub fn minimal_rotation(a: &Vector3<f64>, b: &Vector3<f64>) -> Vector3<f64> {
-    let c = a.cross(b);
-    let s = c.norm();
-    let d = a.dot(b).clamp(-1.0, 1.0);
-    let th = s.atan2(d);
-    if s < 1e-15 {
-        if d > 0.0 {
-            return Vector3::zeros();
-        }
-        // antipodal: any perpendicular axis
-        let (e1, _) = crate::localize::tangent_basis(a);
-        return e1 * std::f64::consts::PI;
-    }
-    c * (th / s)
-}
-
-/// Rotate `v` by the rotation vector `w` (Rodrigues).
-pub fn rotate(w: &Vector3<f64>, v: &Vector3<f64>) -> Vector3<f64> {
-    let th = w.norm();
-    if th < 1e-15 {
-        return *v + w.cross(v);
-    }
-    let k = w / th;
-    let (s, c) = th.sin_cos();
-    v * c + k.cross(v) * s + k * (k.dot(v) * (1.0 - c))
-}
 
 /// Corrections `(p_true − p_est, minimal rotation est → true)` for pairs of poses.
 pub fn corrections(truth: &[PosAxis], estimate: &[PosAxis]) -> Vec<PosAxis> {

@@ -1,8 +1,8 @@
 //! Signature tests of every term of the effects catalogue.
 
-use magrs_core::effects::{slerp, ForwardModel};
-use magrs_core::fields::{dipole_field, Body, BodySource, Source};
-use magrs_core::localize::{tangent_basis, PoseState};
+use magrs_core::geometry::{slerp, tangent_basis, PoseState};
+use magrs_core::physics::fields::{dipole_field, Body, BodySource, Source};
+use magrs_core::physics::model::ForwardModel;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use serde_json::{json, Value};
 

@@ -1,9 +1,10 @@
 //! End-to-end tests of the core localiser on the paper's rig (5x5 sensors,
 //! 40 mm pitch, workspace x, y in [-80, 80] mm, z in [60, 140] mm).
 
-use magrs_core::fields::{dipole_field, Dipole};
-use magrs_core::localize::{localize_batch, Batch, FrameResult, LocalizeOptions, PoseState, Unknowns};
-use magrs_core::solver::Termination;
+use magrs_core::geometry::PoseState;
+use magrs_core::physics::fields::{dipole_field, Dipole};
+use magrs_core::solve::localize::{localize_batch, Batch, FrameResult, LocalizeOptions, Unknowns};
+use magrs_core::solve::solver::Termination;
 use magrs_core::Error;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};

@@ -1,11 +1,17 @@
 //! Field sources: the point dipole of the paper (eq. 1–6) with its analytic
 //! derivatives, behind the [`Source`] trait that localisation uses, so that
-//! other magnet models plug in without touching the solver.
+//! other magnet models plug in without touching the solver; the magnet
+//! bodies ([`Body`], [`BodySource`]: the exact or octupole field of
+//! [`super::exact`], rotated into the pose) and the run-time choice between
+//! them ([`AnySource::from_name`]).
 //!
 //! Conventions: `r = sensor − magnet centre` in mm, `u` the unit axis of the
 //! north pole, `k` the dipole strength in uT·mm³ (paper's `B_T`), field in uT.
 
 use nalgebra::{Matrix3, Vector3};
+
+use crate::error::{Error, Result};
+use crate::geometry::{skew, tangent_basis};
 
 /// Field of a magnet and its derivatives at one point.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -191,7 +197,7 @@ impl Body {
                 inner_radius_mm,
                 outer_radius_mm,
                 length_mm,
-            } => crate::exact::ring_volume_mm3(inner_radius_mm, outer_radius_mm, length_mm),
+            } => super::exact::ring_volume_mm3(inner_radius_mm, outer_radius_mm, length_mm),
         }
     }
 }
@@ -218,11 +224,6 @@ pub struct BodySource {
     pub magnetization: Vector3<f64>,
 }
 
-#[inline]
-fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
-    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
-}
-
 impl BodySource {
     /// An axially magnetised body.
     pub fn axial(body: Body) -> Self {
@@ -233,7 +234,7 @@ impl BodySource {
     }
 
     fn frame(u: &Vector3<f64>) -> Matrix3<f64> {
-        let (e1, e2) = crate::localize::tangent_basis(u);
+        let (e1, e2) = tangent_basis(u);
         Matrix3::from_columns(&[e1, e2, *u])
     }
 
@@ -254,9 +255,9 @@ impl BodySource {
                 length_mm,
             } => {
                 if with_grad {
-                    crate::exact::ring_field_and_gradient(*rb, inner_radius_mm, outer_radius_mm, length_mm, j).ok()
+                    super::exact::ring_field_and_gradient(*rb, inner_radius_mm, outer_radius_mm, length_mm, j).ok()
                 } else {
-                    crate::exact::ring_field(*rb, inner_radius_mm, outer_radius_mm, length_mm, j)
+                    super::exact::ring_field(*rb, inner_radius_mm, outer_radius_mm, length_mm, j)
                         .ok()
                         .map(|b| (b, Matrix3::zeros()))
                 }
@@ -270,7 +271,7 @@ impl BodySource {
                     return None;
                 }
                 let f = |x: &Vector3<f64>| {
-                    crate::exact::octupole_field(*x, inner_radius_mm, outer_radius_mm, length_mm, j.z)
+                    super::exact::octupole_field(*x, inner_radius_mm, outer_radius_mm, length_mm, j.z)
                 };
                 let b = f(rb);
                 let g = if with_grad {
@@ -336,10 +337,85 @@ pub enum AnySource {
     Body(BodySource),
 }
 
+impl AnySource {
+    /// The source model from its name and the magnet geometry.
+    pub fn from_name(
+        model: &str,
+        shape: &str,
+        inner_radius_mm: f64,
+        outer_radius_mm: f64,
+        length_mm: f64,
+    ) -> Result<AnySource> {
+        let finite = [inner_radius_mm, outer_radius_mm, length_mm]
+            .iter()
+            .all(|v| v.is_finite());
+        let bad = |what: &str| {
+            Error::Invalid {
+            arg: "magnet",
+            message: format!(
+                "invalid {what} geometry: inner radius {inner_radius_mm} mm, outer radius {outer_radius_mm} mm, length {length_mm} mm"
+            ),
+        }
+        };
+        match model {
+            "dipole" => return Ok(AnySource::Dipole(Dipole)),
+            "exact" | "octupole" => {}
+            other => {
+                return Err(Error::Invalid {
+                    arg: "model",
+                    message: format!("unknown model {other:?} (available: \"dipole\", \"octupole\", \"exact\")"),
+                })
+            }
+        }
+        let inner = if shape == "cylinder" { 0.0 } else { inner_radius_mm };
+        let body = match shape {
+            "dipole" if model == "exact" => return Ok(AnySource::Dipole(Dipole)),
+            "sphere" if model == "exact" => {
+                if !(finite && outer_radius_mm > 0.0) {
+                    return Err(bad(shape));
+                }
+                Body::Sphere {
+                    radius_mm: outer_radius_mm,
+                }
+            }
+            "ring" | "cylinder" => {
+                if !(finite && outer_radius_mm > 0.0 && length_mm > 0.0 && inner >= 0.0 && inner < outer_radius_mm) {
+                    return Err(bad(shape));
+                }
+                if model == "exact" {
+                    Body::Ring {
+                        inner_radius_mm: inner,
+                        outer_radius_mm,
+                        length_mm,
+                    }
+                } else {
+                    Body::Octupole {
+                        inner_radius_mm: inner,
+                        outer_radius_mm,
+                        length_mm,
+                    }
+                }
+            }
+            other if model == "octupole" => {
+                return Err(Error::Invalid {
+                    arg: "model",
+                    message: format!("the octupole model needs a ring or cylinder magnet, not {other:?}"),
+                })
+            }
+            other => {
+                return Err(Error::Invalid {
+                    arg: "magnet.shape",
+                    message: format!("unknown magnet shape {other:?} (dipole, sphere, cylinder, ring)"),
+                })
+            }
+        };
+        Ok(AnySource::Body(BodySource::axial(body)))
+    }
+}
+
 #[cfg(test)]
 mod body_tests {
     use super::*;
-    use crate::localize::tangent_basis;
 
     fn ring() -> BodySource {
         BodySource::axial(Body::Ring {

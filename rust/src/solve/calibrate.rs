@@ -17,10 +17,11 @@ use nalgebra::{Const, DMatrix, DVector, Dyn, OMatrix, SMatrix, SVector, Vector3}
 use rayon::prelude::*;
 use serde_json::Value;
 
-use crate::effects::{ForwardModel, ModelSpec};
+use super::localize::pose_jacobian;
+use super::solver::{solve, LmOptions, Problem, Termination};
 use crate::error::{Error, Result};
-use crate::localize::{pose_jacobian, retract_pose, PoseState};
-use crate::solver::{solve, LmOptions, Problem, Termination};
+use crate::geometry::{retract_pose, PoseState};
+use crate::physics::model::{ForwardModel, ModelSpec};
 
 /// Data of a calibration: frames (or configuration means) with reference poses.
 #[derive(Clone)]

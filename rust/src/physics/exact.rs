@@ -94,7 +94,7 @@
 //! * R. Bulirsch, "Numerical calculation of elliptic integrals and elliptic
 //!   functions III", Numer. Math. 13, 305 (1969).
 
-use crate::{Error, Result};
+use crate::error::{Error, Result};
 use nalgebra::{Matrix3, Vector3};
 use std::f64::consts::{FRAC_PI_2, PI};
 
@@ -1175,7 +1175,7 @@ mod tests {
     #[test]
     fn inside_points_rejected_bore_allowed() {
         let j = Vector3::new(0.2e6, 0.1e6, 1e6);
-        let inside = |r: crate::Result<Vector3<f64>>| matches!(r, Err(Error::InsideMagnet { .. }));
+        let inside = |r: Result<Vector3<f64>>| matches!(r, Err(Error::InsideMagnet { .. }));
         // solid cylinder a = 3, L = 4
         for p in [
             Vector3::new(0.0, 0.0, 0.0),

@@ -11,56 +11,11 @@
 use nalgebra::{Const, Matrix3, SMatrix, SVector, Vector3};
 use rayon::prelude::*;
 
+use super::solver::{solve, LmOptions, Problem, Termination};
 use crate::error::{Error, Result};
-use crate::fields::{dipole_matrix, Source};
-use crate::solver::{solve, LmOptions, Problem, Termination};
-
-/// A magnet state: pose plus the nuisance parameters.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PoseState {
-    /// Magnet centre, mm.
-    pub position: Vector3<f64>,
-    /// Unit north-pole axis.
-    pub axis: Vector3<f64>,
-    /// Dipole strength, uT·mm³.
-    pub strength: f64,
-    /// Uniform background field, uT.
-    pub background: Vector3<f64>,
-}
-
-/// An orthonormal basis `(e1, e2)` of the plane orthogonal to the unit `u`
-/// (Duff et al., "Building an orthonormal basis, revisited", 2017): smooth
-/// and defined for every `u`, so the tangent update has no singularity.
-#[inline]
-pub fn tangent_basis(u: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
-    let sign = 1.0f64.copysign(u.z);
-    let a = -1.0 / (sign + u.z);
-    let b = u.x * u.y * a;
-    (
-        Vector3::new(1.0 + sign * u.x * u.x * a, sign * b, -sign * u.x),
-        Vector3::new(b, sign + u.y * u.y * a, -u.y),
-    )
-}
-
-/// Exponential map on the sphere: rotate `u` by the tangent vector `t`.
-#[inline]
-fn exp_map(u: &Vector3<f64>, t: &Vector3<f64>) -> Vector3<f64> {
-    let th = t.norm();
-    if th < 1e-12 {
-        return (u + t).normalize();
-    }
-    (u * th.cos() + t * (th.sin() / th)).normalize()
-}
-
-/// Move a pose by a tangent step `d` = (dx, dy, dz in mm, axis rotation in
-/// the tangent basis of [`tangent_basis`], rad); strength and background kept.
-pub fn retract_pose(x: &PoseState, d: &SVector<f64, 5>) -> PoseState {
-    let (e1, e2) = tangent_basis(&x.axis);
-    let mut y = *x;
-    y.position += Vector3::new(d[0], d[1], d[2]);
-    y.axis = exp_map(&x.axis, &(e1 * d[3] + e2 * d[4]));
-    y
-}
+use crate::geometry::{exp_map, retract_pose, tangent_basis, PoseState};
+use crate::physics::fields::{dipole_matrix, Source};
+use crate::physics::model::ForwardModel;
 
 /// What is estimated besides the pose.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -736,12 +691,12 @@ pub fn localize_batch<S: Source>(
 }
 
 /// The pose problem of one frame for a composed forward model (a calibrated
-/// rig, `effects::ForwardModel`): the pose is in the model's reference frame
+/// rig, [`ForwardModel`]): the pose is in the model's reference frame
 /// (array pose and marker offset applied by the model). The Jacobian is a
 /// central difference in the 5 tangent coordinates (steps 1e-4 mm and
 /// 1e-6 rad), each column one frame prediction.
 pub struct ModelPoseProblem<'a> {
-    model: &'a crate::effects::ForwardModel,
+    model: &'a ForwardModel,
     readings: &'a [Vector3<f64>],
     weights: &'a [Vector3<f64>],
     t: f64,
@@ -752,7 +707,7 @@ impl<'a> ModelPoseProblem<'a> {
     /// A frame with weights (`1/σ`, 0 for unused components) at time `t`
     /// (`t0`: the drift's default reference time).
     pub fn new(
-        model: &'a crate::effects::ForwardModel,
+        model: &'a ForwardModel,
         readings: &'a [Vector3<f64>],
         weights: &'a [Vector3<f64>],
         t: f64,
@@ -787,7 +742,7 @@ impl<'a> ModelPoseProblem<'a> {
 /// readings at `x`. Five model evaluations (the exact-body fields dominate the
 /// cost); the relative error is about h/r, 1e-6.
 pub fn pose_jacobian(
-    model: &crate::effects::ForwardModel,
+    model: &ForwardModel,
     x: &PoseState,
     t: f64,
     t0: f64,
@@ -858,7 +813,7 @@ impl Problem<Const<5>> for ModelPoseProblem<'_> {
 /// residual (uT) over the used components, iterations, termination and the
 /// 5x5 tangent covariance `(JᵀJ)⁻¹`.
 pub fn localize_with_model(
-    model: &crate::effects::ForwardModel,
+    model: &ForwardModel,
     readings: &[Vector3<f64>],
     weights: &[Vector3<f64>],
     init: &[PoseState],

@@ -1,0 +1,173 @@
+//! `localize` (a batch of frames with a source model: multi-start, tracking,
+//! thread pools), `termination_names`, and the per-frame results dict that
+//! `localize_model` shares.
+
+use numpy::ndarray::{Array1, Array2, Array3};
+use numpy::{IntoPyArray, PyReadonlyArray2, PyReadonlyArray3};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use super::{guarded, pool, poses, vectors2, vectors3};
+use crate::error::Error;
+use crate::physics::fields::AnySource;
+use crate::solve::localize::{localize_batch, Batch, FrameResult, LocalizeOptions, Unknowns};
+use crate::solve::solver::{LmOptions, Termination};
+
+/// Names of the solver's termination reasons, indexed by their codes.
+#[pyfunction]
+pub(super) fn termination_names() -> Vec<&'static str> {
+    Termination::ALL.iter().map(|t| t.as_str()).collect()
+}
+
+/// Localise a batch of frames (see `magrs.localize` for the documentation).
+#[pyfunction]
+#[pyo3(signature = (
+    sensor_positions, readings, *, strength, model = "dipole", shape = "ring",
+    inner_radius_mm = 0.0, outer_radius_mm = 0.0, length_mm = 0.0, init = None, track = false,
+    fit_strength = false, fit_background = false, sigma_uT = 0.3, range_uT = f64::INFINITY,
+    workspace = None, grid = (5, 5, 3), n_starts = 3, max_iterations = 100,
+    ftol = 1e-12, xtol = 1e-10, gtol = 1e-10, restart_rms_uT = 3.0, threads = None
+))]
+pub(super) fn localize<'py>(
+    py: Python<'py>,
+    sensor_positions: PyReadonlyArray2<'py, f64>,
+    readings: PyReadonlyArray3<'py, f64>,
+    strength: f64,
+    model: &str,
+    shape: &str,
+    inner_radius_mm: f64,
+    outer_radius_mm: f64,
+    length_mm: f64,
+    init: Option<PyReadonlyArray2<'py, f64>>,
+    track: bool,
+    fit_strength: bool,
+    fit_background: bool,
+    sigma_uT: f64,
+    range_uT: f64,
+    workspace: Option<PyReadonlyArray2<'py, f64>>,
+    grid: (usize, usize, usize),
+    n_starts: usize,
+    max_iterations: usize,
+    ftol: f64,
+    xtol: f64,
+    gtol: f64,
+    restart_rms_uT: f64,
+    threads: Option<usize>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let source = AnySource::from_name(model, shape, inner_radius_mm, outer_radius_mm, length_mm)?;
+    let s = vectors2("sensor_positions", &sensor_positions.as_array())?;
+    let r = vectors3("readings", &readings.as_array(), s.len())?;
+    let init = init.map(|a| poses("init", &a.as_array(), strength)).transpose()?;
+    let mut opts = LocalizeOptions {
+        unknowns: Unknowns {
+            strength: fit_strength,
+            background: fit_background,
+        },
+        strength,
+        grid: [grid.0, grid.1, grid.2],
+        n_starts,
+        lm: LmOptions {
+            max_iterations,
+            ftol,
+            xtol,
+            gtol,
+            ..LmOptions::default()
+        },
+        sigma: sigma_uT,
+        range: range_uT,
+        restart_rms: restart_rms_uT,
+        ..LocalizeOptions::default()
+    };
+    if let Some(w) = workspace {
+        let w = w.as_array();
+        if w.shape() != [2, 3] {
+            return Err(Error::Shape {
+                arg: "workspace",
+                expected: "(2, 3)".into(),
+                got: format!("{:?}", w.shape()),
+            }
+            .into());
+        }
+        opts.workspace = [[w[[0, 0]], w[[0, 1]], w[[0, 2]]], [w[[1, 0]], w[[1, 1]], w[[1, 2]]]];
+    }
+    let res = py.allow_threads(|| {
+        guarded("localize", || {
+            let batch = Batch {
+                sensors: &s,
+                readings: &r,
+            };
+            let run = |parallel| match &source {
+                AnySource::Dipole(d) => localize_batch(d, &batch, init.as_deref(), track, parallel, &opts),
+                AnySource::Body(b) => localize_batch(b, &batch, init.as_deref(), track, parallel, &opts),
+            };
+            match threads {
+                Some(0) => Err(Error::Invalid {
+                    arg: "threads",
+                    message: "must be >= 1 (or None for all cores)".into(),
+                }),
+                _ if batch.n_frames() == 1 => run(false),
+                Some(1) => run(false),
+                None => run(true),
+                Some(k) => pool(k)?.install(|| run(true)),
+            }
+        })
+    })?;
+    results_dict(py, &res)
+}
+
+/// Per-frame results as a dict of NumPy arrays (the keys `magrs.Localization` reads).
+pub(super) fn results_dict<'py>(py: Python<'py>, res: &[FrameResult]) -> PyResult<Bound<'py, PyDict>> {
+    let t = res.len();
+    let mut pose = Array2::<f64>::zeros((t, 6));
+    let mut bg = Array2::<f64>::zeros((t, 3));
+    let mut cov = Array3::<f64>::zeros((t, 6, 6));
+    let mut cov_full = Array3::<f64>::zeros((t, 9, 9));
+    for (k, fr) in res.iter().enumerate() {
+        for a in 0..3 {
+            pose[[k, a]] = fr.state.position[a];
+            pose[[k, 3 + a]] = fr.state.axis[a];
+            bg[[k, a]] = fr.state.background[a];
+        }
+        let c6 = fr.covariance6();
+        for i in 0..6 {
+            for j in 0..6 {
+                cov[[k, i, j]] = c6[(i, j)];
+            }
+        }
+        for i in 0..9 {
+            for j in 0..9 {
+                cov_full[[k, i, j]] = fr.covariance[(i, j)];
+            }
+        }
+    }
+    let col = |f: &dyn Fn(&FrameResult) -> f64| Array1::from_iter(res.iter().map(f));
+    let d = PyDict::new(py);
+    d.set_item("pose", pose.into_pyarray(py))?;
+    d.set_item("strength", col(&|f| f.state.strength).into_pyarray(py))?;
+    d.set_item("background_uT", bg.into_pyarray(py))?;
+    d.set_item("residual_uT", col(&|f| f.rms).into_pyarray(py))?;
+    d.set_item("cost", col(&|f| f.cost).into_pyarray(py))?;
+    d.set_item(
+        "converged",
+        Array1::from_iter(res.iter().map(|f| f.converged())).into_pyarray(py),
+    )?;
+    d.set_item(
+        "iterations",
+        Array1::from_iter(res.iter().map(|f| f.iterations as i64)).into_pyarray(py),
+    )?;
+    d.set_item(
+        "termination",
+        Array1::from_iter(res.iter().map(|f| f.termination.code())).into_pyarray(py),
+    )?;
+    d.set_item(
+        "multistart",
+        Array1::from_iter(res.iter().map(|f| f.multistart)).into_pyarray(py),
+    )?;
+    d.set_item(
+        "n_used",
+        Array1::from_iter(res.iter().map(|f| f.n_used as i64)).into_pyarray(py),
+    )?;
+    d.set_item("covariance", cov.into_pyarray(py))?;
+    d.set_item("covariance_tangent", cov_full.into_pyarray(py))?;
+    Ok(d)
+}

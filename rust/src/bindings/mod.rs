@@ -1,0 +1,165 @@
+//! Python bindings (`magrs._core`), compiled only with the `python` feature:
+//! the only module of the crate that touches pyo3 and numpy, above every
+//! other layer.
+//!
+//! This file holds the module init, the error mapping, the shared array
+//! conversions and the thread pools; the functions live one file per domain:
+//! [`fields`] (`field_batch`, `simulate_model`), [`localize`] (`localize`,
+//! `termination_names`), [`calibrate`] (`calibrate`, `model_jacobian`,
+//! `localize_model`, `check_model`) and [`lut`] (`LookupTable`,
+//! `lut_corrections`, `slerp`).
+//!
+//! Thin wrappers: arrays in as `PyReadonlyArray` views (any strides), checked
+//! for shape, handed to the pure kernels with the GIL released, results back
+//! as new NumPy arrays. Every core error becomes `magrs.MagrsError` (a
+//! `ValueError`); a panic inside the core is caught and reported the same
+//! way, never as `PanicException`.
+
+use std::collections::HashMap;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::{Arc, Mutex, OnceLock};
+
+use nalgebra::Vector3;
+use numpy::ndarray::{ArrayView2, ArrayView3};
+use pyo3::create_exception;
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+
+use crate::error::Error;
+use crate::geometry::PoseState;
+
+mod calibrate;
+mod fields;
+mod localize;
+mod lut;
+
+create_exception!(
+    _core,
+    MagrsError,
+    PyValueError,
+    "Invalid input or a failure of the magrs core (a ValueError)."
+);
+
+impl From<Error> for PyErr {
+    fn from(e: Error) -> PyErr {
+        MagrsError::new_err(e.to_string())
+    }
+}
+
+/// Run `f`, turning a panic into a `MagrsError`.
+pub(super) fn guarded<T>(what: &str, f: impl FnOnce() -> Result<T, Error>) -> PyResult<T> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(r) => r.map_err(PyErr::from),
+        Err(_) => Err(MagrsError::new_err(format!("internal error in {what} (please report)"))),
+    }
+}
+
+pub(super) fn vectors2(arg: &'static str, a: &ArrayView2<f64>) -> Result<Vec<Vector3<f64>>, Error> {
+    if a.ncols() != 3 {
+        return Err(Error::Shape {
+            arg,
+            expected: "(N, 3)".into(),
+            got: format!("{:?}", a.shape()),
+        });
+    }
+    Ok(a.rows().into_iter().map(|r| Vector3::new(r[0], r[1], r[2])).collect())
+}
+
+pub(super) fn vectors3(arg: &'static str, a: &ArrayView3<f64>, n: usize) -> Result<Vec<Vector3<f64>>, Error> {
+    let sh = a.shape();
+    if sh[1] != n || sh[2] != 3 {
+        return Err(Error::Shape {
+            arg,
+            expected: format!("(T, {n}, 3)"),
+            got: format!("{sh:?}"),
+        });
+    }
+    let mut out = Vec::with_capacity(sh[0] * n);
+    for t in 0..sh[0] {
+        for i in 0..n {
+            out.push(Vector3::new(a[[t, i, 0]], a[[t, i, 1]], a[[t, i, 2]]));
+        }
+    }
+    Ok(out)
+}
+
+pub(super) fn poses(arg: &'static str, a: &ArrayView2<f64>, strength: f64) -> Result<Vec<PoseState>, Error> {
+    if a.ncols() != 6 {
+        return Err(Error::Shape {
+            arg,
+            expected: "(T, 6)".into(),
+            got: format!("{:?}", a.shape()),
+        });
+    }
+    a.rows()
+        .into_iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let axis = Vector3::new(r[3], r[4], r[5]);
+            let n = axis.norm();
+            if r.iter().any(|v| !v.is_finite()) || n == 0.0 {
+                return Err(Error::NonFinite {
+                    arg,
+                    what: "poses (with a non-zero axis)",
+                    index: i,
+                });
+            }
+            Ok(PoseState {
+                position: Vector3::new(r[0], r[1], r[2]),
+                axis: axis / n,
+                strength,
+                background: Vector3::zeros(),
+            })
+        })
+        .collect()
+}
+
+/// A thread pool of `k` workers, built once per size and kept (building one
+/// costs about a millisecond, far more than a warm-started frame).
+pub(super) fn pool(k: usize) -> Result<Arc<rayon::ThreadPool>, Error> {
+    static POOLS: OnceLock<Mutex<HashMap<usize, Arc<rayon::ThreadPool>>>> = OnceLock::new();
+    let mut pools = POOLS
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some(p) = pools.get(&k) {
+        return Ok(p.clone());
+    }
+    let p = Arc::new(
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(k)
+            .build()
+            .map_err(|e| Error::Invalid {
+                arg: "threads",
+                message: e.to_string(),
+            })?,
+    );
+    pools.insert(k, p.clone());
+    Ok(p)
+}
+
+/// Number of worker threads of the batch functions.
+#[pyfunction]
+fn num_threads() -> usize {
+    rayon::current_num_threads()
+}
+
+/// The compiled core of magrs.
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("MagrsError", m.py().get_type::<MagrsError>())?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_function(wrap_pyfunction!(fields::field_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(localize::localize, m)?)?;
+    m.add_function(wrap_pyfunction!(localize::termination_names, m)?)?;
+    m.add_function(wrap_pyfunction!(fields::simulate_model, m)?)?;
+    m.add_function(wrap_pyfunction!(calibrate::check_model, m)?)?;
+    m.add_function(wrap_pyfunction!(calibrate::calibrate, m)?)?;
+    m.add_function(wrap_pyfunction!(calibrate::model_jacobian, m)?)?;
+    m.add_function(wrap_pyfunction!(calibrate::localize_model, m)?)?;
+    m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add_class::<lut::PyLookupTable>()?;
+    m.add_function(wrap_pyfunction!(lut::lut_corrections, m)?)?;
+    m.add_function(wrap_pyfunction!(lut::slerp, m)?)?;
+    Ok(())
+}

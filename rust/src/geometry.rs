@@ -1,0 +1,133 @@
+//! Geometry, the bottom layer: the magnet state and the small rotation tools
+//! every layer above shares. It depends on nothing but nalgebra.
+//!
+//! * [`PoseState`]: magnet centre, unit axis, strength and background.
+//! * The sphere of axes: the smooth [`tangent_basis`] of a unit vector, the
+//!   exponential map [`exp_map`], the pose retraction [`retract_pose`] used by
+//!   every solver, and [`slerp`] (the paper's eq. 13).
+//! * Rotations: [`rotation_from_deg`] (a rotation vector in degrees),
+//!   [`rotate`] (Rodrigues), [`minimal_rotation`] between two axes, [`skew`].
+//! * [`interpolate_pose`]: a pose at any time along a sequence of frames.
+
+use nalgebra::{Matrix3, Rotation3, SVector, Vector3};
+
+/// A magnet state: pose plus the nuisance parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseState {
+    /// Magnet centre, mm.
+    pub position: Vector3<f64>,
+    /// Unit north-pole axis.
+    pub axis: Vector3<f64>,
+    /// Dipole strength, uT·mm³.
+    pub strength: f64,
+    /// Uniform background field, uT.
+    pub background: Vector3<f64>,
+}
+
+/// An orthonormal basis `(e1, e2)` of the plane orthogonal to the unit `u`
+/// (Duff et al., "Building an orthonormal basis, revisited", 2017): smooth
+/// and defined for every `u`, so the tangent update has no singularity.
+#[inline]
+pub fn tangent_basis(u: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let sign = 1.0f64.copysign(u.z);
+    let a = -1.0 / (sign + u.z);
+    let b = u.x * u.y * a;
+    (
+        Vector3::new(1.0 + sign * u.x * u.x * a, sign * b, -sign * u.x),
+        Vector3::new(b, sign + u.y * u.y * a, -u.y),
+    )
+}
+
+/// Exponential map on the sphere: rotate `u` by the tangent vector `t`.
+#[inline]
+pub fn exp_map(u: &Vector3<f64>, t: &Vector3<f64>) -> Vector3<f64> {
+    let th = t.norm();
+    if th < 1e-12 {
+        return (u + t).normalize();
+    }
+    (u * th.cos() + t * (th.sin() / th)).normalize()
+}
+
+/// Move a pose by a tangent step `d` = (dx, dy, dz in mm, axis rotation in
+/// the tangent basis of [`tangent_basis`], rad); strength and background kept.
+pub fn retract_pose(x: &PoseState, d: &SVector<f64, 5>) -> PoseState {
+    let (e1, e2) = tangent_basis(&x.axis);
+    let mut y = *x;
+    y.position += Vector3::new(d[0], d[1], d[2]);
+    y.axis = exp_map(&x.axis, &(e1 * d[3] + e2 * d[4]));
+    y
+}
+
+/// Rotation matrix of a rotation vector given in degrees.
+pub fn rotation_from_deg(rv: &[f64; 3]) -> Matrix3<f64> {
+    let v = Vector3::new(rv[0], rv[1], rv[2]).map(f64::to_radians);
+    *Rotation3::new(v).matrix()
+}
+
+/// The cross-product matrix `[v]ₓ` (`[v]ₓ w = v × w`).
+#[inline]
+pub fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// Rotation vector (rad) of the minimal rotation taking unit `a` onto unit `b`.
+pub fn minimal_rotation(a: &Vector3<f64>, b: &Vector3<f64>) -> Vector3<f64> {
+    let c = a.cross(b);
+    let s = c.norm();
+    let d = a.dot(b).clamp(-1.0, 1.0);
+    let th = s.atan2(d);
+    if s < 1e-15 {
+        if d > 0.0 {
+            return Vector3::zeros();
+        }
+        // antipodal: any perpendicular axis
+        let (e1, _) = tangent_basis(a);
+        return e1 * std::f64::consts::PI;
+    }
+    c * (th / s)
+}
+
+/// Rotate `v` by the rotation vector `w` (Rodrigues).
+pub fn rotate(w: &Vector3<f64>, v: &Vector3<f64>) -> Vector3<f64> {
+    let th = w.norm();
+    if th < 1e-15 {
+        return *v + w.cross(v);
+    }
+    let k = w / th;
+    let (s, c) = th.sin_cos();
+    v * c + k.cross(v) * s + k * (k.dot(v) * (1.0 - c))
+}
+
+/// Spherical linear interpolation of unit vectors (the paper's eq. 13).
+pub fn slerp(a: &Vector3<f64>, b: &Vector3<f64>, w: f64) -> Vector3<f64> {
+    let c = a.dot(b).clamp(-1.0, 1.0);
+    let th = c.acos();
+    if th < 1e-9 {
+        return (a * (1.0 - w) + b * w).normalize();
+    }
+    let s = th.sin();
+    if s < 1e-12 {
+        // antipodal: any great circle; pick one through a perpendicular
+        let (e1, _) = tangent_basis(a);
+        return (a * (w * std::f64::consts::PI).cos() + e1 * (w * std::f64::consts::PI).sin()).normalize();
+    }
+    (a * (((1.0 - w) * th).sin() / s) + b * ((w * th).sin() / s)).normalize()
+}
+
+/// Pose (centre, axis) at time `tq` along frames `poses` at increasing times
+/// `t` (same length, not empty): linear in position, slerp on the axis,
+/// clamped to the first and last frame outside `[t₀, t_last]`.
+pub fn interpolate_pose(poses: &[PoseState], t: &[f64], tq: f64) -> (Vector3<f64>, Vector3<f64>) {
+    let last = poses.len() - 1;
+    if tq <= t[0] {
+        return (poses[0].position, poses[0].axis);
+    }
+    if tq >= t[last] {
+        return (poses[last].position, poses[last].axis);
+    }
+    let j = t.partition_point(|&x| x <= tq).clamp(1, last);
+    let (a, b) = (&poses[j - 1], &poses[j]);
+    let dt = t[j] - t[j - 1];
+    let w = if dt > 0.0 { (tq - t[j - 1]) / dt } else { 0.0 };
+    (a.position * (1.0 - w) + b.position * w, slerp(&a.axis, &b.axis, w))
+}

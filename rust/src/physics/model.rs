@@ -1,0 +1,475 @@
+//! The composed forward model: a [`ModelSpec`] (JSON: the rig's sensors, the
+//! source, a list of effects `{"name": ..., "params": {...}}` of the
+//! catalogue in [`super::terms`]) becomes a [`ForwardModel`], whose
+//! [`ForwardModel::predict`] gives the readings of every sensor for every
+//! reference pose and time.
+//!
+//! [`ForwardModel::new`] starts from the nominal model of the sensors and the
+//! source ([`ModelBuilder`]) and lets every effect of the spec, in the spec's
+//! order, validate and install itself ([`super::terms::Term`]); the model
+//! holds one slot per kind of term, and evaluation applies the slots in this
+//! fixed order, whatever the order of the spec:
+//!
+//! 1. `time_lag`: the reading at time `t` sees the pose at `t − lag_s`
+//!    (interpolated along the frames: linear in position, slerp on the axis).
+//! 2. `marker_offset`: the reference pose is of a marker at `offset_mm` in the
+//!    magnet frame `[e1, e2, u]` (`(e1, e2)` = `geometry::tangent_basis(u)`),
+//!    so the magnet centre is `p − R_mag offset`.
+//! 3. `array_pose`: the array frame against the reference frame,
+//!    `x_array = R x_ref + t` with `R = exp([rotation_deg]ₓ)` (a rotation
+//!    vector in degrees) and `t = translation_mm`; the axis rotates with `R`.
+//! 4. Source at the true sensing points `s_i + delta_mm_i` (`sensor_position`):
+//!    point dipole, or the exact/octupole field of the body
+//!    (`finite_magnet_size`), strength times `moment_scale`, magnetisation
+//!    rotated by `tilt_deg` about `axis` (magnet frame) for `magnetization_tilt`.
+//! 5. `soft_iron_image`: a permeable half-space below the plane `z = plane_z_mm`
+//!    adds the image magnet: mirrored position `(x, y, 2 z_p − z)`, mirrored
+//!    axis `(u_x, u_y, −u_z)` and strength `strength · k`
+//!    (`strength = (µr − 1)/(µr + 1)` ∈ [0, 1)).
+//! 6. Environment: `background_field` plus `field_gradient · s_i`
+//!    (traceless symmetric, uT/mm, about the array origin).
+//! 7. Response: `diag(gain_i) · matrix_i · B` (`sensor_gain`,
+//!    `sensor_misalignment`: the rows of `matrix_i` are the sensing axes),
+//!    plus `offset_uT_i` and `offset_drift` `rate_uT_per_s · (t − t_ref_s)`.
+//! 8. `faulty_sensor`: one axis of one sensor `stuck` at `value_uT`, `dead`
+//!    (reads 0), `sign_flip` (negated) or `swap` (exchanged with `with_axis`).
+//! 9. `saturation`: readings clipped at `±range_uT` (on `sensors`, or all).
+//!
+//! Every continuous parameter enters smoothly, so the LM can fit it.
+
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::fields::{dipole_field, Body, BodySource, Source};
+use super::terms::{invalid, Effect, FaultKind};
+use crate::error::{Error, Result};
+use crate::geometry::{interpolate_pose, tangent_basis, PoseState};
+
+/// The source of a model spec.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SourceSpec {
+    /// `"dipole"`, `"octupole"` or `"exact"`.
+    pub model: String,
+    /// Magnet shape: `"dipole"`, `"sphere"`, `"cylinder"`, `"ring"`.
+    pub shape: String,
+    #[serde(default)]
+    pub inner_radius_mm: f64,
+    #[serde(default)]
+    pub outer_radius_mm: f64,
+    #[serde(default)]
+    pub length_mm: f64,
+    /// Nominal dipole strength `k = µ0 m / 4π`, uT·mm³.
+    pub strength_uT_mm3: f64,
+}
+
+/// A forward model as data (JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelSpec {
+    /// Nominal sensor centres, mm.
+    pub sensor_positions_mm: Vec<[f64; 3]>,
+    /// The magnet.
+    pub source: SourceSpec,
+    /// Effects, in any order (they act in the documented order).
+    #[serde(default)]
+    pub effects: Vec<Effect>,
+}
+
+/// A faulty sensor axis (see [`super::terms::FaultySensor`]).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Fault {
+    pub(super) sensor: usize,
+    pub(super) axis: usize,
+    pub(super) kind: FaultKind,
+    pub(super) value: f64,
+    pub(super) with_axis: usize,
+}
+
+/// A composed, validated forward model.
+#[derive(Debug, Clone)]
+pub struct ForwardModel {
+    pub(super) sensors: Vec<Vector3<f64>>,
+    pub(super) body: Option<Body>,
+    pub(super) strength: f64,
+    pub(super) magnetization: Vector3<f64>,
+    pub(super) marker: Option<Vector3<f64>>,
+    pub(super) array_rot: Matrix3<f64>,
+    pub(super) array_shift: Vector3<f64>,
+    pub(super) image: Option<(f64, f64)>,
+    pub(super) background: Vector3<f64>,
+    pub(super) gradient: Matrix3<f64>,
+    pub(super) response: Vec<Matrix3<f64>>,
+    pub(super) offsets: Vec<Vector3<f64>>,
+    pub(super) drift: Option<(Vector3<f64>, Option<f64>)>,
+    pub(super) faults: Vec<Fault>,
+    pub(super) saturation: Vec<(f64, Vec<usize>)>,
+    pub(super) lag: f64,
+}
+
+/// The body of a magnet from its shape and geometry (`None`: a point dipole).
+pub(super) fn body_from(shape: &str, a1: f64, a2: f64, l: f64, model: &str) -> Result<Option<Body>> {
+    let ok = a1.is_finite() && a2.is_finite() && l.is_finite();
+    match (model, shape) {
+        ("dipole", _) | (_, "dipole") => Ok(None),
+        ("exact", "sphere") if ok && a2 > 0.0 => Ok(Some(Body::Sphere { radius_mm: a2 })),
+        ("exact", "ring" | "cylinder") | ("octupole", "ring" | "cylinder") => {
+            let a1 = if shape == "cylinder" { 0.0 } else { a1 };
+            if !(ok && a2 > 0.0 && l > 0.0 && a1 >= 0.0 && a1 < a2) {
+                return Err(invalid(
+                    "finite_magnet_size",
+                    format!("invalid {shape} geometry: inner {a1} mm, outer {a2} mm, length {l} mm"),
+                ));
+            }
+            Ok(Some(if model == "exact" {
+                Body::Ring {
+                    inner_radius_mm: a1,
+                    outer_radius_mm: a2,
+                    length_mm: l,
+                }
+            } else {
+                Body::Octupole {
+                    inner_radius_mm: a1,
+                    outer_radius_mm: a2,
+                    length_mm: l,
+                }
+            }))
+        }
+        _ => Err(invalid(
+            "source",
+            format!(
+                "unsupported model/shape {model:?}/{shape:?} (dipole, octupole or exact; sphere, cylinder or ring)"
+            ),
+        )),
+    }
+}
+
+/// A forward model under construction: the nominal model of a spec's
+/// sensors and source, into which each effect installs itself
+/// ([`super::terms::Term::install`]), then [`ModelBuilder::finish`]ed.
+#[derive(Debug, Clone)]
+pub struct ModelBuilder {
+    /// The model so far (its response matrices are composed at the end).
+    pub(super) model: ForwardModel,
+    /// Per-sensor gains (`sensor_gain`), if any.
+    pub(super) gains: Option<Vec<Vector3<f64>>>,
+    /// Per-sensor response matrices (`sensor_misalignment`), if any.
+    pub(super) misalignment: Option<Vec<Matrix3<f64>>>,
+}
+
+impl ModelBuilder {
+    /// The nominal model of the spec's sensors and source (no effects).
+    pub fn nominal(spec: &ModelSpec) -> Result<Self> {
+        let n = spec.sensor_positions_mm.len();
+        if n == 0 {
+            return Err(Error::Empty {
+                arg: "sensor_positions",
+            });
+        }
+        for (i, s) in spec.sensor_positions_mm.iter().enumerate() {
+            if s.iter().any(|v| !v.is_finite()) {
+                return Err(Error::NonFinite {
+                    arg: "sensor_positions",
+                    what: "sensor positions",
+                    index: i,
+                });
+            }
+        }
+        let src = &spec.source;
+        if !(src.strength_uT_mm3.is_finite() && src.strength_uT_mm3 > 0.0) {
+            return Err(invalid(
+                "strength",
+                format!("must be finite and > 0, got {}", src.strength_uT_mm3),
+            ));
+        }
+        let model = ForwardModel {
+            sensors: spec.sensor_positions_mm.iter().map(|s| Vector3::from(*s)).collect(),
+            body: body_from(
+                &src.shape,
+                src.inner_radius_mm,
+                src.outer_radius_mm,
+                src.length_mm,
+                &src.model,
+            )?,
+            strength: src.strength_uT_mm3,
+            magnetization: Vector3::z(),
+            marker: None,
+            array_rot: Matrix3::identity(),
+            array_shift: Vector3::zeros(),
+            image: None,
+            background: Vector3::zeros(),
+            gradient: Matrix3::zeros(),
+            response: vec![Matrix3::identity(); n],
+            offsets: vec![Vector3::zeros(); n],
+            drift: None,
+            faults: Vec::new(),
+            saturation: Vec::new(),
+            lag: 0.0,
+        };
+        Ok(ModelBuilder {
+            model,
+            gains: None,
+            misalignment: None,
+        })
+    }
+
+    /// The composed model: response matrices `diag(gain_i) · matrix_i`.
+    pub fn finish(self) -> ForwardModel {
+        let ModelBuilder {
+            mut model,
+            gains,
+            misalignment,
+        } = self;
+        for i in 0..model.sensors.len() {
+            let a = misalignment.as_ref().map(|v| v[i]).unwrap_or_else(Matrix3::identity);
+            let g = gains.as_ref().map(|v| v[i]).unwrap_or_else(|| Vector3::repeat(1.0));
+            model.response[i] = Matrix3::from_diagonal(&g) * a;
+        }
+        model
+    }
+}
+
+impl ForwardModel {
+    /// Parse a JSON model spec.
+    pub fn from_json(json: &str) -> Result<Self> {
+        let spec: ModelSpec =
+            serde_json::from_str(json).map_err(|e| invalid("model", format!("malformed model JSON: {e}")))?;
+        Self::new(&spec)
+    }
+
+    /// Validate and compose a spec: the nominal model, then each effect
+    /// validated and installed in turn (an effect may appear once, unless it
+    /// is [`Term::REPEATABLE`](super::terms::Term::REPEATABLE)).
+    pub fn new(spec: &ModelSpec) -> Result<Self> {
+        let mut builder = ModelBuilder::nominal(spec)?;
+        let n = spec.sensor_positions_mm.len();
+        let mut seen = std::collections::HashSet::new();
+        for e in &spec.effects {
+            if !e.repeatable() && !seen.insert(e.name()) {
+                return Err(invalid("effects", format!("{} appears more than once", e.name())));
+            }
+            e.validate(n)?;
+            e.install(&mut builder)?;
+        }
+        Ok(builder.finish())
+    }
+
+    /// Number of sensors.
+    pub fn n_sensors(&self) -> usize {
+        self.sensors.len()
+    }
+
+    fn source_field(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> Vector3<f64> {
+        match self.body {
+            None => {
+                let (e1, e2) = tangent_basis(u);
+                let dir = Matrix3::from_columns(&[e1, e2, *u]) * self.magnetization;
+                dipole_field(r, &dir, k)
+            }
+            Some(body) => BodySource {
+                body,
+                magnetization: self.magnetization,
+            }
+            .field(r, u, k),
+        }
+    }
+
+    /// Magnet centre and axis in the array frame for a reference pose.
+    pub fn array_frame_pose(&self, p_ref: &Vector3<f64>, u_ref: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+        let mut p = *p_ref;
+        if let Some(off) = self.marker {
+            let (e1, e2) = tangent_basis(u_ref);
+            p -= Matrix3::from_columns(&[e1, e2, *u_ref]) * off;
+        }
+        (
+            self.array_rot * p + self.array_shift,
+            (self.array_rot * u_ref).normalize(),
+        )
+    }
+
+    /// Source part of one frame: the field of the magnet (and its soft-iron
+    /// image) at the true sensing points, in array axes, before the
+    /// environment and the sensor response.
+    pub fn source_frame(&self, p_ref: &Vector3<f64>, u_ref: &Vector3<f64>, out: &mut [Vector3<f64>]) {
+        for (i, o) in out.iter_mut().enumerate().take(self.sensors.len()) {
+            *o = self.source_sensor(p_ref, u_ref, i);
+        }
+    }
+
+    /// Source part at sensor `i` alone (see [`ForwardModel::source_frame`]).
+    fn source_sensor(&self, p_ref: &Vector3<f64>, u_ref: &Vector3<f64>, i: usize) -> Vector3<f64> {
+        let (p, u) = self.array_frame_pose(p_ref, u_ref);
+        let k = self.strength;
+        let s = &self.sensors[i];
+        let mut b = self.source_field(&(s - p), &u, k);
+        if let Some((zp, si)) = self.image {
+            if si != 0.0 {
+                let pi = Vector3::new(p.x, p.y, 2.0 * zp - p.z);
+                let ui = Vector3::new(u.x, u.y, -u.z);
+                b += self.source_field(&(s - pi), &ui, si * k);
+            }
+        }
+        b
+    }
+
+    /// Re-evaluate the source part of sensor `i` alone in `fields` (T·N, as
+    /// from [`ForwardModel::source_fields`]); for parameters that move one
+    /// sensor, a Jacobian column then costs T field evaluations, not T·N.
+    pub fn update_source_sensor(
+        &self,
+        poses: &[PoseState],
+        t: &[f64],
+        i: usize,
+        fields: &mut [Vector3<f64>],
+    ) -> Result<()> {
+        self.check_times(poses, t)?;
+        let n = self.n_sensors();
+        if i >= n || fields.len() != poses.len() * n {
+            return Err(invalid("fields", format!("sensor {i} of {n}, {} fields", fields.len())));
+        }
+        fields.par_chunks_mut(n).enumerate().for_each(|(k, o)| {
+            let (p, u) = if self.lag != 0.0 {
+                interpolate_pose(poses, t, t[k] - self.lag)
+            } else {
+                (poses[k].position, poses[k].axis)
+            };
+            o[i] = self.source_sensor(&p, &u, i);
+        });
+        if fields
+            .iter()
+            .skip(i)
+            .step_by(n)
+            .any(|b| b.iter().any(|v| !v.is_finite()))
+        {
+            let s = self.sensors[i];
+            return Err(Error::InsideMagnet {
+                point_mm: [s.x, s.y, s.z],
+            });
+        }
+        Ok(())
+    }
+
+    /// Response part of one frame, in place: environment, sensor response,
+    /// offsets and drift, faults, saturation (`t0`: the drift's reference time
+    /// when the effect gives none).
+    pub fn respond_frame(&self, t: f64, t0: f64, out: &mut [Vector3<f64>]) {
+        let drift = self
+            .drift
+            .map(|(rate, tr)| rate * (t - tr.unwrap_or(t0)))
+            .unwrap_or_else(Vector3::zeros);
+        for (i, s) in self.sensors.iter().enumerate() {
+            let b = out[i] + self.background + self.gradient * s;
+            out[i] = self.response[i] * b + self.offsets[i] + drift;
+        }
+        for f in &self.faults {
+            let v = out[f.sensor];
+            let r = &mut out[f.sensor];
+            match f.kind {
+                FaultKind::Stuck => r[f.axis] = f.value,
+                FaultKind::Dead => r[f.axis] = 0.0,
+                FaultKind::SignFlip => r[f.axis] = -v[f.axis],
+                FaultKind::Swap => {
+                    r[f.axis] = v[f.with_axis];
+                    r[f.with_axis] = v[f.axis];
+                }
+            }
+        }
+        for (range, which) in &self.saturation {
+            let clip = |b: &mut Vector3<f64>| b.apply(|x| *x = x.clamp(-range, *range));
+            if which.is_empty() {
+                out.iter_mut().for_each(clip);
+            } else {
+                which.iter().for_each(|&i| clip(&mut out[i]));
+            }
+        }
+    }
+
+    /// Readings of one frame for the reference pose `(p, u)` at time `t`.
+    pub fn predict_frame(&self, p_ref: &Vector3<f64>, u_ref: &Vector3<f64>, t: f64, t0: f64, out: &mut [Vector3<f64>]) {
+        self.source_frame(p_ref, u_ref, out);
+        self.respond_frame(t, t0, out);
+    }
+
+    /// Whether a parameter of the effect named `name` acts on the source
+    /// part (and so needs the magnet's field re-evaluated when it changes),
+    /// see [`Effect::acts_on_source`].
+    pub fn acts_on_source(name: &str) -> bool {
+        Effect::acts_on_source(name)
+    }
+
+    /// The source part (T·N) for all frames, see [`ForwardModel::source_frame`].
+    pub fn source_fields(&self, poses: &[PoseState], t: &[f64]) -> Result<Vec<Vector3<f64>>> {
+        self.check_times(poses, t)?;
+        let n = self.n_sensors();
+        let mut out = vec![Vector3::zeros(); poses.len() * n];
+        out.par_chunks_mut(n).enumerate().for_each(|(k, o)| {
+            let (p, u) = if self.lag != 0.0 {
+                interpolate_pose(poses, t, t[k] - self.lag)
+            } else {
+                (poses[k].position, poses[k].axis)
+            };
+            self.source_frame(&p, &u, o);
+        });
+        if let Some(bad) = out.iter().position(|b| b.iter().any(|v| !v.is_finite())) {
+            let s = self.sensors[bad % n];
+            return Err(Error::InsideMagnet {
+                point_mm: [s.x, s.y, s.z],
+            });
+        }
+        Ok(out)
+    }
+
+    /// Apply the response part to source fields (T·N) at times `t`.
+    pub fn respond(&self, fields: &[Vector3<f64>], t: &[f64]) -> Vec<Vector3<f64>> {
+        let n = self.n_sensors();
+        let t0 = t.first().copied().unwrap_or(0.0);
+        let mut out = fields.to_vec();
+        out.par_chunks_mut(n)
+            .enumerate()
+            .for_each(|(k, o)| self.respond_frame(t[k], t0, o));
+        out
+    }
+
+    fn check_times(&self, poses: &[PoseState], t: &[f64]) -> Result<()> {
+        if poses.len() != t.len() {
+            return Err(Error::Shape {
+                arg: "t",
+                expected: format!("({},)", poses.len()),
+                got: format!("({},)", t.len()),
+            });
+        }
+        if let Some(i) = t.iter().position(|v| !v.is_finite()) {
+            return Err(Error::NonFinite {
+                arg: "t",
+                what: "times",
+                index: i,
+            });
+        }
+        if self.lag != 0.0 && t.windows(2).any(|w| w[1] < w[0]) {
+            return Err(invalid("t", "time_lag needs frames in time order".into()));
+        }
+        Ok(())
+    }
+
+    /// Readings (T·N, frame-major) for reference poses at times `t` (s).
+    ///
+    /// With a `time_lag`, the pose at `t − lag` is interpolated along the
+    /// given frames (which must then be in time order) and clamped at the ends.
+    pub fn predict(&self, poses: &[PoseState], t: &[f64]) -> Result<Vec<Vector3<f64>>> {
+        let fields = self.source_fields(poses, t)?;
+        Ok(self.respond(&fields, t))
+    }
+
+    /// Inverse of [`ForwardModel::array_frame_pose`]: the reference pose (of
+    /// the marker, when there is a marker offset) of a magnet at `p`, `u` in
+    /// the array frame.
+    pub fn reference_pose(&self, p: &Vector3<f64>, u: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+        let rt = self.array_rot.transpose();
+        let u_ref = (rt * u).normalize();
+        let mut p_ref = rt * (p - self.array_shift);
+        if let Some(off) = self.marker {
+            let (e1, e2) = tangent_basis(&u_ref);
+            p_ref += Matrix3::from_columns(&[e1, e2, u_ref]) * off;
+        }
+        (p_ref, u_ref)
+    }
+}
