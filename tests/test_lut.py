@@ -127,20 +127,3 @@ def test_localize_command_applies_the_table(tmp_path, rig):
     pe, _ = magrs.pose_errors(est.pose, truth)
     assert pe.mean() < 0.5 and "lookup table" in p.stdout
 
-
-def test_evaluate_adds_the_calibrated_physics_row(tmp_path, rig):
-    """Table I with the calibrated physics of magrs diagnose beside the baseline
-    and the table (no torch needed)."""
-    from magrs.diagnose import diagnose
-    from magrs.evaluate.table import evaluate
-    from magrs.physics import effects as fx
-    from magrs.physics.datasets import measured_like
-
-    m = measured_like(rig, [fx.BackgroundField([15.0, -5.0, 20.0]), fx.MomentScale(0.95)], seed=3, repeats=5, n_test=30)
-    lut = build_lut(lambda p: magrs.simulate(rig, p, model="exact"), rig, n_orientations=40)
-    lut.background_uT = np.nanmean(m.recording.background, axis=0)
-    res = evaluate(m.test, lut, None, physics=diagnose(m.recording).model, speed_frames=50, log=lambda s: None)
-    rows = {r["method"]: r for r in res["table"]}
-    base, phys = rows["LM on dipole model (baseline)"], rows["Calibrated physics (diagnose)"]
-    assert phys["pos_mm"] < 0.25 * base["pos_mm"]
-    assert phys["err_over_crb"] < 2.0

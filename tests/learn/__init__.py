@@ -1,0 +1,1 @@
+"""Tests of magrs.learn (PIRNet, its training, the direct variant)."""
