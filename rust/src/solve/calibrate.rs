@@ -471,6 +471,36 @@ pub struct JointResult {
     pub information: DMatrix<f64>,
 }
 
+/// The damped step of the joint LM: the parameters' step from the reduced
+/// (Schur) system, each pose's step by back-substitution, and the linear
+/// model's cost reduction `−2 δ·e − |J δ|²`; `None` when the reduced system
+/// cannot be solved or gives a non-finite step.
+fn joint_step(
+    lin: &JointLinearization,
+    mu: f64,
+    su: &DVector<f64>,
+    sv: &[Vec5],
+    rows: usize,
+) -> Option<(DVector<f64>, Vec<Vec5>, f64)> {
+    let (s, b, vinv) = reduce(lin, mu, su, sv);
+    let dtheta = if su.is_empty() {
+        Some(DVector::zeros(0))
+    } else {
+        s.cholesky().map(|c| c.solve(&b))
+    };
+    let dtheta = dtheta.filter(|d| d.iter().all(|x| x.is_finite()))?;
+    let dposes: Vec<Vec5> = (0..sv.len())
+        .map(|g| vinv[g] * (-lin.ep[g] - lin.w[g].tr_mul(&dtheta)))
+        .collect();
+    let mut jd = &lin.jt * &dtheta;
+    for (g, (a, d)) in lin.jp.iter().zip(&dposes).enumerate() {
+        let mut blk = jd.rows_mut(g * rows, rows);
+        blk += a * d;
+    }
+    let lin_gain: f64 = dtheta.dot(&lin.et) + lin.ep.iter().zip(&dposes).map(|(e, d)| e.dot(d)).sum::<f64>();
+    Some((dtheta, dposes, -2.0 * lin_gain - jd.norm_squared()))
+}
+
 /// Fit the free parameters and every frame's pose jointly (blind
 /// calibration: no reference poses). Levenberg-Marquardt on the full problem
 /// (P + 5T unknowns) with Moré scaling and Nielsen damping, each step solved
@@ -516,28 +546,10 @@ pub fn calibrate_joint(problem: &CalibrationProblem, opts: &LmOptions) -> Result
             break;
         }
         loop {
-            let (s, b, vinv) = reduce(&lin, mu, &su, &sv);
-            let dtheta = if k == 0 {
-                Some(DVector::zeros(0))
-            } else {
-                s.cholesky().map(|c| c.solve(&b))
-            };
-            if let Some(dtheta) = dtheta.filter(|d| d.iter().all(|x| x.is_finite())) {
-                let dposes: Vec<Vec5> = (0..poses.len())
-                    .map(|g| vinv[g] * (-lin.ep[g] - lin.w[g].tr_mul(&dtheta)))
-                    .collect();
+            if let Some((dtheta, dposes, predicted)) = joint_step(&lin, mu, &su, &sv, rows) {
                 let th_new = &theta + &dtheta;
                 let poses_new: Vec<PoseState> = poses.iter().zip(&dposes).map(|(x, d)| retract_pose(x, d)).collect();
                 let c_new = problem.cost_at(&th_new, &poses_new);
-                // the linear model's reduction: −2 δ·e − |J δ|²
-                let mut jd = &lin.jt * &dtheta;
-                for (g, (a, d)) in lin.jp.iter().zip(&dposes).enumerate() {
-                    let mut blk = jd.rows_mut(g * rows, rows);
-                    blk += a * d;
-                }
-                let lin_gain: f64 =
-                    dtheta.dot(&lin.et) + lin.ep.iter().zip(&dposes).map(|(e, d)| e.dot(d)).sum::<f64>();
-                let predicted = -2.0 * lin_gain - jd.norm_squared();
                 let actual = cost - c_new;
                 // a lower cost where the Jacobian cannot be evaluated (a finite-difference step
                 // that puts a sensor inside the magnet or its image) is rejected like a higher one

@@ -573,6 +573,39 @@ pub fn validate(batch: &Batch, opts: &LocalizeOptions) -> Result<()> {
     Ok(())
 }
 
+/// Warm start from `x0` (the previous frame's solution, with its RMS
+/// residual `prev_rms`, or a given start), falling back to the multi-start
+/// when the solve fails or its residual is abnormal (above
+/// `max(restart_rms, 3 × prev_rms)`); the better of the two by [`rank`].
+fn localize_warm<S: Source>(
+    source: &S,
+    frame: &Frame,
+    mut x0: PoseState,
+    prev_rms: Option<f64>,
+    opts: &LocalizeOptions,
+    used: usize,
+    seeds: &mut Vec<(f64, PoseState)>,
+) -> FrameResult {
+    if !opts.unknowns.strength {
+        x0.strength = opts.strength;
+    }
+    let warm = localize_from(source, frame, x0, opts, used);
+    let limit = opts.restart_rms.max(3.0 * prev_rms.unwrap_or(0.0));
+    if warm.converged() && warm.rms <= limit {
+        return warm;
+    }
+    let mut cold = localize_cold(source, frame, opts, used, seeds);
+    cold.iterations += warm.iterations;
+    if rank(&warm) < rank(&cold) {
+        let mut w = warm;
+        w.iterations = cold.iterations;
+        w.multistart = true;
+        w
+    } else {
+        cold
+    }
+}
+
 /// Localise a batch of frames.
 ///
 /// * `init`: a start for the first frame (tracking) or for every frame
@@ -625,28 +658,7 @@ pub fn localize_batch<S: Source>(
         };
         match start {
             None => localize_cold(source, &frame, opts, used, seeds),
-            Some((x0, prev_rms)) => {
-                let mut x0 = x0;
-                if !opts.unknowns.strength {
-                    x0.strength = opts.strength;
-                }
-                let warm = localize_from(source, &frame, x0, opts, used);
-                let limit = opts.restart_rms.max(3.0 * prev_rms.unwrap_or(0.0));
-                if warm.converged() && warm.rms <= limit {
-                    warm
-                } else {
-                    let mut cold = localize_cold(source, &frame, opts, used, seeds);
-                    cold.iterations += warm.iterations;
-                    if rank(&warm) < rank(&cold) {
-                        let mut w = warm;
-                        w.iterations = cold.iterations;
-                        w.multistart = true;
-                        w
-                    } else {
-                        cold
-                    }
-                }
-            }
+            Some((x0, prev_rms)) => localize_warm(source, &frame, x0, prev_rms, opts, used, seeds),
         }
     };
     let run_chunk = |range: std::ops::Range<usize>| -> Vec<FrameResult> {
