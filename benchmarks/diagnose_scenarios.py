@@ -29,8 +29,8 @@ import numpy as np
 import magrs
 from magrs.diagnose import diagnose
 from magrs.physics.model import CalibratedModel
-from magrs.solve.calibrated import localize_calibrated
 from magrs.physics.scenarios import BLIND_UNIDENTIFIABLE, Scenario, make_scenario, param_errors, score
+from magrs.solve.calibrated import localize_calibrated
 
 
 def blind_test_localization(sc: Scenario, out: Path) -> dict:
@@ -55,58 +55,44 @@ def blind_test_localization(sc: Scenario, out: Path) -> dict:
     }
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--scenarios", type=int, default=30)
-    ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--json")
-    ap.add_argument("--blind", action="store_true", help="remove the reference poses: blind diagnosis")
-    a = ap.parse_args()
-    rows = []
-    tp = fp = fn = 0
-    with tempfile.TemporaryDirectory() as d:
-        for seed in range(a.first_seed, a.first_seed + a.scenarios):
-            sc = make_scenario(seed)
-            path = Path(d) / f"rec{seed}.h5"
-            rec_w = sc.data.recording
-            if a.blind:
-                rec_w = dataclasses.replace(rec_w, pose=None)
-            magrs.write_recording(path, rec_w)
-            t0 = time.perf_counter()
-            diag = diagnose(magrs.read_recording(path))
-            rep = diag.to_json()
-            if a.blind:
-                diag.write(path.parent / f"diag{seed}")
-            dt = time.perf_counter() - t0
-            s = score(sc, rep, blind=a.blind)
-            tp, fp, fn = tp + s["tp"], fp + s["fp"], fn + s["fn"]
-            loc = rep.get("localization") or {}
-            if a.blind and not (sc.truth_names & BLIND_UNIDENTIFIABLE):
-                loc = blind_test_localization(sc, path.parent / f"diag{seed}")
-            row = {
-                "seed": seed,
-                "kind": sc.kind,
-                "truth": sorted(sc.truth_names),
-                "found": [e["name"] for e in rep["effects"]],
-                **s,
-                "chi2_before": rep["before"]["chi2_per_dof"],
-                "chi2_after": rep["after"]["chi2_per_dof"],
-                "pos_before_mm": loc.get("before", {}).get("pos_mm"),
-                "pos_after_mm": loc.get("after", {}).get("pos_mm"),
-                "pos_after_gauge_mm": loc.get("after", {}).get("pos_mm_up_to_common_shift"),
-                "crb_mm": loc.get("crb_pos_mm"),
-                "param_errors": param_errors(sc, rep),
-                "seconds": dt,
-            }
-            rows.append(row)
-            print(
-                f"seed {seed:3d} {sc.kind[:38]:<38} chi2/dof {row['chi2_before']:10.1f} -> {row['chi2_after']:6.2f} "
-                f"fp {s['fp_names'] or '-'} fn {s['fn_names'] or '-'} unexplained ok {s['unexplained_ok']} "
-                f"pos {row['pos_before_mm'] or 0:.2f}->{row['pos_after_mm'] or 0:.3f} mm "
-                f"(CRB {row['crb_mm'] or 0:.3f}) "
-                f"{dt:.1f} s",
-                flush=True,
-            )
+def run_scenario(seed: int, d: Path, blind: bool) -> dict:
+    """Write scenario ``seed`` to HDF5 in ``d``, diagnose the file, and score it."""
+    sc = make_scenario(seed)
+    path = d / f"rec{seed}.h5"
+    rec_w = sc.data.recording
+    if blind:
+        rec_w = dataclasses.replace(rec_w, pose=None)
+    magrs.write_recording(path, rec_w)
+    t0 = time.perf_counter()
+    diag = diagnose(magrs.read_recording(path))
+    rep = diag.to_json()
+    if blind:
+        diag.write(path.parent / f"diag{seed}")
+    dt = time.perf_counter() - t0
+    s = score(sc, rep, blind=blind)
+    loc = rep.get("localization") or {}
+    if blind and not (sc.truth_names & BLIND_UNIDENTIFIABLE):
+        loc = blind_test_localization(sc, path.parent / f"diag{seed}")
+    return {
+        "seed": seed,
+        "kind": sc.kind,
+        "truth": sorted(sc.truth_names),
+        "found": [e["name"] for e in rep["effects"]],
+        **s,
+        "chi2_before": rep["before"]["chi2_per_dof"],
+        "chi2_after": rep["after"]["chi2_per_dof"],
+        "pos_before_mm": loc.get("before", {}).get("pos_mm"),
+        "pos_after_mm": loc.get("after", {}).get("pos_mm"),
+        "pos_after_gauge_mm": loc.get("after", {}).get("pos_mm_up_to_common_shift"),
+        "crb_mm": loc.get("crb_pos_mm"),
+        "param_errors": param_errors(sc, rep),
+        "seconds": dt,
+    }
+
+
+def print_summary(rows: list[dict], blind: bool) -> tuple[float, float, float]:
+    """Print the detection, chi2, localisation and time figures; return precision, recall, F1."""
+    tp, fp, fn = (sum(r[k] for r in rows) for k in ("tp", "fp", "fn"))
     prec = tp / max(tp + fp, 1)
     rec = tp / max(tp + fn, 1)
     f1 = 2 * prec * rec / max(prec + rec, 1e-12)
@@ -119,13 +105,13 @@ def main() -> None:
         f"chi2/dof after (catalogue-only scenarios): median {np.median([r['chi2_after'] for r in inside]):.3f}, "
         f"max {max(r['chi2_after'] for r in inside):.3f}"
     )
-    what = "test-set (blind, scenarios without frame effects)" if a.blind else "held-out"
+    what = "test-set (blind, scenarios without frame effects)" if blind else "held-out"
     print(
         f"{what} position error: before {np.mean([r['pos_before_mm'] for r in rows if r['pos_before_mm']]):.3f} "
         f"mm, after {np.mean([r['pos_after_mm'] for r in rows if r['pos_after_mm']]):.3f} mm; "
         f"after / Cramer-Rao bound: mean {np.mean(ratio):.2f} (target <= 2)"
     )
-    if a.blind:
+    if blind:
         g = [r for r in rows if r["pos_after_gauge_mm"]]
         inside_ratio = np.mean([r["pos_after_gauge_mm"] / r["crb_mm"] for r in g if "outside" not in r["kind"]])
         print(
@@ -137,6 +123,31 @@ def main() -> None:
         f"diagnosis time per 14,400-frame recording: mean {np.mean([r['seconds'] for r in rows]):.1f} s, "
         f"max {max(r['seconds'] for r in rows):.1f} s (target <= 120 s)"
     )
+    return prec, rec, f1
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--scenarios", type=int, default=30)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--json")
+    ap.add_argument("--blind", action="store_true", help="remove the reference poses: blind diagnosis")
+    a = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        for seed in range(a.first_seed, a.first_seed + a.scenarios):
+            row = run_scenario(seed, Path(d), a.blind)
+            rows.append(row)
+            print(
+                f"seed {seed:3d} {row['kind'][:38]:<38} "
+                f"chi2/dof {row['chi2_before']:10.1f} -> {row['chi2_after']:6.2f} "
+                f"fp {row['fp_names'] or '-'} fn {row['fn_names'] or '-'} unexplained ok {row['unexplained_ok']} "
+                f"pos {row['pos_before_mm'] or 0:.2f}->{row['pos_after_mm'] or 0:.3f} mm "
+                f"(CRB {row['crb_mm'] or 0:.3f}) "
+                f"{row['seconds']:.1f} s",
+                flush=True,
+            )
+    prec, rec, f1 = print_summary(rows, a.blind)
     if a.json:
         Path(a.json).write_text(json.dumps({"rows": rows, "precision": prec, "recall": rec, "f1": f1}, indent=2))
 

@@ -1,9 +1,17 @@
 """The effects catalogue: the physics a real rig adds to the nominal model.
 
-Each class is one term of FORMAT.md section 3, with its parameters named and
-in the units of their names. Terms compose in any subset; the Rust core
-evaluates them (``rust/src/effects.rs`` documents the order in which they
-act). Pass them to :func:`magrs.simulate` (``effects=[...]``)::
+Each class is one term of docs/formats.md section 3, with its parameters
+named and in the units of their names, and it is the one place that says
+what the term is: besides its parameters it carries how the diagnosis fits it
+(:attr:`Effect.fit`: the free parameters with their units, neutral values
+and finite-difference steps, per sensor where relevant), what it needs to be
+seen (reference poses, time, motion), its plausibility limits, how it is
+reported, which effects it is confounded with or can be replaced by, and how
+a plausible random instance is drawn. :data:`CATALOGUE` is the registry
+built from these classes; adding an effect is one class here (plus its Rust
+term). Terms compose in any subset; the Rust core evaluates them (``rust/src``
+documents the order in which they act). Pass them to :func:`magrs.simulate`
+(``effects=[...]``)::
 
     fx = [magrs.effects.BackgroundField([18.0, -4.0, -42.0]),
           magrs.effects.SensorGain.random(rig, sigma=0.02, seed=1)]
@@ -17,10 +25,17 @@ Conventions:
   ``rotation_deg`` (degrees);
 * response: ``reading = diag(gain) · matrix · B + offset + drift``;
 * ``soft_iron_image.strength`` is ``(µr − 1)/(µr + 1)`` of the half-space.
+
+The fitting representation (:attr:`Effect.fit`) is what the core takes for a
+fit and may differ from the reported one: ``field_gradient`` is fitted by its
+five free components, ``sensor_misalignment`` by a rotation vector per sensor
+and ``magnetization_tilt`` by a rotation vector; :meth:`Effect.report` turns
+fitted parameters into the section 3 ones.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
@@ -50,13 +65,89 @@ def _list(v: Any) -> Any:
     return v
 
 
+def _norm(v: Any, axis: Optional[int] = None) -> Any:
+    return np.linalg.norm(np.asarray(v, dtype=float), axis=axis)
+
+
+@dataclass(frozen=True)
+class Param:
+    """One block of an effect's fitted parameters, in the fitting representation.
+
+    Attributes
+    ----------
+    key : str
+        The key in the effect's ``params`` (JSON pointer ``/effects/k/params/key/...``).
+    unit : str
+        Unit of every element (``"1"``: dimensionless).
+    neutral : float
+        Value of every element at which the fit starts (the effect then leaves
+        the model unchanged, except where noted by the effect).
+    step : float
+        Forward-difference step of the Jacobian, in ``unit``.
+    shape : tuple of int
+        Shape of the block (``()``: a scalar), per sensor when ``per_sensor``.
+    per_sensor : bool
+        One block per sensor: the value has shape ``(N,) + shape``.
+    free : tuple of int, optional
+        Indices of the last axis that are fitted (default: all).
+    """
+
+    key: str
+    unit: str
+    neutral: float
+    step: float
+    shape: tuple[int, ...] = ()
+    per_sensor: bool = False
+    free: Optional[tuple[int, ...]] = None
+
+    def value(self, n_sensors: int) -> Any:
+        """The neutral value as JSON-ready nested lists (a float for a scalar)."""
+        shape = ((n_sensors,) if self.per_sensor else ()) + self.shape
+        return float(self.neutral) if not shape else np.full(shape, float(self.neutral)).tolist()
+
+    def paths(self, n_sensors: int) -> list[tuple[str, float]]:
+        """``(pointer suffix, step)`` of every free element, sensor-major."""
+        dims: list[Sequence[int]] = [range(n_sensors)] if self.per_sensor else []
+        dims += [range(d) for d in self.shape[:-1]]
+        if self.shape:
+            dims.append(self.free if self.free is not None else range(self.shape[-1]))
+        return [("/".join([self.key, *map(str, idx)]), self.step) for idx in itertools.product(*dims)]
+
+
+_STRENGTH_DISTANCE_NOTE = (
+    "magnet strength and distance trade off in part (a weaker magnet looks farther away): the marginal "
+    "uncertainties given count that"
+)
+
+
 class Effect:
-    """Base of the catalogue terms: ``name`` plus typed ``params``."""
+    """Base of the catalogue terms: ``name`` plus typed ``params``, and the
+    class-level description of the term the diagnosis works from."""
 
     name: ClassVar[str] = ""
+    per_sensor: ClassVar[tuple[str, ...]] = ()
+    """Parameters (dataclass fields) with one entry per sensor."""
+    fit: ClassVar[tuple[Param, ...]] = ()
+    """Free parameters of a fit, in the fitting representation (empty: nothing to fit)."""
+    candidate: ClassVar[bool] = True
+    """Screened by the diagnosis's selection (False: found by a detector of its own, e.g. clipping)."""
+    needs_reference: ClassVar[bool] = False
+    """Only seen against reference poses (it moves the magnet against their frame)."""
+    needs_time: ClassVar[bool] = False
+    """Only seen over a recording at least a second long."""
+    needs_motion: ClassVar[bool] = False
+    """Only seen in a moving (dynamic) recording."""
+    sets_reference_frame: ClassVar[bool] = False
+    """A calibrated model holding it localises in the frame of the reference poses."""
+    confounded_with: ClassVar[tuple[str, ...]] = ()
+    """Catalogue effects the data cannot tell apart from this one (in part)."""
+    simpler: ClassVar[tuple[tuple[str, ...], ...]] = ()
+    """Cheaper sets of effects that may explain the data as well as this costly one
+    (after selection they replace it when they do by BIC)."""
 
+    # ---------------------------------------------------------- instances
     def params(self) -> dict[str, Any]:
-        """Parameters as JSON-ready values (FORMAT.md section 3 names)."""
+        """Parameters as JSON-ready values (docs/formats.md section 3 names)."""
         return {f.name: _list(getattr(self, f.name)) for f in fields(self)}  # type: ignore[arg-type]
 
     def to_dict(self) -> dict[str, Any]:
@@ -73,8 +164,56 @@ class Effect:
             if v.ndim < 2 or len(v) != n_sensors:
                 raise MagrsError(f"{self.name}.{key}: expected {n_sensors} sensors, got shape {v.shape}")
 
-    per_sensor: ClassVar[tuple[str, ...]] = ()
-    """Parameters with one entry per sensor."""
+    # ---------------------------------------------------------- the term, for the diagnosis
+    @classmethod
+    def dynamic_only(cls) -> bool:
+        """Seen only with time or motion (not drawn for static recordings)."""
+        return cls.needs_time or cls.needs_motion
+
+    @classmethod
+    def start_params(cls, rig: Rig, nominal: str = "dipole") -> Optional[dict[str, Any]]:
+        """Parameters (fitting representation) a fit starts from: the neutral
+        value of every :attr:`fit` block; None when the effect is not a
+        candidate for ``rig`` and the ``nominal`` source model."""
+        if not cls.candidate:
+            return None
+        return {p.key: p.value(rig.n_sensors) for p in cls.fit}
+
+    @classmethod
+    def free(cls, rig: Rig) -> list[tuple[str, float]]:
+        """``(JSON pointer suffix under params, finite-difference step)`` of every free parameter."""
+        return [path for p in cls.fit for path in p.paths(rig.n_sensors)]
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        """Why fitted parameters (fitting representation) are not physical, or None."""
+        return None
+
+    @classmethod
+    def report(cls, params: dict[str, Any]) -> dict[str, Any]:
+        """Fitted parameters (fitting representation) as docs/formats.md section 3 parameters."""
+        return dict(params)
+
+    @classmethod
+    def masked_axes(cls, params: dict[str, Any]) -> list[tuple[int, int]]:
+        """``(sensor, axis)`` pairs a calibrated model holding the term leaves out of every fit."""
+        return []
+
+    @classmethod
+    def blind_note(cls, params: dict[str, Any]) -> Optional[str]:
+        """What blind data (no reference poses) cannot fix about the fitted term, or None."""
+        return None
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        """Errors of reported parameters ``fitted`` against ``truth`` (both
+        section 3), keyed ``name[_what]_unit`` (empty: not scored)."""
+        return {}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        """A random instance with physically plausible sizes (see :func:`draw_effect`)."""
+        raise NotImplementedError(cls.name)
 
 
 @dataclass
@@ -83,6 +222,20 @@ class BackgroundField(Effect):
 
     field_uT: ArrayLike
     name: ClassVar[str] = "background_field"
+    fit: ClassVar[tuple[Param, ...]] = (Param("field_uT", "uT", 0.0, 1e-2, (3,)),)
+    confounded_with: ClassVar[tuple[str, ...]] = ("sensor_offset",)
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        return "larger than 1000 uT" if _norm(params["field_uT"]) > 1000 else None
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        return {cls.name + "_uT": float(_norm(np.subtract(fitted["field_uT"], truth["field_uT"])))}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return BackgroundField(rng.normal(0.0, 30.0, 3))
 
 
 @dataclass
@@ -91,11 +244,30 @@ class FieldGradient(Effect):
 
     gradient_uT_per_mm: ArrayLike
     name: ClassVar[str] = "field_gradient"
+    # fitted by its five free components (xx, yy, xy, xz, yz)
+    fit: ClassVar[tuple[Param, ...]] = (Param("components_uT_per_mm", "uT/mm", 0.0, 1e-4, (5,)),)
+    confounded_with: ClassVar[tuple[str, ...]] = ("sensor_offset",)
 
     @staticmethod
     def from_components(gxx: float, gyy: float, gxy: float, gxz: float, gyz: float) -> FieldGradient:
         """The five free components of a traceless symmetric gradient."""
         return FieldGradient([[gxx, gxy, gxz], [gxy, gyy, gyz], [gxz, gyz, -gxx - gyy]])
+
+    @classmethod
+    def report(cls, params: dict[str, Any]) -> dict[str, Any]:
+        if "components_uT_per_mm" not in params:
+            return dict(params)
+        xx, yy, xy, xz, yz = params["components_uT_per_mm"]
+        return {"gradient_uT_per_mm": [[xx, xy, xz], [xy, yy, yz], [xz, yz, -xx - yy]]}
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        d = np.abs(np.subtract(fitted["gradient_uT_per_mm"], truth["gradient_uT_per_mm"]))
+        return {cls.name + "_uT_per_mm": float(d.max())}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return FieldGradient.from_components(*rng.normal(0.0, 0.05, 5))
 
 
 @dataclass
@@ -105,10 +277,25 @@ class SensorOffset(Effect):
     offset_uT: ArrayLike
     name: ClassVar[str] = "sensor_offset"
     per_sensor: ClassVar[tuple[str, ...]] = ("offset_uT",)
+    fit: ClassVar[tuple[Param, ...]] = (Param("offset_uT", "uT", 0.0, 1e-2, (3,), per_sensor=True),)
+    # a background seen through sensor gains looks like per-sensor offsets to a greedy search
+    simpler: ClassVar[tuple[tuple[str, ...], ...]] = (
+        ("background_field",),
+        ("field_gradient",),
+        ("background_field", "field_gradient"),
+    )
 
     @staticmethod
     def random(rig: Rig, sigma_uT: float = 5.0, seed: Seed = None) -> SensorOffset:
         return SensorOffset(_rng(seed).normal(0.0, sigma_uT, size=(rig.n_sensors, 3)))
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        return {cls.name + "_uT": float(np.median(np.abs(np.subtract(fitted["offset_uT"], truth["offset_uT"]))))}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return SensorOffset.random(rig, float(rng.uniform(2.0, 10.0)), rng)
 
 
 @dataclass
@@ -118,10 +305,30 @@ class SensorGain(Effect):
     gain: ArrayLike
     name: ClassVar[str] = "sensor_gain"
     per_sensor: ClassVar[tuple[str, ...]] = ("gain",)
+    fit: ClassVar[tuple[Param, ...]] = (Param("gain", "1", 1.0, 1e-5, (3,), per_sensor=True),)
+    confounded_with: ClassVar[tuple[str, ...]] = ("moment_scale",)
+    simpler: ClassVar[tuple[tuple[str, ...], ...]] = (("moment_scale",),)
 
     @staticmethod
     def random(rig: Rig, sigma: float = 0.03, seed: Seed = None) -> SensorGain:
         return SensorGain(1.0 + _rng(seed).normal(0.0, sigma, size=(rig.n_sensors, 3)))
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        g = np.asarray(params["gain"], dtype=float)
+        return "gain outside [0.5, 2]" if np.any((g < 0.5) | (g > 2.0)) else None
+
+    @classmethod
+    def blind_note(cls, params: dict[str, Any]) -> Optional[str]:
+        return _STRENGTH_DISTANCE_NOTE
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        return {cls.name: float(np.median(np.abs(np.subtract(fitted["gain"], truth["gain"]))))}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return SensorGain.random(rig, float(rng.uniform(0.02, 0.06)), rng)
 
 
 @dataclass
@@ -131,6 +338,8 @@ class SensorMisalignment(Effect):
     matrix: ArrayLike
     name: ClassVar[str] = "sensor_misalignment"
     per_sensor: ClassVar[tuple[str, ...]] = ("matrix",)
+    # fitted as a rotation vector of each sensor's axes, degrees
+    fit: ClassVar[tuple[Param, ...]] = (Param("rotation_deg", "deg", 0.0, 1e-3, (3,), per_sensor=True),)
 
     @staticmethod
     def random(rig: Rig, sigma_deg: float = 1.0, seed: Seed = None) -> SensorMisalignment:
@@ -142,6 +351,26 @@ class SensorMisalignment(Effect):
             mats.append(_rotation(rv))
         return SensorMisalignment(np.array(mats))
 
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        return "axis rotation above 15 deg" if np.any(_norm(params["rotation_deg"], axis=1) > 15) else None
+
+    @classmethod
+    def report(cls, params: dict[str, Any]) -> dict[str, Any]:
+        if "rotation_deg" not in params:
+            return dict(params)
+        return {
+            "matrix": [_rotation(np.radians(np.asarray(rv, dtype=float))).tolist() for rv in params["rotation_deg"]]
+        }
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        return {cls.name: float(np.median(np.abs(np.subtract(fitted["matrix"], truth["matrix"]))))}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return SensorMisalignment.random(rig, float(rng.uniform(1.0, 3.0)), rng)
+
 
 @dataclass
 class SensorPosition(Effect):
@@ -150,12 +379,41 @@ class SensorPosition(Effect):
     delta_mm: ArrayLike
     name: ClassVar[str] = "sensor_position"
     per_sensor: ClassVar[tuple[str, ...]] = ("delta_mm",)
+    fit: ClassVar[tuple[Param, ...]] = (Param("delta_mm", "mm", 0.0, 1e-3, (3,), per_sensor=True),)
+    confounded_with: ClassVar[tuple[str, ...]] = ("array_pose",)
+    # blind: scaling the whole layout (sensors and poses) by s is a moment scale of s^-3
+    simpler: ClassVar[tuple[tuple[str, ...], ...]] = (("moment_scale",),)
 
     @staticmethod
     def common_height(rig: Rig, dz_mm: float) -> SensorPosition:
         """All sensing points shifted by ``dz_mm`` in z (e.g. the die height in the package)."""
         d = np.zeros((rig.n_sensors, 3))
         d[:, 2] = dz_mm
+        return SensorPosition(d)
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        return "sensor moved by more than 10 mm" if np.any(_norm(params["delta_mm"], axis=1) > 10) else None
+
+    @classmethod
+    def blind_note(cls, params: dict[str, Any]) -> Optional[str]:
+        shift = np.mean(np.asarray(params["delta_mm"], dtype=float), 0)
+        return (
+            "a common displacement of every sensor equals a translation of every pose: the fitted sensor "
+            f"displacements carry a mean of ({shift[0]:.2f}, {shift[1]:.2f}, {shift[2]:.2f}) mm that the data "
+            "cannot confirm; positions are known up to that common shift (and a uniform scaling of the "
+            "layout is a moment scale)"
+        )
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        d = _norm(np.subtract(fitted["delta_mm"], truth["delta_mm"]), axis=1)
+        return {cls.name + "_mm": float(np.median(d))}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        d = rng.normal(0.0, 0.8, size=(rig.n_sensors, 3))
+        d[:, 2] += rng.uniform(-2.0, 2.0)
         return SensorPosition(d)
 
 
@@ -166,6 +424,29 @@ class ArrayPose(Effect):
     rotation_deg: ArrayLike
     translation_mm: ArrayLike
     name: ClassVar[str] = "array_pose"
+    fit: ClassVar[tuple[Param, ...]] = (
+        Param("rotation_deg", "deg", 0.0, 1e-3, (3,)),
+        Param("translation_mm", "mm", 0.0, 1e-3, (3,)),
+    )
+    needs_reference: ClassVar[bool] = True
+    sets_reference_frame: ClassVar[bool] = True
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        if _norm(params["rotation_deg"]) > 15 or _norm(params["translation_mm"]) > 30:
+            return "rotation above 15 deg or shift above 30 mm"
+        return None
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        return {
+            cls.name + "_rot_deg": float(_norm(np.subtract(fitted["rotation_deg"], truth["rotation_deg"]))),
+            cls.name + "_shift_mm": float(_norm(np.subtract(fitted["translation_mm"], truth["translation_mm"]))),
+        }
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return ArrayPose(rng.normal(0.0, 1.5, 3), rng.normal(0.0, 2.0, 3))
 
 
 @dataclass
@@ -174,6 +455,23 @@ class MomentScale(Effect):
 
     scale: float
     name: ClassVar[str] = "moment_scale"
+    fit: ClassVar[tuple[Param, ...]] = (Param("scale", "1", 1.0, 1e-6),)
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        return "scale outside [0.5, 2]" if not 0.5 <= float(params["scale"]) <= 2.0 else None
+
+    @classmethod
+    def blind_note(cls, params: dict[str, Any]) -> Optional[str]:
+        return _STRENGTH_DISTANCE_NOTE
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        return {cls.name: abs(fitted["scale"] - truth["scale"])}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return MomentScale(float(1.0 + sign * rng.uniform(0.04, 0.12)))
 
 
 @dataclass
@@ -196,6 +494,18 @@ class FiniteMagnetSize(Effect):
             m.shape, m.inner_radius_mm if m.shape == "ring" else 0.0, m.outer_radius_mm, m.length_mm
         )
 
+    @classmethod
+    def start_params(cls, rig: Rig, nominal: str = "dipole") -> Optional[dict[str, Any]]:
+        """The rig's magnet body (nothing to fit); a candidate only when the
+        magnet has a body and the nominal source is a point dipole."""
+        if rig.magnet.shape == "dipole" or nominal != "dipole":
+            return None
+        return FiniteMagnetSize.of(rig).params()
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return FiniteMagnetSize.of(rig)
+
 
 @dataclass
 class MagnetizationTilt(Effect):
@@ -204,6 +514,30 @@ class MagnetizationTilt(Effect):
     tilt_deg: float
     axis: ArrayLike
     name: ClassVar[str] = "magnetization_tilt"
+    # fitted as a rotation vector in the magnet frame [e1, e2, u]; a turn about u changes nothing
+    fit: ClassVar[tuple[Param, ...]] = (Param("rotation_deg", "deg", 0.0, 1e-3, (3,), free=(0, 1)),)
+    needs_reference: ClassVar[bool] = True
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        return "tilt above 20 deg" if _norm(params["rotation_deg"]) > 20 else None
+
+    @classmethod
+    def report(cls, params: dict[str, Any]) -> dict[str, Any]:
+        if "rotation_deg" not in params:
+            return dict(params)
+        rv = np.asarray(params["rotation_deg"], dtype=float)
+        t = float(np.linalg.norm(rv))
+        return {"tilt_deg": t, "axis": (rv / t).tolist() if t > 0 else [1.0, 0.0, 0.0]}
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        return {cls.name + "_deg": abs(fitted["tilt_deg"] - truth["tilt_deg"])}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        phi = rng.uniform(0, 2 * np.pi)
+        return MagnetizationTilt(float(rng.uniform(2.0, 6.0)), [float(np.cos(phi)), float(np.sin(phi)), 0.0])
 
 
 @dataclass
@@ -212,6 +546,21 @@ class MarkerOffset(Effect):
 
     offset_mm: ArrayLike
     name: ClassVar[str] = "marker_offset"
+    fit: ClassVar[tuple[Param, ...]] = (Param("offset_mm", "mm", 0.0, 1e-3, (3,)),)
+    needs_reference: ClassVar[bool] = True
+    sets_reference_frame: ClassVar[bool] = True
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        return "offset above 30 mm" if _norm(params["offset_mm"]) > 30 else None
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        return {cls.name + "_mm": float(_norm(np.subtract(fitted["offset_mm"], truth["offset_mm"])))}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return MarkerOffset(rng.normal(0.0, 2.0, 3) + np.array([0.0, 0.0, sign * 3.0]))
 
 
 @dataclass
@@ -221,6 +570,25 @@ class SoftIronImage(Effect):
     plane_z_mm: float
     strength: float
     name: ClassVar[str] = "soft_iron_image"
+    # the fit starts from a weak plane 10 mm under the array (at zero strength the plane height has no effect)
+    fit: ClassVar[tuple[Param, ...]] = (
+        Param("plane_z_mm", "mm", -10.0, 1e-3),
+        Param("strength", "1", 0.02, 1e-5),
+    )
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        if not (0 <= float(params["strength"]) < 1 and float(params["plane_z_mm"]) < 0):
+            return "image strength outside [0, 1) or plane above the array"
+        return None
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        return {cls.name + "_strength": abs(fitted["strength"] - truth["strength"])}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return SoftIronImage(float(rng.uniform(-15.0, -5.0)), float(rng.uniform(0.3, 0.8)))
 
 
 @dataclass
@@ -230,12 +598,17 @@ class Saturation(Effect):
     range_uT: float
     sensors: Sequence[int] = ()
     name: ClassVar[str] = "saturation"
+    candidate: ClassVar[bool] = False  # found from the clip level of the readings
 
     def params(self) -> dict[str, Any]:
         return {"range_uT": float(self.range_uT), "sensors": [int(s) for s in self.sensors]}
 
     def confined_to(self) -> list[int]:
         return [int(s) for s in self.sensors]
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return Saturation(float(rng.uniform(0.35, 0.7) * rig.sensor.range_uT))
 
 
 @dataclass
@@ -250,6 +623,7 @@ class FaultySensor(Effect):
     with_axis: Optional[int] = None
     name: ClassVar[str] = "faulty_sensor"
     KINDS: ClassVar[tuple[str, ...]] = ("stuck", "dead", "sign_flip", "swap")
+    candidate: ClassVar[bool] = False  # found by correlating each axis with the nominal prediction
 
     def params(self) -> dict[str, Any]:
         p: dict[str, Any] = {"sensor": int(self.sensor), "axis": int(self.axis), "kind": self.kind}
@@ -268,6 +642,26 @@ class FaultySensor(Effect):
         if not 0 <= int(self.sensor) < n_sensors:
             raise MagrsError(f"faulty_sensor.sensor: {self.sensor} out of range for {n_sensors} sensors")
 
+    @classmethod
+    def masked_axes(cls, params: dict[str, Any]) -> list[tuple[int, int]]:
+        """The faulty axis (and, for a swap, the axis it is exchanged with)."""
+        out = [(int(params["sensor"]), int(params["axis"]))]
+        if params.get("kind") == "swap":
+            out.append((int(params["sensor"]), int(params["with_axis"])))
+        return out
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        kind = str(rng.choice(FaultySensor.KINDS))
+        axis = int(rng.integers(0, 3))
+        return FaultySensor(
+            int(rng.integers(0, rig.n_sensors)),
+            axis,
+            kind,
+            value_uT=float(rng.normal(0.0, 50.0)) if kind == "stuck" else 0.0,
+            with_axis=int((axis + rng.integers(1, 3)) % 3) if kind == "swap" else None,
+        )
+
 
 @dataclass
 class TimeLag(Effect):
@@ -275,6 +669,17 @@ class TimeLag(Effect):
 
     lag_s: float
     name: ClassVar[str] = "time_lag"
+    fit: ClassVar[tuple[Param, ...]] = (Param("lag_s", "s", 0.0, 1e-5),)
+    needs_reference: ClassVar[bool] = True
+    needs_motion: ClassVar[bool] = True
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        return "lag above 1 s" if abs(float(params["lag_s"])) > 1.0 else None
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return TimeLag(float(rng.uniform(0.005, 0.03)))
 
 
 @dataclass
@@ -284,12 +689,18 @@ class OffsetDrift(Effect):
     rate_uT_per_s: ArrayLike
     t_ref_s: Optional[float] = None
     name: ClassVar[str] = "offset_drift"
+    fit: ClassVar[tuple[Param, ...]] = (Param("rate_uT_per_s", "uT/s", 0.0, 1e-4, (3,)),)
+    needs_time: ClassVar[bool] = True
 
     def params(self) -> dict[str, Any]:
         p: dict[str, Any] = {"rate_uT_per_s": _list(self.rate_uT_per_s)}
         if self.t_ref_s is not None:
             p["t_ref_s"] = float(self.t_ref_s)
         return p
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        return OffsetDrift(rng.normal(0.0, 0.05, 3))
 
 
 CATALOGUE: dict[str, type[Effect]] = {
@@ -313,7 +724,8 @@ CATALOGUE: dict[str, type[Effect]] = {
         OffsetDrift,
     )
 }
-"""Every catalogue name (FORMAT.md section 3) and its class."""
+"""Every catalogue name (docs/formats.md section 3) and its class: the registry
+the simulation, the scenarios and the diagnosis all iterate over."""
 
 
 def from_dict(d: dict[str, Any]) -> Effect:
@@ -340,7 +752,7 @@ def _rotation(rv: np.ndarray) -> np.ndarray:
 
 def model_spec(rig: Rig, model: str = "dipole", effects: Sequence[Effect] = ()) -> dict[str, Any]:
     """The JSON-ready forward-model spec the Rust core composes."""
-    from .simulation import source_kwargs
+    from .sources import source_kwargs
 
     kw = source_kwargs(rig, model)
     for e in effects:
@@ -382,13 +794,11 @@ def random_effects(
     sizes, drawn from ``seed`` (for concealed scenarios).
 
     ``names`` restricts the pool; ``n_effects`` fixes how many (default 1-4).
-    ``time_lag`` and ``offset_drift`` are only drawn when ``dynamic`` (they
-    need motion or time to be seen).
+    Effects that need motion or time to be seen (:meth:`Effect.dynamic_only`:
+    ``time_lag``, ``offset_drift``) are only drawn when ``dynamic``.
     """
     rng = _rng(seed)
-    pool = (
-        list(names) if names is not None else [n for n in CATALOGUE if dynamic or n not in ("time_lag", "offset_drift")]
-    )
+    pool = list(names) if names is not None else [n for n, c in CATALOGUE.items() if dynamic or not c.dynamic_only()]
     for n in pool:
         if n not in CATALOGUE:
             raise MagrsError(f"names: unknown effect {n!r}")
@@ -399,54 +809,13 @@ def random_effects(
 
 
 def draw_effect(name: str, rig: Rig, seed: Seed = None) -> Effect:
-    """One effect of the catalogue with random, plausible parameters."""
+    """One effect of the catalogue with random, plausible parameters (:meth:`Effect.draw`)."""
     rng = _rng(seed)
-    n = rig.n_sensors
-    sgn = rng.choice([-1.0, 1.0])
-    if name == "background_field":
-        return BackgroundField(rng.normal(0.0, 30.0, 3))
-    if name == "field_gradient":
-        return FieldGradient.from_components(*rng.normal(0.0, 0.05, 5))
-    if name == "sensor_offset":
-        return SensorOffset.random(rig, float(rng.uniform(2.0, 10.0)), rng)
-    if name == "sensor_gain":
-        return SensorGain.random(rig, float(rng.uniform(0.02, 0.06)), rng)
-    if name == "sensor_misalignment":
-        return SensorMisalignment.random(rig, float(rng.uniform(1.0, 3.0)), rng)
-    if name == "sensor_position":
-        d = rng.normal(0.0, 0.8, size=(n, 3))
-        d[:, 2] += rng.uniform(-2.0, 2.0)
-        return SensorPosition(d)
-    if name == "array_pose":
-        return ArrayPose(rng.normal(0.0, 1.5, 3), rng.normal(0.0, 2.0, 3))
-    if name == "moment_scale":
-        return MomentScale(float(1.0 + sgn * rng.uniform(0.04, 0.12)))
-    if name == "finite_magnet_size":
-        return FiniteMagnetSize.of(rig)
-    if name == "magnetization_tilt":
-        phi = rng.uniform(0, 2 * np.pi)
-        return MagnetizationTilt(float(rng.uniform(2.0, 6.0)), [float(np.cos(phi)), float(np.sin(phi)), 0.0])
-    if name == "marker_offset":
-        return MarkerOffset(rng.normal(0.0, 2.0, 3) + np.array([0.0, 0.0, sgn * 3.0]))
-    if name == "soft_iron_image":
-        return SoftIronImage(float(rng.uniform(-15.0, -5.0)), float(rng.uniform(0.3, 0.8)))
-    if name == "saturation":
-        return Saturation(float(rng.uniform(0.35, 0.7) * rig.sensor.range_uT))
-    if name == "faulty_sensor":
-        kind = str(rng.choice(FaultySensor.KINDS))
-        axis = int(rng.integers(0, 3))
-        return FaultySensor(
-            int(rng.integers(0, n)),
-            axis,
-            kind,
-            value_uT=float(rng.normal(0.0, 50.0)) if kind == "stuck" else 0.0,
-            with_axis=int((axis + rng.integers(1, 3)) % 3) if kind == "swap" else None,
-        )
-    if name == "time_lag":
-        return TimeLag(float(rng.uniform(0.005, 0.03)))
-    if name == "offset_drift":
-        return OffsetDrift(rng.normal(0.0, 0.05, 3))
-    raise MagrsError(f"effect: unknown name {name!r}")
+    sign = float(rng.choice([-1.0, 1.0]))  # drawn for every effect: the draws of earlier releases repeat
+    cls = CATALOGUE.get(name)
+    if cls is None:
+        raise MagrsError(f"effect: unknown name {name!r}")
+    return cls.draw(rig, rng, sign)
 
 
 __all__ = [
@@ -461,6 +830,7 @@ __all__ = [
     "MarkerOffset",
     "MomentScale",
     "OffsetDrift",
+    "Param",
     "Saturation",
     "SensorGain",
     "SensorMisalignment",

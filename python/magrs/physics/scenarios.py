@@ -19,9 +19,9 @@ from typing import Any, Optional
 
 import numpy as np
 
+from ..rig import Rig
 from . import effects as fx
 from .datasets import MeasuredLike, measured_like
-from ..rig import Rig
 from .simulation import simulate
 
 OUTSIDE = ("sensor_nonlinearity", "induced_dipole", "crosstalk")
@@ -131,10 +131,16 @@ def make_scenario(seed: int, rig: Optional[Rig] = None, *, n_configs: int = 288,
     return Scenario(seed, kind, effects, outside, data)
 
 
-#: Effects that only move the magnet against the reference frame: without
-#: reference poses (blind mode) the fitted poses absorb them exactly, so they
-#: leave no trace in the readings and are not part of a blind truth.
-BLIND_UNIDENTIFIABLE = frozenset({"array_pose", "marker_offset", "magnetization_tilt", "time_lag"})
+#: Effects that only move the magnet against the reference frame
+#: (:attr:`magrs.effects.Effect.needs_reference`): without reference poses
+#: (blind mode) the fitted poses absorb them exactly, so they leave no trace in
+#: the readings and are not part of a blind truth.
+BLIND_UNIDENTIFIABLE = frozenset(name for name, c in fx.CATALOGUE.items() if c.needs_reference)
+
+
+def _partner_in(pairs: list[set[str]], name: str, pool: set[str]) -> bool:
+    """Whether ``name`` is reported confounded with an effect of ``pool``."""
+    return any(name in p and (p - {name}) & pool for p in pairs)
 
 
 def score(sc: Scenario, report: dict[str, Any], *, blind: bool = False) -> dict[str, Any]:
@@ -150,13 +156,9 @@ def score(sc: Scenario, report: dict[str, Any], *, blind: bool = False) -> dict[
     truth = sc.truth_names - (BLIND_UNIDENTIFIABLE if blind else frozenset())
     claimed = {e["name"] for e in report["effects"]}
     pairs = [set(p) for p in report.get("confounded", [])]
-
-    def partner_ok(a: str, pool: set[str], exclude: set[str]) -> bool:
-        return any(a in p and (p - {a}) & pool and not ((p - {a}) & exclude) for p in pairs)
-
-    tp = {c for c in claimed if c in truth or partner_ok(c, truth - claimed, set())}
+    tp = {c for c in claimed if c in truth or _partner_in(pairs, c, truth - claimed)}
     fp = claimed - tp
-    found = {t for t in truth if t in claimed or partner_ok(t, claimed - truth, set())}
+    found = {t for t in truth if t in claimed or _partner_in(pairs, t, claimed - truth)}
     fn = truth - found
     out: dict[str, Any] = {"tp": len(tp), "fp": len(fp), "fn": len(fn), "fp_names": sorted(fp), "fn_names": sorted(fn)}
     if sc.outside is not None:
@@ -169,37 +171,12 @@ def score(sc: Scenario, report: dict[str, Any], *, blind: bool = False) -> dict[
 
 
 def param_errors(sc: Scenario, report: dict[str, Any]) -> dict[str, float]:
-    """Errors of the fitted parameters of effects found, in the units of their names."""
+    """Errors of the fitted parameters of effects found, in the units of their
+    names (:meth:`magrs.effects.Effect.param_errors`)."""
     fitted = {e["name"]: e["params"] for e in report["effects"]}
     errs: dict[str, float] = {}
     for e in sc.effects:
-        p = e.params()
         f = fitted.get(e.name)
-        if f is None:
-            continue
-        if e.name == "background_field":
-            errs[e.name + "_uT"] = float(np.linalg.norm(np.subtract(f["field_uT"], p["field_uT"])))
-        elif e.name == "moment_scale":
-            errs[e.name] = abs(f["scale"] - p["scale"])
-        elif e.name == "sensor_gain":
-            errs[e.name] = float(np.median(np.abs(np.subtract(f["gain"], p["gain"]))))
-        elif e.name == "sensor_offset":
-            errs[e.name + "_uT"] = float(np.median(np.abs(np.subtract(f["offset_uT"], p["offset_uT"]))))
-        elif e.name == "array_pose":
-            errs[e.name + "_rot_deg"] = float(np.linalg.norm(np.subtract(f["rotation_deg"], p["rotation_deg"])))
-            errs[e.name + "_shift_mm"] = float(np.linalg.norm(np.subtract(f["translation_mm"], p["translation_mm"])))
-        elif e.name == "marker_offset":
-            errs[e.name + "_mm"] = float(np.linalg.norm(np.subtract(f["offset_mm"], p["offset_mm"])))
-        elif e.name == "magnetization_tilt":
-            errs[e.name + "_deg"] = abs(f["tilt_deg"] - p["tilt_deg"])
-        elif e.name == "soft_iron_image":
-            errs[e.name + "_strength"] = abs(f["strength"] - p["strength"])
-        elif e.name == "sensor_position":
-            errs[e.name + "_mm"] = float(np.median(np.linalg.norm(np.subtract(f["delta_mm"], p["delta_mm"]), axis=1)))
-        elif e.name == "field_gradient":
-            errs[e.name + "_uT_per_mm"] = float(
-                np.abs(np.subtract(f["gradient_uT_per_mm"], p["gradient_uT_per_mm"])).max()
-            )
-        elif e.name == "sensor_misalignment":
-            errs[e.name] = float(np.median(np.abs(np.subtract(f["matrix"], p["matrix"]))))
+        if f is not None:
+            errs.update(type(e).param_errors(f, e.params()))
     return errs

@@ -90,3 +90,68 @@ def test_bad_effects_are_clear_errors(rig):
         magrs.simulate(rig, pose, effects=[fx.FaultySensor(1, 0, "melted")])
     with pytest.raises(magrs.MagrsError, match="more than once"):
         magrs.simulate(rig, pose, effects=[fx.MomentScale(1.1), fx.MomentScale(0.9)])
+
+
+CANDIDATES = sorted(n for n, c in fx.CATALOGUE.items() if c.start_params(magrs.Rig.default()) is not None)
+
+
+def test_the_catalogue_says_which_effects_the_diagnosis_fits(rig):
+    # discrete terms have detectors of their own; everything else is a candidate (finite size: the ring has a body)
+    assert set(fx.CATALOGUE) - set(CANDIDATES) == {"saturation", "faulty_sensor"}
+    assert fx.FiniteMagnetSize.start_params(rig, nominal="exact") is None  # nothing left out by an exact nominal
+    assert {n for n, c in fx.CATALOGUE.items() if c.needs_reference} == {
+        "array_pose",
+        "marker_offset",
+        "magnetization_tilt",
+        "time_lag",
+    }
+    assert {n for n, c in fx.CATALOGUE.items() if c.dynamic_only()} == {"time_lag", "offset_drift"}
+    for name, c in fx.CATALOGUE.items():
+        for other in c.confounded_with + tuple(n for cheap in c.simpler for n in cheap):
+            assert other in fx.CATALOGUE and other != name
+
+
+@pytest.mark.parametrize("name", CANDIDATES)
+def test_each_candidate_starts_neutral_with_its_free_parameters_in_its_params(rig, name):
+    import magrs._core as core
+
+    cls = fx.CATALOGUE[name]
+    start = cls.start_params(rig)
+    free = cls.free(rig)
+    assert len(free) == sum(len(p.paths(rig.n_sensors)) for p in cls.fit)
+    for path, step in free:
+        node = start
+        for key in path.split("/"):
+            node = node[int(key)] if isinstance(node, list) else node[key]
+        assert isinstance(node, float) and step > 0
+    poses = random_poses(20, 7, rig)
+    t = np.arange(20) / 50.0
+    spec = fx.model_spec(rig)
+    nominal = core.simulate_model(json.dumps(spec), poses, t)
+    spec["effects"] = [{"name": name, "params": start}]
+    b = core.simulate_model(json.dumps(spec), poses, t)
+    if name in ("finite_magnet_size", "soft_iron_image"):  # the body itself; a weak plane (zero has no slope)
+        assert 0 < np.max(np.abs(b - nominal)) < 0.2 * np.max(np.abs(nominal))
+    else:
+        np.testing.assert_allclose(b, nominal, rtol=1e-12, atol=1e-9)
+    assert cls.implausible(start) is None
+    json.dumps(cls.report(start))
+
+
+def test_fitted_parameters_are_reported_and_judged_by_their_class(rig):
+    n = rig.n_sensors
+    m = fx.SensorMisalignment.report({"rotation_deg": [[0.0, 0.0, 90.0]] * n})["matrix"]
+    np.testing.assert_allclose(m[0], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+    g = np.asarray(fx.FieldGradient.report({"components_uT_per_mm": [0.1, 0.2, 0.3, 0.4, 0.5]})["gradient_uT_per_mm"])
+    assert np.trace(g) == pytest.approx(0.0) and np.allclose(g, g.T)
+    tilt = fx.MagnetizationTilt.report({"rotation_deg": [3.0, 4.0, 0.0]})
+    assert tilt["tilt_deg"] == pytest.approx(5.0) and np.allclose(tilt["axis"], [0.6, 0.8, 0.0])
+    assert fx.BackgroundField.implausible({"field_uT": [2000.0, 0.0, 0.0]})
+    assert fx.SensorGain.implausible({"gain": [[1.0, 1.0, 3.0]] * n})
+    assert fx.SoftIronImage.implausible({"plane_z_mm": 5.0, "strength": 0.5})
+    assert fx.TimeLag.implausible({"lag_s": 0.01}) is None
+    swap = {"sensor": 4, "axis": 0, "kind": "swap", "with_axis": 2}
+    assert fx.FaultySensor.masked_axes(swap) == [(4, 0), (4, 2)]
+    assert fx.SensorGain.param_errors({"gain": [[1.01] * 3] * n}, {"gain": [[1.0] * 3] * n})["sensor_gain"] == (
+        pytest.approx(0.01)
+    )

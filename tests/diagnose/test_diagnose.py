@@ -1,6 +1,7 @@
 """The diagnosis, proven on recordings whose effects are concealed: each
 scenario is written to an HDF5 file and the diagnosis sees only the file."""
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -10,11 +11,11 @@ import numpy as np
 import pytest
 
 import magrs
+from magrs.diagnose import diagnose
 from magrs.physics import effects as fx
 from magrs.physics.datasets import measured_like
-from magrs.diagnose import diagnose
-from magrs.solve.calibrated import localize_calibrated
 from magrs.physics.scenarios import make_scenario, param_errors, score
+from magrs.solve.calibrated import localize_calibrated
 
 
 def through_file(tmp_path, rec):
@@ -221,3 +222,21 @@ def test_cli_diagnose_then_localize_with_the_calibrated_model(tmp_path):
         text=True,
     )
     assert p.returncode == 2 and "not a magrs model file" in p.stderr
+
+
+def test_the_candidates_are_the_catalogue_minus_what_the_data_cannot_show(tmp_path):
+    from magrs.diagnose.data import prepare
+    from magrs.diagnose.select import candidate_pool
+
+    rig = magrs.Rig.default()
+    m = measured_like(rig, [], seed=2, n_configs=24, repeats=3)
+    data = prepare(m.recording, rig, 2000)
+    fitted = {n for n, c in fx.CATALOGUE.items() if c.candidate}
+    static = {c.name for c in candidate_pool(rig, "dipole", data, blind=False)}
+    assert not data.dynamic and data.time_span_s >= 1.0
+    assert static == fitted - {"time_lag"}  # static configurations: a lag cannot show
+    short = dataclasses.replace(data, time_span_s=0.5)
+    assert {c.name for c in candidate_pool(rig, "dipole", short, blind=False)} == static - {"offset_drift"}
+    blind = {c.name for c in candidate_pool(rig, "dipole", data, blind=True)}
+    assert blind == static - {"array_pose", "marker_offset", "magnetization_tilt"}
+    assert "finite_magnet_size" not in {c.name for c in candidate_pool(rig, "exact", data, blind=False)}

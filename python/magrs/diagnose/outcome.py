@@ -1,0 +1,145 @@
+"""The report step: what the selected model says, and what stays unexplained.
+
+* **Unexplained**: sensors whose residual stays significant (per-sensor
+  χ²/dof beyond a 5σ band) are reported with where in the workspace the
+  residual lives and how large it is; no catalogue name is forced onto it.
+* **Effects**: each accepted term with its section 3 parameters
+  (:meth:`~magrs.effects.Effect.report`), evidence and uncertainties;
+  structurally confounded pairs (:attr:`~magrs.effects.Effect.confounded_with`).
+* **Calibrated model**: the :class:`~magrs.physics.model.CalibratedModel`
+  (model.json) of the accepted terms.
+* **Improvement**: held-out localisation error before (nominal model) and
+  after (calibrated model, in the reference frame) on configurations left
+  out of the fit.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ..errors import MagrsError
+from ..io import Recording
+from ..physics.effects import CATALOGUE
+from ..physics.model import CalibratedModel
+from ..rig import Rig
+from ..solve.calibrated import localize_calibrated
+from ..solve.localization import localize, pose_errors
+from .data import Data
+from .model import Model, Term
+
+
+def weighted_residuals(data: Data, pred: np.ndarray) -> np.ndarray:
+    """``(pred - mean) * w`` (G, N, 3), noise sigmas, 0 where masked."""
+    return np.where(data.w > 0, (pred - np.nan_to_num(data.mean)) * data.w, 0.0)
+
+
+def confounded(names: set[str]) -> list[list[str]]:
+    """The confounded pairs of the catalogue touching an effect in ``names``."""
+    return [
+        [c.name, other] for c in CATALOGUE.values() for other in c.confounded_with if c.name in names or other in names
+    ]
+
+
+def unexplained(
+    data: Data, final_pred: np.ndarray, chi2_per_dof: float, n_unknowns: int, chi2_target: float
+) -> dict[str, Any]:
+    """The residual structure no accepted term explains (section 3 ``unexplained``).
+
+    ``n_unknowns`` counts every fitted unknown (parameters and blind poses).
+    """
+    z = weighted_residuals(data, final_pred)
+    dof_s = np.maximum((data.w > 0).sum(axis=(0, 2)), 1)
+    # a sensor's expected chi2/dof under noise alone, after fitting n_unknowns
+    chi_s = (z**2).sum(axis=(0, 2)) / dof_s / max(1.0 - n_unknowns / max(data.n_residuals, 1), 0.05)
+    band = 1.0 + 5.0 * np.sqrt(2.0 / dof_s)
+    flagged = np.flatnonzero(chi_s > np.maximum(band, 1.5))
+    significant = bool(chi2_per_dof > max(chi2_target, 1.3) or len(flagged) > 0)
+    out: dict[str, Any] = {"significant": significant, "rms_uT": 0.0, "sensors": [], "description": ""}
+    if not significant:
+        return out
+    sel = flagged if len(flagged) else np.arange(data.rig.n_sensors)
+    res_uT = (final_pred - data.mean)[:, sel]
+    out["rms_uT"] = float(np.sqrt(np.nanmean(res_uT**2)))
+    out["sensors"] = [int(i) for i in flagged]
+    per_group = np.nansum(z[:, sel] ** 2, axis=(1, 2))
+    top_g = np.argsort(per_group)[::-1][: max(1, len(per_group) // 10)]
+    where = data.poses[top_g, :3].mean(axis=0)
+    spread = data.poses[top_g, :3].std(axis=0)
+    sens = f"at sensors {out['sensors']}" if len(flagged) else "spread over the whole array"
+    out["description"] = (
+        f"significant residual structure {sens} (chi2/dof {chi2_per_dof:.2f} after the catalogue effects; "
+        f"{out['rms_uT']:.2f} uT RMS there), largest when the magnet is near "
+        f"({where[0]:.0f}, {where[1]:.0f}, {where[2]:.0f}) mm (spread {np.linalg.norm(spread):.0f} mm); "
+        "no catalogue effect explains it"
+    )
+    out["region_mm"] = {"centre": where.tolist(), "spread": spread.tolist()}
+    out["sensor_chi2_per_dof"] = {int(i): float(chi_s[i]) for i in flagged}
+    return out
+
+
+def effect_entries(accepted: list[Term]) -> list[dict[str, Any]]:
+    """The section 3 ``effects`` entries of the accepted terms."""
+    out = []
+    for e in accepted:
+        p = {k: v for k, v in e.params.items() if not k.startswith("_")}
+        entry: dict[str, Any] = {
+            "name": e.name,
+            "params": e.effect.report(p),
+            "evidence": e.evidence or {"delta_bic": 0.0, "rms_drop_uT": 0.0},
+            "sensors": e.sensors,
+        }
+        if "_uncertainty" in e.params and e.free:
+            entry["uncertainty"] = {sub: u for (sub, _), u in zip(e.free, e.params["_uncertainty"])}
+            if len(e.free) > 12:  # per-sensor terms: summarise
+                u = np.asarray(e.params["_uncertainty"], dtype=float)
+                entry["uncertainty"] = {"median": float(np.nanmedian(u)), "max": float(np.nanmax(u))}
+        out.append(entry)
+    return out
+
+
+def calibrated_model(model: Model, accepted: list[Term]) -> CalibratedModel:
+    """The model.json of the nominal source plus the accepted terms."""
+    masked = [axis for e in accepted for axis in e.effect.masked_axes(e.params)]
+    return CalibratedModel(
+        rig=model.rig,
+        spec=model.spec(accepted),  # type: ignore[arg-type]
+        noise_uT=model.data.sigma,
+        masked_axes=tuple((int(i), int(a)) for i, a in masked),
+        clip_uT=model.data.clip_uT,
+        reference_frame=any(e.effect.sets_reference_frame for e in accepted),
+        nominal=model.nominal,
+    )
+
+
+def heldout_localization(
+    rec: Recording,
+    rig: Rig,
+    nominal: str,
+    data: Data,
+    hold: np.ndarray,
+    model_doc: CalibratedModel,
+    per_config: int = 3,
+) -> dict[str, Any]:
+    """Mean localisation errors before (``nominal``) and after (``model_doc``)
+    on a few repeats of each held-out configuration ``hold``."""
+    frames = np.flatnonzero(np.isin(data.group_of_frame, hold))
+    _, first = np.unique(data.group_of_frame[frames], return_index=True)
+    pick = np.concatenate([frames[first + k] for k in range(per_config) if np.all(first + k < len(frames))])
+    pick = pick[np.isin(data.group_of_frame[pick], hold)]
+    b = rec.B[pick]
+    if rec.pose is None:
+        raise MagrsError("held-out localisation needs reference poses")
+    truth = rec.pose[pick]
+    res_b = localize(b, rig, model=nominal)
+    pe0, oe0 = pose_errors(res_b.pose, truth)
+    res_a = localize_calibrated(model_doc, b, rec.t[pick], init=res_b.pose)
+    pe1, oe1 = pose_errors(res_a.pose, truth)
+    return {
+        "before": {"pos_mm": float(np.mean(pe0)), "ori_deg": float(np.mean(oe0))},
+        "after": {"pos_mm": float(np.mean(pe1)), "ori_deg": float(np.mean(oe1))},
+        "crb_pos_mm": float(np.mean(res_a.position_std_mm)),
+        "n_frames": len(pick),
+        "n_configs": len(hold),
+    }
