@@ -66,18 +66,16 @@ def test_every_row_is_one_tracker_with_its_pieces(world):
 
 def test_background_block_of_the_dipole_rows(world):
     m, lut, _ = world
-    bg, word = resolve_background(m.test, lut.background_uT)
-    assert word == "recording's background block" and bg.shape == (25, 3)
-    m.test.background, saved = None, m.test.background
-    try:
-        bg2, word2 = resolve_background(m.test, None, lut.background_uT)
-        assert word2 == "background stored with the model"
-        np.testing.assert_array_equal(bg2, lut.background_uT)
-        assert resolve_background(m.test) == (None, "none")
-        with pytest.raises(magrs.MagrsError, match="background"):
-            resolve_background(m.test, np.zeros(3))
-    finally:
-        m.test.background = saved
+    bg, word = resolve_background(m.recording, lut.background_uT)
+    assert word == "recording's background block"
+    np.testing.assert_allclose(bg, np.nanmean(m.recording.background, axis=0))
+    assert m.test.background is None  # the test set: the table's stored block, else none
+    bg2, word2 = resolve_background(m.test, None, lut.background_uT)
+    assert word2 == "background stored with the model"
+    np.testing.assert_array_equal(bg2, lut.background_uT)
+    assert resolve_background(m.test) == (None, "none")
+    with pytest.raises(magrs.MagrsError, match="background"):
+        resolve_background(m.test, np.zeros(3))
 
 
 def test_demo_default_output_is_a_fresh_folder(tmp_path):

@@ -55,8 +55,10 @@ def world():
         clean = magrs.simulate(rig, rec.pose, model="dipole", effects=eff, t=rec.t)
         rec.B = np.clip(np.round((rec.B + apply_outside(SCREW, rig, rec.pose, clean)) / lsb) * lsb, -r, r)
     diag = diagnose(m.recording)
+    # bounded by epochs, not by the clock (a loaded machine trained too few epochs in 8 s): 30 epochs
+    # take about 20 s on the loaded 2-core machine; the wall-clock cap only guards against a hang
     cfg = TrainConfig(
-        finetune_epochs=80, batch_size=32, lr_finetune=3e-3, max_seconds=8, patience=80, pretrain_calibrated=False
+        finetune_epochs=30, batch_size=32, lr_finetune=3e-3, max_seconds=300, patience=30, pretrain_calibrated=False
     )
     model, hist = train_pirnet(m.recording, None, model_config=SMALL, config=cfg, progress=False,
                                log=lambda s: None, base=diag.model)  # fmt: skip
