@@ -126,4 +126,3 @@ def test_localize_command_applies_the_table(tmp_path, rig):
     est = magrs.read_poses(tmp_path / "o.h5")
     pe, _ = magrs.pose_errors(est.pose, truth)
     assert pe.mean() < 0.5 and "lookup table" in p.stdout
-
