@@ -42,7 +42,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Callable, Optional, Union
 
 import numpy as np
@@ -303,13 +303,34 @@ class Tracker:
 
     def _solve(self, b: np.ndarray, t: Optional[np.ndarray], init: Optional[np.ndarray], track: bool) -> Localization:
         """Base physics, then the correction: the only place the method is chosen."""
+        return self._correct(b, t, self._base_solve(b, t, init, track))
+
+    def _base_solve(
+        self,
+        b: np.ndarray,
+        t: Optional[np.ndarray],
+        init: Optional[np.ndarray],
+        track: bool,
+        restart_rms_uT: Optional[float] = None,
+    ) -> Localization:
         if self.model is not None:
-            res = localize_calibrated(self.model, b, t, init=init, init_in_array_frame=init is None, track=track,
-                                      threads=self.threads)  # fmt: skip
-        else:
-            fits = self.fit_background, self.fit_strength
-            res = localize_source(b, self.rig, init=init, track=track, model=self.source, fit_background=fits[0],
-                                  fit_strength=fits[1], threads=self.threads)  # fmt: skip
+            return localize_calibrated(
+                self.model, b, t, init=init, init_in_array_frame=init is None, track=track, threads=self.threads
+            )
+        return localize_source(
+            b,
+            self.rig,
+            init=init,
+            track=track,
+            model=self.source,
+            fit_background=self.fit_background,
+            fit_strength=self.fit_strength,
+            restart_rms_uT=restart_rms_uT,
+            threads=self.threads,
+        )
+
+    def _correct(self, b: np.ndarray, t: Optional[np.ndarray], res: Localization) -> Localization:
+        """The correction on top of the base estimates (in place)."""
         if self.correction == "lut":
             assert self.lut is not None
             res.pose, outside = self.lut.apply(res.pose, threads=self.threads)
@@ -324,13 +345,17 @@ class Tracker:
     # ------------------------------------------------------------ live
     def reset(self) -> None:
         """Forget the track: the next :meth:`step` starts from ``init`` (or cold)."""
-        self._prev: Optional[np.ndarray] = self._init
+        self._prev: Optional[np.ndarray] = self._init  # the base physics' last estimate
+        self._prev_rms = math.nan
         self._refitted = False
         self.outside_table = 0  # queries clamped onto the table's grid in the last batch
 
     def step(self, frame_uT: Any, t_s: Optional[float] = None) -> StepResult:
         """Solve one live frame (N, 3) uT, warm-started from the previous one.
 
+        The track follows the base physics' estimate (the correction is applied
+        on top); as in ``localize(track=True)``, a frame whose residual exceeds
+        ``max(10 sigma, 3 x the previous frame's)`` is retried by multi-start.
         A frame with too few usable components gives a NaN pose and restarts
         the track; so does one without a solution.
         """
@@ -346,37 +371,15 @@ class Tracker:
             self._prev = None
             return _NO_STEP
         t = None if t_s is None else np.array([float(t_s)])
-        res = self._solve_step(b[None], t)
-        pose = res.pose[0]
-        self._prev = pose if np.all(np.isfinite(pose)) else None
-        return StepResult(pose, float(res.residual_uT[0]), res.covariance[0], bool(res.converged[0]))
-
-    def _solve_step(self, b: np.ndarray, t: Optional[np.ndarray]) -> Localization:
-        """One frame through :meth:`_solve`, warm-started on the base estimate of the previous frame."""
-        if self.correction == "none":
-            return self._solve(b, t, None if self._prev is None else self._prev[None], False)
-        saved, self.correction = self.correction, "none"
-        try:  # the track follows the base physics' estimate; the correction is applied on top
-            base = self._solve(b, t, self._base_prev(), False)
-        finally:
-            self.correction = saved
-        self._last_base = base.pose[0].copy()
-        corrected = replace(base, pose=base.pose.copy(), residual_uT=base.residual_uT.copy())
-        if self.correction == "lut":
-            assert self.lut is not None
-            corrected.pose = self.lut.apply(base.pose, threads=1)[0]
-        else:
-            from .learn.pirnet import localize_direct
-
-            d = localize_direct(self.pirnet, b, base.pose, t=t if self.model is not None else None)
-            corrected.pose, corrected.residual_uT = d["pose"], d["residual_uT"]
-        return corrected
-
-    def _base_prev(self) -> Optional[np.ndarray]:
-        last = getattr(self, "_last_base", None)
-        if self._prev is None or last is None or not np.all(np.isfinite(last)):
-            return None if self._prev is None else self._prev[None]
-        return last[None]
+        floor = 10.0 * self.rig.sensor.noise_uT
+        restart = max(floor, 3.0 * self._prev_rms) if math.isfinite(self._prev_rms) else None
+        res = self._base_solve(b[None], t, None if self._prev is None else self._prev[None], False, restart)
+        base = res.pose[0]
+        ok = bool(np.all(np.isfinite(base)))
+        self._prev = base.copy() if ok else None
+        self._prev_rms = float(res.residual_uT[0]) if ok else math.nan
+        res = self._correct(b[None], t, res)
+        return StepResult(res.pose[0], float(res.residual_uT[0]), res.covariance[0], bool(res.converged[0]))
 
 
 def _empty(n: int) -> Localization:
