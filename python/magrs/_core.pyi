@@ -126,7 +126,7 @@ def num_threads() -> int: ...
 # ---- PIRNet lookup-table compensation (rust/src/lut.rs) ----
 @final
 class LookupTable:
-    """Pose-correction table (see magrs.lut): grid axes (mm), orientation slots
+    """Pose-correction table (see magrs.solve.lut): grid axes (mm), orientation slots
     (O, 3), node-major corrections (nx·ny·nz·O, 3) in mm and rad."""
 
     def __new__(

@@ -276,7 +276,7 @@ class CalibratedBase:
     Parameters
     ----------
     model_doc : dict
-        The loaded ``model.json`` (:func:`magrs.diagnose.load_model`):
+        The loaded ``model.json`` (a :class:`magrs.CalibratedModel`, or its document):
         ``spec`` (the forward-model JSON spec), ``rig``, ``noise_uT``,
         ``masked_axes``, ``clip_uT``, ``reference_frame``.
     rig : Rig, optional
@@ -351,7 +351,7 @@ class CalibratedBase:
         return self._shifted[h]
 
     def weights(self, readings: np.ndarray) -> np.ndarray:
-        """LM weights (T, N, 3) 1/uT for raw readings, as :func:`magrs.diagnose.localize_with_model`
+        """LM weights (T, N, 3) 1/uT for raw readings, as :func:`magrs.solve.calibrated.localize_calibrated`
         sets them: ``1/σ`` per sensor, 0 at masked (faulty) axes, clipped and missing components."""
         b = np.asarray(readings, dtype=np.float64)
         sigma = np.asarray(self.doc.get("noise_uT", self.rig.sensor.noise_uT), dtype=float)

@@ -26,7 +26,7 @@ for a physics + PIRNet table: it is applied to that model's LM estimates,
 in its reference frame, on raw readings).
 
 A table for physics + PIRNet is built with ``localizer=`` the calibrated-model
-LM (:func:`magrs.diagnose.localize_with_model`) instead of the dipole LM.
+LM (:func:`magrs.solve.calibrated.localize_calibrated`) instead of the dipole LM.
 """
 
 from __future__ import annotations
@@ -270,7 +270,7 @@ def build_lut(
     ----------
     forward : callable
         Readings (P, N, 3) uT of the model one trusts for poses (P, 6)
-        (e.g. :meth:`magrs.pirnet.PIRNet.corrected_field`).
+        (e.g. :meth:`magrs.learn.pirnet.PIRNet.corrected_field`).
     rig : Rig
         Sensor positions, magnet (the dipole LM's strength) and workspace (the grid).
     step_mm : float
