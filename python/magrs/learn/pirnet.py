@@ -292,7 +292,6 @@ class CalibratedBase:
 
     def __init__(self, model_doc: Any, rig: Optional[Rig] = None) -> None:
         from .. import _core
-
         from ..physics.model import CalibratedModel
 
         if isinstance(model_doc, CalibratedModel):
