@@ -49,7 +49,8 @@ def world(tmp_path_factory):
     lut.save(d / "L.npz")
     lut.base_model = json.dumps(model.to_dict())
     lut.save(d / "LP.npz")
-    files = {"M": d / "M.json", "L": d / "L.npz", "LP": d / "LP.npz"}
+    magrs.Rig(rig.sensor_positions * 0.75, magnet=rig.magnet).save(d / "R.toml")
+    files = {"M": d / "M.json", "L": d / "L.npz", "LP": d / "LP.npz", "R": d / "R.toml"}
     try:
         from magrs.learn.pirnet import Normalization, PIRNet, PIRNetConfig
     except ImportError:  # pragma: no cover - torch is part of the test install
@@ -75,7 +76,7 @@ TABLE = _table()
 
 
 def test_the_documented_table_is_there():
-    assert len(TABLE) >= 25
+    assert len(TABLE) >= 35
     assert {o for _, o, _ in TABLE} == {"acts", "refused"}
 
 
@@ -189,3 +190,111 @@ def test_calibrated_model_round_trip_and_checks(tmp_path):
     (tmp_path / "bin.json").write_bytes(b"\xff\xfe{")
     with pytest.raises(magrs.MagrsError, match="cannot read"):
         magrs.CalibratedModel.load(tmp_path / "bin.json")
+
+
+def test_saturated_components_stay_out_after_the_background_is_subtracted(world):
+    """A reading clipped at the range is left out before the background is subtracted
+    (else clipped-minus-background looks like a real reading)."""
+    _d, files, rig, _ = world
+    near = np.array([[5.0, 5.0, 22.0, 0.0, 0.0, 1.0]])
+    b = magrs.simulate(rig, near, effects=[fx.BackgroundField(list(BG_uT))], clip=True)
+    assert np.any(np.abs(b) >= rig.sensor.range_uT)
+    tracker = magrs.Tracker(rig, lut=files["L"])
+    bg = np.broadcast_to(BG_uT, (25, 3))
+    left_out = np.where(np.abs(b) >= rig.sensor.range_uT, np.nan, b)
+    got = tracker.localize(b, background_uT=bg).pose
+    want = tracker.localize(left_out, background_uT=bg).pose
+    assert np.allclose(got, want, equal_nan=True) and np.isfinite(got).all()
+    assert np.allclose(tracker.step(b[0]).pose, tracker.localize(left_out).pose[0], atol=1e-6)
+
+
+def test_every_batch_is_refitted(world):
+    d, files, rig, truth = world
+    rec = magrs.read_recording(d / "rec.h5")
+    tracker = magrs.Tracker(rig, model=files["M"], fit_background=True)
+    tracker.localize(rec.B)
+    shift = np.array([30.0, -20.0, 10.0])
+    moved = tracker.localize(rec.B + shift)
+    fitted = tracker.model.effect("background_field")
+    assert fitted is not None and np.allclose(fitted["params"]["field_uT"], BG_uT + shift, atol=0.3)
+    assert magrs.pose_errors(moved.pose, truth)[0].mean() < 0.2
+
+
+def test_a_frame_without_readings_does_not_abort_a_refit(world):
+    d, files, rig, _ = world
+    b = magrs.read_recording(d / "rec.h5").B.copy()
+    b[3] = np.nan
+    res = magrs.Tracker(rig, model=files["M"], fit_background=True).localize(b)
+    assert np.isnan(res.pose[3]).all() and not res.converged[3] and res.termination[3] == "non_finite_start"
+    assert np.isfinite(np.delete(res.pose, 3, axis=0)).all()
+
+
+def test_pieces_for_other_sensor_positions_are_refused(world):
+    _d, files, _rig, _ = world
+    other = magrs.Rig.load(files["R"])
+    for kw in ({"lut": files["L"]}, {"model": files["M"]}, {"lut": files["LP"]}):
+        with pytest.raises(magrs.MagrsError, match="other sensor positions"):
+            magrs.Tracker(other, **kw)
+    with pytest.raises(magrs.MagrsError, match="other sensor positions"):
+        magrs.localize(np.zeros((1, 25, 3)), other, model=files["M"])
+
+
+def test_no_solution_results_are_independent(world):
+    _, _, rig, _ = world
+    tracker = magrs.Tracker(rig)
+    a = tracker.step(np.full((25, 3), np.nan))
+    a.pose[0] = 5.0
+    assert np.isnan(tracker.step(np.full((25, 3), np.nan)).pose[0])
+
+
+def test_options_are_checked(world):
+    _d, files, rig, _ = world
+    for kw, match in (({"threads": -1}, "threads"), ({"threads": 2.5}, "threads"), ({"fit_background": "no"},
+                      "fit_background"), ({"min_components": "x"}, "min_components"), ({"init": np.zeros((3, 6))},
+                      "init")):  # fmt: skip
+        with pytest.raises(magrs.MagrsError, match=match):
+            magrs.Tracker(rig, **kw)
+    tracker = magrs.Tracker(rig)
+    b = np.zeros((2, 25, 3))
+    for kw, match in (({"chunk": 0}, "chunk"), ({"t": [0.0, 1.0]}, "t: frame times"), ({"progress": 3}, "progress"),
+                      ({"track": "no"}, "track")):  # fmt: skip
+        with pytest.raises(magrs.MagrsError, match=match):
+            tracker.localize(b, **kw)
+    with pytest.raises(magrs.MagrsError, match="frame_uT"):
+        tracker.step("x")
+    with pytest.raises(magrs.MagrsError, match="refit"):
+        magrs.Tracker(rig, model=files["M"]).refit(b)
+    with pytest.raises(magrs.MagrsError, match="max_iterations"):
+        magrs.localize(b, rig, model=files["M"], max_iterations=0)
+
+
+def test_model_json_types_are_checked(tmp_path):
+    doc = _calibrated(magrs.Rig.default()).to_dict()
+    for bad, match in (
+        ({**doc, "reference_frame": "false"}, "reference_frame"),
+        ({**doc, "clip_uT": True}, "clip_uT"),
+        ({**doc, "masked_axes": [["1", "2"]]}, "masked_axes"),
+        ({**doc, "noise_uT": [0.3, 0.3]}, "noise_uT"),
+    ):
+        with pytest.raises(magrs.MagrsError, match=match):
+            magrs.CalibratedModel.from_dict(bad)
+    spec = {k: v for k, v in doc["spec"].items() if k != "effects"}
+    assert magrs.CalibratedModel.from_dict({**doc, "spec": spec}).effect_names == []
+    with pytest.raises(magrs.MagrsError, match="cannot write"):
+        magrs.CalibratedModel.from_dict(doc).save(tmp_path / "no" / "m.json")
+
+
+def test_outputs_are_checked_before_the_work(world, capsys):
+    d, files, _, _ = world
+    rec = str(d / "rec.h5")
+    before = (d / "rec.h5").read_bytes()
+    assert main(["localize", rec, "--out", rec]) == 2
+    assert "is an input" in capsys.readouterr().err and (d / "rec.h5").read_bytes() == before
+    assert main(["localize", rec, "--out", str(d / "nowhere" / "o.h5")]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert main(["localize", rec, "--out", str(d / "o.h5"), "--model", str(files["M"])]) == 0
+    assert magrs.read_poses(d / "o.h5") is not None
+    import h5py
+
+    with h5py.File(d / "o.h5") as f:
+        assert f.attrs["frame"] == "array"

@@ -5,7 +5,8 @@ argument."""
 from __future__ import annotations
 
 import math
-from typing import Any
+import os
+from typing import Any, Optional
 
 import numpy as np
 
@@ -73,3 +74,18 @@ def readings_array(name: str, value: Any, n_sensors: int) -> tuple[np.ndarray, b
     if np.isinf(arr).any():
         raise MagrsError(f"{name}: infinite values (use NaN for a missing reading)")
     return arr, single
+
+
+MAX_THREADS = 4 * (os.cpu_count() or 1)
+"""At most this many worker threads (``threads=``): four per CPU."""
+
+
+def int_option(name: str, value: Any, *, lo: int, hi: Optional[int], optional: bool = False) -> Any:
+    """An integer option within [lo, hi] (None allowed when ``optional``), else a MagrsError naming it."""
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise MagrsError(f"{name}: expected an integer, got {value!r}")
+    if value < lo or (hi is not None and value > hi):
+        raise MagrsError(f"{name}: must be in [{lo}, {hi if hi is not None else 'inf'}], got {value}")
+    return int(value)

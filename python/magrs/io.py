@@ -441,6 +441,7 @@ def write_poses(
     *,
     covariance: Any = None,
     model: str = "dipole",
+    frame: Optional[str] = None,
 ) -> None:
     """Write pose estimates (docs/formats.md section 4); NaN rows where no solution."""
     p = np.asarray(pose, dtype=np.float64)
@@ -455,6 +456,10 @@ def write_poses(
         f.attrs["format"] = POSES_FORMAT
         f.attrs["version"] = VERSION
         f.attrs["model"] = model
+        if frame is not None:
+            if frame not in ("reference", "array"):
+                raise FormatError(f"frame: expected 'reference' or 'array', got {frame!r}")
+            f.attrs["frame"] = frame
         g = f.create_group("estimates")
         g.create_dataset("pose", data=p)
         g.create_dataset("residual_uT", data=r)

@@ -47,14 +47,14 @@ from typing import Any, Callable, Optional, Union
 
 import numpy as np
 
-from ._validate import poses_array, readings_array
+from ._validate import MAX_THREADS, int_option, poses_array, readings_array
 from .errors import MagrsError
 from .physics.model import CalibratedModel, as_calibrated
 from .physics.sources import MODELS
 from .rig import Rig
 from .solve.calibrated import localize_calibrated, refit_calibrated
 from .solve.lut import LookupTable
-from .solve.result import Localization
+from .solve.result import TERMINATIONS, Localization
 from .solve.source import localize_source
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -83,7 +83,14 @@ class StepResult:
     converged: bool
 
 
-_NO_STEP = StepResult(np.full(6, np.nan), math.nan, np.full((6, 6), np.nan), False)
+def _no_step() -> StepResult:
+    return StepResult(np.full(6, np.nan), math.nan, np.full((6, 6), np.nan), False)
+
+
+def _flag(name: str, value: Any) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise MagrsError(f"{name}: expected True or False, got {value!r}")
+    return bool(value)
 
 
 class Tracker:
@@ -130,15 +137,21 @@ class Tracker:
             raise MagrsError(f"source: unknown source model {source!r} (available: {', '.join(MODELS)})")
         self.rig = rig
         self.source = source
-        self.fit_background = bool(fit_background)
-        self.fit_strength = bool(fit_strength)
-        self.threads = threads
-        self.min_components = int(min_components) + 3 * self.fit_background + self.fit_strength
+        self.fit_background = _flag("fit_background", fit_background)
+        self.fit_strength = _flag("fit_strength", fit_strength)
+        self.threads = int_option("threads", threads, lo=1, hi=MAX_THREADS, optional=True)
+        self.min_components = int_option("min_components", min_components, lo=0, hi=3 * rig.n_sensors)
+        self.min_components += 3 * self.fit_background + self.fit_strength
         self.lut: Optional[LookupTable] = _load_lut(lut)
         self.pirnet = _load_pirnet(pirnet)
         self.model: Optional[CalibratedModel] = None if model is None else as_calibrated(model)
         self._plan()
-        self._init = None if init is None else poses_array("init", init)[0]
+        self._given_model = self.model  # what batch re-fits start from
+        self._refitted = False
+        first = None if init is None else poses_array("init", init)
+        if first is not None and first.shape[0] != 1:
+            raise MagrsError(f"init: expected one pose (6,), got shape {first.shape}")
+        self._init = None if first is None else first[0]
         self.reset()
 
     # ------------------------------------------------------------ the choice
@@ -148,6 +161,8 @@ class Tracker:
         for piece, name in ((self.model, "model"), (self.pirnet, "pirnet"), (self.lut, "lut")):
             if piece is not None and piece.rig.n_sensors != n:
                 raise MagrsError(f"{name}: made for {piece.rig.n_sensors} sensors, the rig has {n}")
+            if piece is not None and not np.allclose(piece.rig.sensor_positions, self.rig.sensor_positions, atol=1e-6):
+                raise MagrsError(f"{name}: made for other sensor positions than the rig's (another rig?)")
         phys_pirnet = self.pirnet is not None and self.pirnet.base is not None
         phys_lut = self.lut is not None and self.lut.base_model is not None
         if self.pirnet is not None and self.lut is not None and phys_pirnet != phys_lut:
@@ -181,23 +196,23 @@ class Tracker:
         """The calibrated model shared by ``model``, a calibrated-base PIRNet and a physics table."""
         found: list[tuple[str, CalibratedModel]] = []
         if self.model is not None:
-            found.append(("the calibrated model", self.model))
+            found.append(("model", self.model))
         if phys_pirnet:
-            found.append(("the physics + PIRNet model's base", self.pirnet.base.model))
+            found.append(("pirnet", self.pirnet.base.model))
         if phys_lut:
             assert self.lut is not None and self.lut.base_model is not None
-            found.append(
-                ("the physics lookup table's base", as_calibrated(json.loads(self.lut.base_model), where="lut"))
-            )
+            found.append(("lut", as_calibrated(json.loads(self.lut.base_model), where="lut")))
         if not found:
             return None
         for name, m in found:
             if not np.allclose(m.rig.sensor_positions, self.rig.sensor_positions, atol=1e-6):
-                raise MagrsError(f"{name}: its nominal sensor positions differ from the rig's (another rig?)")
+                raise MagrsError(f"{name}: its calibrated model was made for other sensor positions (another rig?)")
         ref_name, ref = found[0]
         for name, m in found[1:]:
             if json.dumps(m.spec, sort_keys=True) != json.dumps(ref.spec, sort_keys=True):
-                raise MagrsError(f"{name} differs from {ref_name}: they were made from different calibrated models")
+                raise MagrsError(
+                    f"{name}: its calibrated model differs from the one of {ref_name} (made from different model.json)"
+                )
         return ref
 
     # ------------------------------------------------------------ descriptions
@@ -237,6 +252,8 @@ class Tracker:
         """Re-fit the calibrated model's ambient field / strength (as chosen) on a batch."""
         if self.model is None:
             raise MagrsError("refit: only a calibrated model is re-fitted (a source model fits per frame)")
+        if not (self.fit_background or self.fit_strength):
+            raise MagrsError("refit: nothing to re-fit (build the Tracker with fit_background and/or fit_strength)")
         self.model = refit_calibrated(
             self.model, readings, t, background=self.fit_background, strength=self.fit_strength
         )
@@ -254,37 +271,68 @@ class Tracker:
     ) -> Localization:
         """Localise a batch (T, N, 3) uT; frames with too few usable readings get NaN rows.
 
+        ``t`` (T,) s: frame times of a calibrated model's time-dependent terms.
         ``background_uT`` (N, 3): the magnet-removed mean of the recording, subtracted
         for the dipole-base corrections (see the module's table). ``chunk`` frames
         are solved per call (tracking carries over), ``progress(n)`` after each.
+        With ``fit_background``/``fit_strength`` a calibrated model is re-fitted on
+        every batch (from the model as given).
         """
-        b, _ = readings_array("readings", readings, self.rig.n_sensors)
-        tt = None if t is None else np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
-        if tt is not None and tt.shape[0] != b.shape[0]:
-            raise MagrsError(f"t: expected {b.shape[0]} times, got {tt.shape[0]}")
-        if not self.raw_readings:
-            b = b - self._background(background_uT)
-        elif background_uT is not None:
-            raise MagrsError("background_uT: only the dipole-base corrections subtract a background")
-        if self.model is not None and (self.fit_background or self.fit_strength) and not self._refitted:
-            self.refit(b, tt)
+        track = _flag("track", track)
+        b = self._prepare(readings, background_uT)
+        tt = self._times(t, b.shape[0])
+        step = b.shape[0] if chunk is None else int_option("chunk", chunk, lo=1, hi=None)
+        if progress is not None and not callable(progress):
+            raise MagrsError(f"progress: expected a callable, got {type(progress).__name__}")
+        if self._init is not None and self.model is not None and track:
+            raise MagrsError(
+                "init: a calibrated batch track starts from the nominal localiser; init starts step() tracks"
+            )
+        enough = self._enough(b)
+        if self._given_model is not None and (self.fit_background or self.fit_strength):
+            self.model = self._given_model
+            self.refit(b[enough], None if tt is None else tt[enough])
         out = _empty(b.shape[0])
         self.outside_table = 0
-        step = b.shape[0] if chunk is None else max(1, int(chunk))
-        prev = self._init
+        prev = None if self._init is None else self._init[None]
         for s in range(0, b.shape[0], step):
             e = min(b.shape[0], s + step)
-            idx = s + np.flatnonzero(self._enough(b[s:e]))
+            idx = s + np.flatnonzero(enough[s:e])
             if idx.size:
-                warm = prev if track and self.model is None else None  # the calibrated LM starts from the nominal track
-                res = self._solve(b[idx], None if tt is None else tt[idx], warm, track)
+                start = prev if self.model is None or not track else None  # a calibrated track follows the nominal one
+                res = self._solve(b[idx], None if tt is None else tt[idx], start, track)
                 _put(out, idx, res)
                 if track:
                     last = res.pose[-1]
-                    prev = last if np.all(np.isfinite(last)) else None
+                    prev = last[None] if np.all(np.isfinite(last)) else None
             if progress is not None:
                 progress(e - s)
         return out
+
+    def _prepare(self, readings: Any, background_uT: Optional[Any]) -> np.ndarray:
+        """Validated readings (T, N, 3); for the dipole-base corrections saturated
+        components are left out (NaN) before the background is subtracted."""
+        b, _ = readings_array("readings", readings, self.rig.n_sensors)
+        if self.raw_readings:
+            if background_uT is not None:
+                raise MagrsError("background_uT: only the dipole-base corrections subtract a background")
+            return b
+        with np.errstate(invalid="ignore"):
+            clipped = ~(np.abs(b) < self.rig.sensor.range_uT)
+        return np.where(clipped, np.nan, b) - self._background(background_uT)
+
+    def _times(self, t: Optional[Any], n_frames: int) -> Optional[np.ndarray]:
+        if t is None:
+            return None
+        if self.model is None:
+            raise MagrsError("t: frame times only act with a calibrated model (its time-dependent terms)")
+        try:
+            tt = np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise MagrsError(f"t: expected {n_frames} times in s, got {type(t).__name__}") from None
+        if tt.shape[0] != n_frames or not np.all(np.isfinite(tt)):
+            raise MagrsError(f"t: expected {n_frames} finite times, got shape {tt.shape}")
+        return tt
 
     def _background(self, given: Optional[Any]) -> np.ndarray:
         n = self.rig.n_sensors
@@ -297,6 +345,8 @@ class Tracker:
         return arr
 
     def _enough(self, b: np.ndarray) -> np.ndarray:
+        if self.model is not None:  # its masked axes and clipping decide
+            return np.count_nonzero(self.model.weights(b), axis=(1, 2)) >= self.min_components
         with np.errstate(invalid="ignore"):
             usable = np.abs(b) < self.rig.sensor.range_uT  # False for NaN and inf
         return np.count_nonzero(usable, axis=(1, 2)) >= self.min_components
@@ -347,7 +397,6 @@ class Tracker:
         """Forget the track: the next :meth:`step` starts from ``init`` (or cold)."""
         self._prev: Optional[np.ndarray] = self._init  # the base physics' last estimate
         self._prev_rms = math.nan
-        self._refitted = False
         self.outside_table = 0  # queries clamped onto the table's grid in the last batch
 
     def step(self, frame_uT: Any, t_s: Optional[float] = None) -> StepResult:
@@ -362,15 +411,21 @@ class Tracker:
         if self.model is not None and (self.fit_background or self.fit_strength) and not self._refitted:
             name = "fit_background" if self.fit_background else "fit_strength"
             raise MagrsError(f"{name}: with a calibrated model it is fitted on a batch; call Tracker.refit(B) first")
-        b = np.asarray(frame_uT, dtype=np.float64)
+        try:
+            b = np.asarray(frame_uT, dtype=np.float64)
+            t = None if t_s is None else np.array([float(t_s)])
+        except (TypeError, ValueError):
+            raise MagrsError("frame_uT, t_s: expected an (N, 3) array of uT and a time in s") from None
         if b.shape != (self.rig.n_sensors, 3):
             raise MagrsError(f"frame_uT: expected shape ({self.rig.n_sensors}, 3), got {b.shape}")
+        if t is not None and (self.model is None or not math.isfinite(t[0])):
+            raise MagrsError("t_s: a finite frame time, and only with a calibrated model (its time-dependent terms)")
         if not self.raw_readings:
-            b = b - self._background(None)
+            with np.errstate(invalid="ignore"):
+                b = np.where(np.abs(b) < self.rig.sensor.range_uT, b, np.nan) - self._background(None)
         if not self._enough(b[None])[0]:
             self._prev = None
-            return _NO_STEP
-        t = None if t_s is None else np.array([float(t_s)])
+            return _no_step()
         floor = 10.0 * self.rig.sensor.noise_uT
         restart = max(floor, 3.0 * self._prev_rms) if math.isfinite(self._prev_rms) else None
         res = self._base_solve(b[None], t, None if self._prev is None else self._prev[None], False, restart)
@@ -392,7 +447,7 @@ def _empty(n: int) -> Localization:
         covariance_tangent=np.full((n, 9, 9), np.nan),
         strength=np.full(n, np.nan),
         background_uT=np.full((n, 3), np.nan),
-        termination_code=np.zeros(n, dtype=np.uint8),
+        termination_code=np.full(n, TERMINATIONS.index("non_finite_start"), dtype=np.uint8),  # no usable start
         multistart=np.zeros(n, dtype=bool),
         n_used=np.zeros(n, dtype=np.int64),
     )

@@ -292,9 +292,11 @@ class Rig:
     def load(cls, path: Union[str, Path]) -> Rig:
         """Read a rig from TOML."""
         try:
-            d = tomllib.loads(Path(path).read_text())
+            d = tomllib.loads(Path(path).read_text(encoding="utf-8"))
         except tomllib.TOMLDecodeError as e:
             raise MagrsError(f"rig file {path}: not valid TOML ({e})") from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise MagrsError(f"rig file {path}: cannot read it ({getattr(e, 'strerror', None) or e})") from None
         return cls.from_dict(d)
 
     def __eq__(self, other: object) -> bool:

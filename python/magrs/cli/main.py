@@ -45,7 +45,18 @@ def _progress(total: int, desc: str):  # type: ignore[no-untyped-def]
     return tqdm(total=total, desc=desc, unit="frame", disable=None, file=sys.stderr, leave=False)
 
 
+def check_output(out: str, *inputs: Optional[str]) -> None:
+    """Refuse an output path before any work: equal to an input, a folder, or in no folder."""
+    p = Path(out)
+    for i in inputs:
+        if i and Path(i).exists() and p.exists() and p.resolve() == Path(i).resolve():
+            raise MagrsError(f"--out {out}: is an input of this command; choose another file")
+    if p.is_dir() or not p.resolve().parent.is_dir():
+        raise MagrsError(f"--out {out}: a folder, or its folder does not exist")
+
+
 def cmd_localize(args: argparse.Namespace) -> int:
+    check_output(args.out, args.recording, args.model, getattr(args, "lut", None), getattr(args, "pirnet", None))
     rec = read_recording(args.recording)
     rig = Rig.load(args.rig) if args.rig else rec.rig
     if rig.n_sensors != rec.rig.n_sensors:
@@ -60,7 +71,15 @@ def cmd_localize(args: argparse.Namespace) -> int:
         except MagrsError as e:
             raise flag_errors(e) from None
     dt = time.perf_counter() - t0
-    write_poses(args.out, res.pose, res.residual_uT, res.converged, covariance=res.covariance, model=tracker.label)
+    write_poses(
+        args.out,
+        res.pose,
+        res.residual_uT,
+        res.converged,
+        covariance=res.covariance,
+        model=tracker.label,
+        frame=tracker.frame,
+    )
     n, solved = rec.n_frames, int(np.isfinite(res.pose[:, 0]).sum())
     readings = "raw readings" if tracker.raw_readings else "background: " + (
         "recording's block" if bg is not None else "stored with the model" if tracker.stored_background() is not None

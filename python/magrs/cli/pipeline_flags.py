@@ -18,7 +18,8 @@ from ..pipeline import Tracker
 from ..rig import Rig
 
 _FLAGS = {"model": "--model", "pirnet": "--pirnet", "lut": "--lut", "source": "--model",
-          "fit_background": "--fit-background", "fit_strength": "--fit-strength", "init": "--init"}  # fmt: skip
+          "fit_background": "--fit-background", "fit_strength": "--fit-strength", "init": "--init",
+          "threads": "--threads", "chunk": "--chunk"}  # fmt: skip
 
 
 def flag_errors(err: MagrsError) -> MagrsError:
@@ -33,6 +34,8 @@ def build_tracker(rig: Rig, args: argparse.Namespace) -> Tracker:
     name = str(args.model)
     if name not in MODELS and not (name.endswith(".json") or Path(name).exists()):
         raise MagrsError(f"--model: unknown model {name!r} (available: {', '.join(MODELS)} or a model.json)")
+    if getattr(args, "rig", None) and name not in MODELS:
+        raise MagrsError("--rig: does not act with a calibrated model (its model.json holds the rig it was fitted for)")
     try:
         return Tracker(
             rig,

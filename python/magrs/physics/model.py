@@ -99,7 +99,14 @@ class CalibratedModel:
         if not isinstance(positions, list) or len(positions) != n:
             got = len(positions) if isinstance(positions, list) else type(positions).__name__
             raise MagrsError(f"model: spec/sensor_positions_mm has {got} sensors but the rig has {n}")
-        sigma = np.broadcast_to(np.asarray(self.noise_uT, dtype=np.float64), (n, 3)).copy()
+        effects = self.spec.get("effects", [])
+        if not isinstance(effects, list) or any(not isinstance(e, dict) or "name" not in e for e in effects):
+            raise MagrsError("model: spec/effects must be a list of {name, params} objects")
+        object.__setattr__(self, "spec", {**self.spec, "effects": effects})
+        try:
+            sigma = np.broadcast_to(np.asarray(self.noise_uT, dtype=np.float64), (n, 3)).copy()
+        except ValueError:
+            raise MagrsError(f"model: noise_uT must be one sigma or ({n}, 3) sigmas, uT") from None
         if not np.all(np.isfinite(sigma)) or np.any(sigma <= 0):
             raise MagrsError("model: noise_uT must be finite and > 0 for every sensor axis")
         sigma.setflags(write=False)
@@ -185,9 +192,14 @@ class CalibratedModel:
                 raise MagrsError(f"{where}: missing or malformed item {key!r}")
         rig = Rig.from_dict(d["rig"])
         masked = d.get("masked_axes", [])
-        if not isinstance(masked, list) or any(not isinstance(m, list) or len(m) != 2 for m in masked):
-            raise MagrsError(f"{where}: masked_axes must be a list of [sensor, axis] pairs")
+        if not isinstance(masked, list) or any(
+            not isinstance(m, list) or len(m) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in m)
+            for m in masked
+        ):
+            raise MagrsError(f"{where}: masked_axes must be a list of [sensor, axis] integer pairs")
         clip = d.get("clip_uT")
+        if isinstance(clip, bool) or not isinstance(d.get("reference_frame", False), bool):
+            raise MagrsError(f"{where}: reference_frame must be true or false and clip_uT a number or null")
         try:
             noise = np.asarray(d.get("noise_uT", rig.sensor.noise_uT), dtype=np.float64)
             clip_f = None if clip is None else float(clip)
@@ -221,11 +233,16 @@ class CalibratedModel:
         """Write model.json atomically (a temporary file renamed into place)."""
         out = Path(path)
         text = json.dumps(_jsonable(self.to_dict()), indent=2)
+        if out.is_dir() or not out.parent.is_dir():
+            raise MagrsError(f"{path}: cannot write the model (a folder, or its folder does not exist)")
         fd, tmp = tempfile.mkstemp(dir=out.parent if str(out.parent) else ".", prefix=f".{out.name}.", suffix=".tmp")
         try:
             with os.fdopen(fd, "w", encoding="utf-8") as f:
                 f.write(text)
             os.replace(tmp, out)
+        except OSError as e:
+            Path(tmp).unlink(missing_ok=True)
+            raise MagrsError(f"{path}: cannot write the model ({e.strerror or e})") from None
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise

@@ -155,6 +155,8 @@ def refit_calibrated(
     tt = _times(t, b.shape[0])
     pick = np.unique(np.linspace(0, b.shape[0] - 1, min(max_frames, b.shape[0])).round().astype(int))
     b, tt = b[pick], tt[pick]
+    usable = np.count_nonzero(model.weights(b), axis=(1, 2)) >= 9  # 5 pose unknowns + the re-fitted ones
+    b, tt = b[usable], tt[usable]
     m = _free_terms(model, background, strength)
     start = localize_calibrated(m, b, tt)
     ok = np.all(np.isfinite(start.pose), axis=1)

@@ -13,6 +13,8 @@ from __future__ import annotations
 import os
 from typing import Any, Optional, Union
 
+import numpy as np
+
 from ..errors import MagrsError
 from ..physics.model import CalibratedModel, as_calibrated
 from ..physics.sources import MODELS
@@ -93,6 +95,10 @@ def localize(
         raise MagrsError(f"rig: expected a magrs.Rig, got {type(rig).__name__}")
     if rig.n_sensors != cal.n_sensors:
         raise MagrsError(f"model: made for {cal.n_sensors} sensors, the rig has {rig.n_sensors}")
+    if not np.allclose(rig.sensor_positions, cal.rig.sensor_positions, atol=1e-6):
+        raise MagrsError("model: made for other sensor positions than the rig's (another rig?)")
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or not 1 <= max_iterations <= 100_000:
+        raise MagrsError(f"max_iterations: expected an integer in [1, 100000], got {max_iterations!r}")
     if fit_background or fit_strength:
         cal = refit_calibrated(cal, readings, t, background=fit_background, strength=fit_strength)
     return localize_calibrated(cal, readings, t, init=init, track=track, max_iterations=max_iterations, threads=threads)

@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any, Optional
 
 from .. import _core
-from .._validate import poses_array, readings_array
+from .._validate import MAX_THREADS, int_option, poses_array, readings_array
 from ..errors import MagrsError
 from ..physics.sources import source_kwargs
 from ..rig import Rig
@@ -84,8 +84,8 @@ def localize_source(
         raise MagrsError(f"grid: expected three sizes >= 1, got {grid!r}")
     if n_starts < 1:
         raise MagrsError(f"n_starts: must be >= 1, got {n_starts}")
-    if max_iterations < 1:
-        raise MagrsError(f"max_iterations: must be >= 1, got {max_iterations}")
+    int_option("max_iterations", max_iterations, lo=1, hi=100_000)
+    int_option("threads", threads, lo=1, hi=MAX_THREADS, optional=True)
     out = _core.localize(
         rig.sensor_positions,
         b,
