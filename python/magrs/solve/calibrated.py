@@ -96,27 +96,11 @@ def localize_calibrated(
         init_in_array_frame=init_in_array_frame,
         max_iterations=int(max_iterations),
     )
-    res = _as_localization(out)
+    res = Localization.from_core(out)
     if bad.any():  # no usable start: no solution
         res.pose[bad] = np.nan
         res.converged[bad] = False
     return res
-
-
-def _as_localization(out: dict[str, Any]) -> Localization:
-    return Localization(
-        pose=out["pose"],
-        residual_uT=out["residual_uT"],
-        converged=out["converged"],
-        iterations=out["iterations"],
-        covariance=out["covariance"],
-        covariance_tangent=out["covariance_tangent"],
-        strength=out["strength"],
-        background_uT=out["background_uT"],
-        termination_code=out["termination"],
-        multistart=out["multistart"],
-        n_used=out["n_used"],
-    )
 
 
 def _free_terms(model: CalibratedModel, background: bool, strength: bool) -> CalibratedModel:

@@ -60,6 +60,23 @@ class Localization:
     multistart: np.ndarray
     n_used: np.ndarray
 
+    @classmethod
+    def from_core(cls, out: dict[str, Any]) -> Localization:
+        """From the result dict of ``_core.localize`` / ``_core.localize_model``."""
+        return cls(
+            pose=out["pose"],
+            residual_uT=out["residual_uT"],
+            converged=out["converged"],
+            iterations=out["iterations"],
+            covariance=out["covariance"],
+            covariance_tangent=out["covariance_tangent"],
+            strength=out["strength"],
+            background_uT=out["background_uT"],
+            termination_code=out["termination"],
+            multistart=out["multistart"],
+            n_used=out["n_used"],
+        )
+
     @property
     def termination(self) -> list[str]:
         """Termination reason of each frame, as names."""

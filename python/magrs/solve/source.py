@@ -103,16 +103,4 @@ def localize_source(
         restart_rms_uT=10.0 * sigma if restart_rms_uT is None else float(restart_rms_uT),
         threads=threads,
     )
-    return Localization(
-        pose=out["pose"],
-        residual_uT=out["residual_uT"],
-        converged=out["converged"],
-        iterations=out["iterations"],
-        covariance=out["covariance"],
-        covariance_tangent=out["covariance_tangent"],
-        strength=out["strength"],
-        background_uT=out["background_uT"],
-        termination_code=out["termination"],
-        multistart=out["multistart"],
-        n_used=out["n_used"],
-    )
+    return Localization.from_core(out)
