@@ -10,7 +10,7 @@ name`` is an import of the module ``X.name`` when that module exists, else of
 * the layers, bottom to top (each module imports only its own layer or a lower
   one; siblings at one rank, such as learn and diagnose, never import each other)::
 
-      bottom    errors, rig, io, _validate, _core
+      bottom    errors, rig, io, _validate, _json, _core
       physics   physics/
       solve     solve/
       learn | diagnose
@@ -41,7 +41,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "python"
 PACKAGE = "magrs"
 
-BOTTOM = {"errors", "rig", "io", "_validate", "_core"}
+BOTTOM = {"errors", "rig", "io", "_validate", "_json", "_core"}
 # (rank, group) of each top-level part of the package; one group per sibling.
 LAYERS: dict[str, tuple[int, str]] = {
     **{name: (0, "bottom") for name in BOTTOM},

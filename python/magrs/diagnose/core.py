@@ -25,13 +25,13 @@ an unknown fitted jointly with the parameters; frame effects are not tested.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Optional, Union
 
 import numpy as np
 
+from .._json import jsonable
 from ..errors import MagrsError
 from ..io import Recording
 from ..physics.model import CalibratedModel
@@ -105,25 +105,10 @@ class Diagnosis:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         paths = {"report": out / "report.json", "model": out / "model.json", "html": out / "report.html"}
-        paths["report"].write_text(json.dumps(_jsonable(self.to_json()), indent=2))
+        paths["report"].write_text(json.dumps(jsonable(self.to_json()), indent=2))
         self.model.save(paths["model"])
         paths["html"].write_text(html_report(self))
         return paths
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
 
 
 def diagnose(

@@ -265,9 +265,9 @@ SHIFTS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 
 
 
 def _jsonable_model(model: Any) -> dict[str, Any]:
-    from ..physics.model import _jsonable
+    from .._json import jsonable
 
-    return dict(_jsonable(model.to_dict()))
+    return dict(jsonable(model.to_dict()))
 
 
 class CalibratedBase:

@@ -24,6 +24,7 @@ from typing import Any, Optional, TypedDict, Union
 import numpy as np
 
 from .. import _core
+from .._json import jsonable
 from ..errors import MagrsError
 from ..rig import Rig
 
@@ -232,7 +233,7 @@ class CalibratedModel:
     def save(self, path: PathLike) -> Path:
         """Write model.json atomically (a temporary file renamed into place)."""
         out = Path(path)
-        text = json.dumps(_jsonable(self.to_dict()), indent=2)
+        text = json.dumps(jsonable(self.to_dict()), indent=2)
         if out.is_dir() or not out.parent.is_dir():
             raise MagrsError(f"{path}: cannot write the model (a folder, or its folder does not exist)")
         fd, tmp = tempfile.mkstemp(dir=out.parent if str(out.parent) else ".", prefix=f".{out.name}.", suffix=".tmp")
@@ -266,19 +267,4 @@ def as_calibrated(model: Any, *, where: str = "model") -> CalibratedModel:
 
 
 def _canonical(d: dict[str, Any]) -> str:
-    return json.dumps(_jsonable(d), sort_keys=True)
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
+    return json.dumps(jsonable(d), sort_keys=True)
