@@ -1,4 +1,7 @@
 import os
+import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -28,3 +31,10 @@ def random_poses(n: int, seed: int, rig: magrs.Rig) -> np.ndarray:
     ax = rng.normal(size=(n, 3))
     ax /= np.linalg.norm(ax, axis=1, keepdims=True)
     return np.hstack([pos, ax])
+
+
+def run_magrs(*args: str) -> subprocess.CompletedProcess:
+    """The ``magrs`` command line in a subprocess (the installed script, else ``python -m magrs.cli``)."""
+    exe = shutil.which("magrs")
+    cmd = [exe, *args] if exe else [sys.executable, "-m", "magrs.cli", *args]
+    return subprocess.run(cmd, capture_output=True, text=True)

@@ -256,7 +256,7 @@ def test_options_are_checked(world):
             magrs.Tracker(rig, **kw)
     tracker = magrs.Tracker(rig)
     b = np.zeros((2, 25, 3))
-    for kw, match in (({"chunk": 0}, "chunk"), ({"t": [0.0, 1.0]}, "t: frame times"), ({"progress": 3}, "progress"),
+    for kw, match in (({"chunk": 0}, "chunk"), ({"t": [0.0, np.nan]}, "t: expected"), ({"progress": 3}, "progress"),
                       ({"track": "no"}, "track")):  # fmt: skip
         with pytest.raises(magrs.MagrsError, match=match):
             tracker.localize(b, **kw)

@@ -271,7 +271,8 @@ class Tracker:
     ) -> Localization:
         """Localise a batch (T, N, 3) uT; frames with too few usable readings get NaN rows.
 
-        ``t`` (T,) s: frame times of a calibrated model's time-dependent terms.
+        ``t`` (T,) s: frame times, used by a calibrated model's time-dependent terms
+        (lag, drift); a source model has none (the times are checked, then unused).
         ``background_uT`` (N, 3): the magnet-removed mean of the recording, subtracted
         for the dipole-base corrections (see the module's table). ``chunk`` frames
         are solved per call (tracking carries over), ``progress(n)`` after each.
@@ -324,8 +325,6 @@ class Tracker:
     def _times(self, t: Optional[Any], n_frames: int) -> Optional[np.ndarray]:
         if t is None:
             return None
-        if self.model is None:
-            raise MagrsError("t: frame times only act with a calibrated model (its time-dependent terms)")
         try:
             tt = np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
@@ -418,8 +417,8 @@ class Tracker:
             raise MagrsError("frame_uT, t_s: expected an (N, 3) array of uT and a time in s") from None
         if b.shape != (self.rig.n_sensors, 3):
             raise MagrsError(f"frame_uT: expected shape ({self.rig.n_sensors}, 3), got {b.shape}")
-        if t is not None and (self.model is None or not math.isfinite(t[0])):
-            raise MagrsError("t_s: a finite frame time, and only with a calibrated model (its time-dependent terms)")
+        if t is not None and not math.isfinite(t[0]):
+            raise MagrsError(f"t_s: expected a finite frame time in s, got {t_s!r}")
         if not self.raw_readings:
             with np.errstate(invalid="ignore"):
                 b = np.where(np.abs(b) < self.rig.sensor.range_uT, b, np.nan) - self._background(None)

@@ -12,15 +12,15 @@ RIG = magrs.Rig.default()
 
 def axis_strategy():
     return (
-        st.tuples(*[st.floats(-1, 1) for _ in range(3)])
+        st.tuples(*[st.floats(-1, 1, allow_subnormal=False) for _ in range(3)])
         .filter(lambda v: 0.2 < np.linalg.norm(v) <= 1.0)
         .map(lambda v: np.array(v) / np.linalg.norm(v))
     )
 
 
 @given(
-    x=st.floats(-80, 80),
-    y=st.floats(-80, 80),
+    x=st.floats(-80, 80, allow_subnormal=False),
+    y=st.floats(-80, 80, allow_subnormal=False),
     z=st.floats(60, 140),
     axis=axis_strategy(),
 )

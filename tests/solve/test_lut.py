@@ -110,7 +110,7 @@ def test_bad_tables_and_files_raise_magrs_errors(tmp_path, rig):
 
 
 def test_localize_command_applies_the_table(tmp_path, rig):
-    from test_cli import run
+    from conftest import run_magrs as run
 
     bg = np.array([10.0, 0.0, -12.0])
     lut = build_lut(lambda p: magrs.simulate(rig, p) + bg, rig, n_orientations=40)
