@@ -318,8 +318,7 @@ class Tracker:
             if background_uT is not None:
                 raise MagrsError("background_uT: only the dipole-base corrections subtract a background")
             return b
-        with np.errstate(invalid="ignore"):
-            clipped = ~(np.abs(b) < self.rig.sensor.range_uT)
+        clipped = ~(np.abs(b) < self.rig.sensor.range_uT)  # NaN compares False: no warning
         return np.where(clipped, np.nan, b) - self._background(background_uT)
 
     def _times(self, t: Optional[Any], n_frames: int) -> Optional[np.ndarray]:
@@ -346,8 +345,7 @@ class Tracker:
     def _enough(self, b: np.ndarray) -> np.ndarray:
         if self.model is not None:  # its masked axes and clipping decide
             return np.count_nonzero(self.model.weights(b), axis=(1, 2)) >= self.min_components
-        with np.errstate(invalid="ignore"):
-            usable = np.abs(b) < self.rig.sensor.range_uT  # False for NaN and inf
+        usable = np.abs(b) < self.rig.sensor.range_uT  # False for NaN and inf (no warning)
         return np.count_nonzero(usable, axis=(1, 2)) >= self.min_components
 
     def _solve(self, b: np.ndarray, t: Optional[np.ndarray], init: Optional[np.ndarray], track: bool) -> Localization:
@@ -420,8 +418,7 @@ class Tracker:
         if t is not None and not math.isfinite(t[0]):
             raise MagrsError(f"t_s: expected a finite frame time in s, got {t_s!r}")
         if not self.raw_readings:
-            with np.errstate(invalid="ignore"):
-                b = np.where(np.abs(b) < self.rig.sensor.range_uT, b, np.nan) - self._background(None)
+            b = np.where(np.abs(b) < self.rig.sensor.range_uT, b, np.nan) - self._background(None)
         if not self._enough(b[None])[0]:
             self._prev = None
             return _no_step()
