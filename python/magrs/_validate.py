@@ -89,3 +89,14 @@ def int_option(name: str, value: Any, *, lo: int, hi: Optional[int], optional: b
     if value < lo or (hi is not None and value > hi):
         raise MagrsError(f"{name}: must be in [{lo}, {hi if hi is not None else 'inf'}], got {value}")
     return int(value)
+
+
+def times_array(name: str, t: Any, n_frames: int) -> np.ndarray:
+    """Frame times (T,) s as C-contiguous float64: one finite time per frame, else a MagrsError naming ``name``."""
+    try:
+        tt = np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise MagrsError(f"{name}: expected {n_frames} times in s, got {type(t).__name__}") from None
+    if tt.shape[0] != n_frames or not np.all(np.isfinite(tt)):
+        raise MagrsError(f"{name}: expected {n_frames} finite times (one per frame), got shape {tt.shape}")
+    return tt

@@ -47,7 +47,7 @@ from typing import Any, Callable, Optional, Union
 
 import numpy as np
 
-from ._validate import MAX_THREADS, int_option, poses_array, readings_array
+from ._validate import MAX_THREADS, int_option, poses_array, readings_array, times_array
 from .errors import MagrsError
 from .physics.model import CalibratedModel, as_calibrated
 from .physics.sources import MODELS
@@ -281,7 +281,7 @@ class Tracker:
         """
         track = _flag("track", track)
         b = self._prepare(readings, background_uT)
-        tt = self._times(t, b.shape[0])
+        tt = None if t is None else times_array("t", t, b.shape[0])
         step = b.shape[0] if chunk is None else int_option("chunk", chunk, lo=1, hi=None)
         if progress is not None and not callable(progress):
             raise MagrsError(f"progress: expected a callable, got {type(progress).__name__}")
@@ -320,17 +320,6 @@ class Tracker:
             return b
         clipped = ~(np.abs(b) < self.rig.sensor.range_uT)  # NaN compares False: no warning
         return np.where(clipped, np.nan, b) - self._background(background_uT)
-
-    def _times(self, t: Optional[Any], n_frames: int) -> Optional[np.ndarray]:
-        if t is None:
-            return None
-        try:
-            tt = np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError):
-            raise MagrsError(f"t: expected {n_frames} times in s, got {type(t).__name__}") from None
-        if tt.shape[0] != n_frames or not np.all(np.isfinite(tt)):
-            raise MagrsError(f"t: expected {n_frames} finite times, got shape {tt.shape}")
-        return tt
 
     def _background(self, given: Optional[Any]) -> np.ndarray:
         n = self.rig.n_sensors

@@ -18,7 +18,7 @@ from ..pipeline import Tracker
 from ..rig import Rig
 
 _FLAGS = {"model": "--model", "pirnet": "--pirnet", "lut": "--lut", "source": "--model",
-          "fit_background": "--fit-background", "fit_strength": "--fit-strength", "init": "--init",
+          "fit_background": "--fit-background", "fit_strength": "--fit-strength",
           "threads": "--threads", "chunk": "--chunk"}  # fmt: skip
 
 

@@ -142,11 +142,6 @@ class History:
         return asdict(self)
 
 
-def background_of(rec: Recording) -> Optional[np.ndarray]:
-    """Mean magnet-removed reading (N, 3) uT of a recording, or None."""
-    return rec.background_mean_uT()
-
-
 def pairs_from_recording(
     rec: Recording, background: Optional[np.ndarray] = None, base: Optional[CalibratedBase] = None
 ) -> PairSet:
@@ -377,7 +372,7 @@ def _training_sets(
     """Pairs of the real recording (split by configuration) and of the simulated set (5 % held out)."""
     rig = real.rig
     # background: subtracted for the dipole; a calibrated base models it (raw readings, counted once)
-    bg = background_of(real) if cb is None else None
+    bg = real.background_mean_uT() if cb is None else None
     rp = pairs_from_recording(real, bg, cb)
     tr_idx, va_idx = split_by_config(rp.config, cfg.val_fraction, cfg.seed)
     rtr, rva = rp.subset(tr_idx), rp.subset(va_idx)

@@ -16,7 +16,7 @@ from typing import Any, Optional
 import numpy as np
 
 from .. import _core
-from .._validate import poses_array, readings_array
+from .._validate import poses_array, readings_array, times_array
 from ..errors import MagrsError
 from ..physics.model import CalibratedModel, EffectSpecDict
 from .result import Localization
@@ -27,12 +27,7 @@ REFIT_MAX_FRAMES = 1000
 
 
 def _times(t: Optional[Any], n_frames: int) -> np.ndarray:
-    if t is None:
-        return np.zeros(n_frames)
-    tt = np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
-    if tt.shape[0] != n_frames:
-        raise MagrsError(f"t: expected {n_frames} times (one per frame), got {tt.shape[0]}")
-    return tt
+    return np.zeros(n_frames) if t is None else times_array("t", t, n_frames)
 
 
 def localize_calibrated(
