@@ -40,7 +40,8 @@ from typing import Any, Optional, Union
 import numpy as np
 
 from .. import _core
-from ..errors import MagrsError
+from ..errors import FormatError, MagrsError
+from ..io import atomic_output
 from ..physics.datasets import fibonacci_sphere
 from ..rig import Rig
 from .localization import localize
@@ -173,13 +174,14 @@ class LookupTable:
 
     # ------------------------------------------------------------------ file
     def save(self, path: Union[str, Path]) -> None:
-        """Write the table as ``.npz`` (see the module documentation)."""
+        """Write the table as ``.npz`` (see the module documentation), atomically
+        (a temporary file beside ``path`` renamed into place)."""
         extra: dict[str, Any] = {} if self.estimates is None else {"estimates": self.estimates}
         if self.background_uT is not None:
             extra["background_uT"] = np.asarray(self.background_uT, dtype=np.float64)
         if self.base_model is not None:
             extra["base_model"] = np.array(self.base_model)
-        with open(path, "wb") as f:
+        with atomic_output(path) as tmp, open(tmp, "wb") as f:
             np.savez_compressed(
                 f,
                 format=np.array(LUT_FORMAT),
@@ -199,36 +201,124 @@ class LookupTable:
 
     @classmethod
     def load(cls, path: Union[str, Path]) -> LookupTable:
-        """Read a table written by :meth:`save`."""
+        """Read a table written by :meth:`save`, every item checked (a
+        :class:`~magrs.errors.FormatError` naming the item otherwise)."""
         try:
             z = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise MagrsError(f"{path}: not a readable lookup table ({e})") from None
+        except FileNotFoundError:
+            raise FormatError(f"{path}: no such lookup table file") from None
+        except Exception as e:  # OSError, ValueError, zip errors: not a readable .npz
+            raise FormatError(f"{path}: not a readable lookup table ({type(e).__name__}: {e})") from None
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise FormatError(f"{path}: not a lookup table (a single .npy array; a table is the .npz of build-lut)")
         with z:
-            if "format" not in z.files or str(z["format"]) != LUT_FORMAT:
-                raise MagrsError(f"{path}: not a magrs lookup table (no format {LUT_FORMAT!r})")
-            if int(z["version"]) != LUT_VERSION:
-                raise MagrsError(f"{path}: lookup table version {int(z['version'])} is not supported (1)")
-            missing = [
-                k for k in ("x_mm", "y_mm", "z_mm", "orientations", "dpos_mm", "rotvec_rad", "rig") if k not in z.files
-            ]
-            if missing:
-                raise MagrsError(f"{path}: lookup table lacks {', '.join(missing)}")
-            return cls(
-                x_mm=z["x_mm"],
-                y_mm=z["y_mm"],
-                z_mm=z["z_mm"],
-                orientations=z["orientations"],
-                dpos_mm=z["dpos_mm"],
-                rotvec_rad=z["rotvec_rad"],
-                rig=Rig.from_dict(json.loads(str(z["rig"]))),
-                estimates=z["estimates"] if "estimates" in z.files else None,
-                k_orient=int(z["k_orient"]) if "k_orient" in z.files else 4,
-                max_angle_rad=float(z["max_angle_rad"]) if "max_angle_rad" in z.files else float("inf"),
-                model=str(z["model"]) if "model" in z.files else "",
-                background_uT=z["background_uT"] if "background_uT" in z.files else None,
-                base_model=str(z["base_model"]) if "base_model" in z.files else None,
-            )
+            return cls(**_lut_items(_NpzItems(z, path)))
+
+
+class _NpzItems:
+    """Typed, checked reads of the items of an opened ``.npz`` (each error names the item)."""
+
+    def __init__(self, z: Any, path: Union[str, Path]) -> None:
+        self.z, self.path = z, path
+
+    def fail(self, name: str, why: str) -> FormatError:
+        return FormatError(f"{self.path}: lookup table item {name}: {why}")
+
+    def has(self, name: str) -> bool:
+        return name in self.z.files
+
+    def raw(self, name: str) -> np.ndarray:
+        if not self.has(name):
+            raise FormatError(f"{self.path}: lookup table lacks {name}")
+        try:
+            return np.asarray(self.z[name])
+        except Exception as e:  # object arrays (allow_pickle=False), corrupt members
+            raise self.fail(name, f"unreadable ({type(e).__name__}: {e})") from None
+
+    def text(self, name: str) -> str:
+        a = self.raw(name)
+        if a.ndim != 0 or a.dtype.kind != "U":
+            raise self.fail(name, f"expected a text scalar, got dtype {a.dtype} shape {a.shape}")
+        return str(a)
+
+    def number(self, name: str, *, integer: bool = False) -> float:
+        a = self.raw(name)
+        kinds = "iu" if integer else "iuf"
+        if a.ndim != 0 or a.dtype.kind not in kinds or a.dtype == np.bool_:
+            what = "an integer" if integer else "a number"
+            raise self.fail(name, f"expected {what} scalar, got dtype {a.dtype} shape {a.shape}")
+        return int(a) if integer else float(a)
+
+    def array(self, name: str, shape: tuple[Optional[int], ...], *, finite: bool = True) -> np.ndarray:
+        a = self.raw(name)
+        if a.dtype.kind not in "iuf" or a.dtype == np.bool_:
+            raise self.fail(name, f"must hold real numbers, got dtype {a.dtype}")
+        if a.ndim != len(shape) or any(w is not None and w != g for w, g in zip(shape, a.shape)):
+            want = "(" + ", ".join("*" if w is None else str(w) for w in shape) + ")"
+            raise self.fail(name, f"expected shape {want}, got {a.shape}")
+        a = a.astype(np.float64)
+        if finite and not np.isfinite(a).all():
+            raise self.fail(name, "must be finite")
+        return a
+
+
+def _lut_rig(items: _NpzItems) -> Rig:
+    text = items.text("rig")
+    try:
+        doc = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as e:
+        raise items.fail("rig", f"not valid JSON ({e})") from None
+    try:
+        return Rig.from_dict(doc)
+    except MagrsError as e:  # names rig.<key> itself
+        if str(e).startswith("rig"):
+            raise FormatError(f"{items.path}: lookup table item {e}") from None
+        raise items.fail("rig", str(e)) from None
+    except (TypeError, KeyError, AttributeError, IndexError, OverflowError, RecursionError) as e:
+        raise items.fail("rig", f"malformed ({type(e).__name__}: {e})") from None
+
+
+def _lut_items(items: _NpzItems) -> dict[str, Any]:
+    """The keyword arguments of :class:`LookupTable` from a ``.npz``, each item checked."""
+    if not items.has("format") or items.text("format") != LUT_FORMAT:
+        raise FormatError(f"{items.path}: not a magrs lookup table (no format {LUT_FORMAT!r})")
+    version = items.number("version", integer=True)
+    if version != LUT_VERSION:
+        raise items.fail("version", f"{version} is not supported ({LUT_VERSION})")
+    axes = {}
+    for name in ("x_mm", "y_mm", "z_mm"):
+        a = items.array(name, (None,))
+        if len(a) == 0 or np.any(np.diff(a) <= 0):
+            raise items.fail(name, "must be a non-empty, strictly increasing grid axis (mm)")
+        axes[name] = a
+    ori = items.array("orientations", (None, 3))
+    if len(ori) == 0 or np.any(np.linalg.norm(ori, axis=1) < 1e-9):
+        raise items.fail("orientations", "must hold at least one non-zero axis")
+    shape = (len(axes["x_mm"]), len(axes["y_mm"]), len(axes["z_mm"]), len(ori))
+    rig = _lut_rig(items)
+    out: dict[str, Any] = {
+        **axes,
+        "orientations": ori,
+        "dpos_mm": items.array("dpos_mm", (*shape, 3)),
+        "rotvec_rad": items.array("rotvec_rad", (*shape, 3)),
+        "rig": rig,
+        "estimates": items.array("estimates", (*shape, 6), finite=False) if items.has("estimates") else None,
+        "model": items.text("model") if items.has("model") else "",
+        "background_uT": items.array("background_uT", (rig.n_sensors, 3)) if items.has("background_uT") else None,
+        "base_model": items.text("base_model") if items.has("base_model") else None,
+    }
+    k = items.number("k_orient", integer=True) if items.has("k_orient") else 4
+    if not 1 <= k <= 2**31:
+        raise items.fail("k_orient", f"must be an integer >= 1 (orientation slots blended), got {k}")
+    angle = items.number("max_angle_rad") if items.has("max_angle_rad") else float("inf")
+    if not angle > 0:
+        raise items.fail("max_angle_rad", f"must be > 0 (inf: no limit), got {angle}")
+    if out["base_model"] is not None:
+        try:
+            json.loads(out["base_model"])
+        except (json.JSONDecodeError, RecursionError) as e:
+            raise items.fail("base_model", f"not valid JSON ({e})") from None
+    return {**out, "k_orient": int(k), "max_angle_rad": angle}
 
 
 def lut_grid(rig: Rig, step_mm: float = 20.0, margin_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
