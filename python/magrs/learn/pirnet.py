@@ -59,7 +59,8 @@ from typing import Any, Callable, Optional, Union
 
 import numpy as np
 
-from ..errors import MagrsError
+from ..errors import FormatError, MagrsError
+from ..io import atomic_output
 from ..rig import Rig
 from .axes import rotate_t
 from .fields import dipole_jacobian_t, dipole_torch
@@ -511,6 +512,12 @@ class PIRNet:
         """``"grid"`` or ``"pointset"``."""
         return self.config.arch
 
+    def _with(self, state_dict: dict[str, Any]) -> PIRNet:
+        """Load ``state_dict`` (strict: every weight, each of its shape) and return self."""
+        self.net.load_state_dict(state_dict)
+        self.net.eval()
+        return self
+
     # ------------------------------------------------------------ tensors
     def to_map(self, b: Tensor) -> Tensor:
         """(B, N, 3) sensor order -> (B, 3, R, C) map (grid: each cell holds the
@@ -666,21 +673,23 @@ class PIRNet:
             version = 1 if self.base is None else MODEL_VERSION
         else:
             version = POINTSET_VERSION
-        torch.save(
-            {
-                "format": MODEL_FORMAT,
-                "version": version,
-                "arch": self.config.arch,
-                "config": cfg,
-                "rig": self.rig.to_dict(),
-                "normalization": asdict(self.norm),
-                "background_uT": None if self.background_uT is None else self.background_uT.tolist(),
-                "state_dict": self.net.state_dict(),
-                "info": self.info,
-                **extra,
-            },
-            str(path),
-        )
+        with atomic_output(path) as tmp:
+            torch.save(self._file_doc(cfg, version, extra), str(tmp))
+
+    def _file_doc(self, cfg: dict[str, Any], version: int, extra: dict[str, Any]) -> dict[str, Any]:
+        """The dict :meth:`save` writes."""
+        return {
+            "format": MODEL_FORMAT,
+            "version": version,
+            "arch": self.config.arch,
+            "config": cfg,
+            "rig": self.rig.to_dict(),
+            "normalization": asdict(self.norm),
+            "background_uT": None if self.background_uT is None else self.background_uT.tolist(),
+            "state_dict": self.net.state_dict(),
+            "info": self.info,
+            **extra,
+        }
 
 
 def torch_cat(parts: list[Any]) -> Any:
@@ -689,42 +698,91 @@ def torch_cat(parts: list[Any]) -> Any:
 
 
 def load_pirnet(path: Union[str, Path]) -> PIRNet:
-    """Load a model written by :meth:`PIRNet.save` (no training state needed)."""
-    torch = require_torch()
-    try:
-        d = torch.load(str(path), map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise MagrsError(f"{path}: no such PIRNet model file") from None
-    except Exception as e:  # torch raises many kinds for a bad file
-        raise MagrsError(f"{path}: not a readable PIRNet model ({type(e).__name__}: {e})") from None
-    if not isinstance(d, dict) or d.get("format") != MODEL_FORMAT:
-        raise MagrsError(f"{path}: not a magrs PIRNet model (no format {MODEL_FORMAT!r})")
-    if d.get("version") not in SUPPORTED_VERSIONS:
-        raise MagrsError(
-            f"{path}: PIRNet model version {d.get('version')} is not supported "
-            f"({', '.join(str(v) for v in SUPPORTED_VERSIONS)})"
+    """Load a model written by :meth:`PIRNet.save` (no training state needed).
+
+    Opened with ``torch.load(weights_only=True)``; every item is checked
+    (:mod:`magrs.learn.checkpoint`): a :class:`~magrs.errors.FormatError` naming
+    the item for a wrong type, shape, range, NaN weight or unknown key."""
+    from .checkpoint import CheckpointItems, read_checkpoint
+
+    items = CheckpointItems(read_checkpoint(path), path)
+    if items.get("format") != MODEL_FORMAT:
+        raise FormatError(f"{path}: not a magrs PIRNet model (no format {MODEL_FORMAT!r})")
+    version = items.get("version")
+    if isinstance(version, bool) or version not in SUPPORTED_VERSIONS:
+        raise items.fail(
+            "version", f"{version!r} is not supported ({', '.join(str(v) for v in SUPPORTED_VERSIONS)})"[:200]
         )
+    cfg = _checkpoint_config(items)
+    norm = items.dataclass_of("normalization", Normalization, lambda k, v: _norm_value(items, k, v))
     try:
-        arch = d.get("arch", d["config"].get("arch", "grid"))  # files before the point set: the grid
-        cfg = PIRNetConfig(**{**d["config"], "arch": arch})
-        nd = dict(d["normalization"])
-        norm = Normalization(**{k: tuple(v) if isinstance(v, list) else v for k, v in nd.items()})  # type: ignore[arg-type]
-        rig = Rig.from_dict(d["rig"])
-        bg = d.get("background_uT")
-        base = d.get("base_model")
-        if base is not None and not isinstance(base, str):
-            raise MagrsError(f"{path}: malformed PIRNet model (base_model is not a JSON string)")
-        return PIRNet(
-            cfg,
-            rig,
-            norm,
-            background_uT=None if bg is None else np.asarray(bg),
-            state_dict=d["state_dict"],
-            info=d.get("info"),
-            base=None if base is None else json.loads(base),
-        )
-    except (KeyError, TypeError, RuntimeError, json.JSONDecodeError) as e:
-        raise MagrsError(f"{path}: malformed PIRNet model ({type(e).__name__}: {e})") from None
+        rig = Rig.from_dict(items.require("rig"))
+    except MagrsError as e:  # names rig.<key> itself
+        if str(e).startswith("rig"):
+            raise FormatError(f"{path}: PIRNet model item {e}") from None
+        raise items.fail("rig", str(e)) from None
+    bg = items.array("background_uT", items.get("background_uT"), (rig.n_sensors, 3))
+    base = items.get("base_model")
+    if base is not None:
+        if not isinstance(base, str):
+            raise items.fail("base_model", f"expected a JSON string, got {type(base).__name__}")
+        try:
+            base = json.loads(base)
+        except (json.JSONDecodeError, RecursionError) as e:
+            raise items.fail("base_model", f"not valid JSON ({e})") from None
+    info = items.get("info")
+    if info is not None and not isinstance(info, dict):
+        raise items.fail("info", f"expected a table, got {type(info).__name__}")
+    return _checkpoint_model(items, cfg, rig, norm, bg, base, info)
+
+
+def _checkpoint_config(items: Any) -> PIRNetConfig:
+    """The architecture of a checkpoint (``arch`` from the file, else the config, else the grid)."""
+    from .checkpoint import CONFIG_LIMITS
+
+    def check(name: str, v: Any) -> Any:
+        key = name.split(".", 1)[1]
+        if key in CONFIG_LIMITS:
+            return items.integer(name, v, *CONFIG_LIMITS[key])
+        if key == "coord_channels":
+            if not isinstance(v, bool):
+                raise items.fail(name, f"must be true or false, got {v!r}"[:200])
+            return v
+        if key == "arch":
+            if v not in ARCHS:
+                raise items.fail(name, f"must be one of {ARCHS}, got {v!r}"[:200])
+            return v
+        return items.number(name, v, positive=True)
+
+    cfg = items.dataclass_of("config", PIRNetConfig, check)
+    arch = items.get("arch", items.table("config").get("arch", "grid"))  # files before the point set: the grid
+    if arch not in ARCHS:
+        raise items.fail("arch", f"must be one of {ARCHS}, got {arch!r}"[:200])
+    return dataclasses.replace(cfg, arch=arch)
+
+
+def _norm_value(items: Any, name: str, v: Any) -> Any:
+    key = name.split(".", 1)[1]
+    if key in ("b_scale_uT", "delta_scale_uT"):
+        return items.number(name, v, positive=True)
+    return items.vector(name, v, 3 if key.startswith("pos") else 2, positive=key.endswith("scale_mm"))
+
+
+def _checkpoint_model(
+    items: Any, cfg: PIRNetConfig, rig: Rig, norm: Normalization, bg: Any, base: Any, info: Any
+) -> PIRNet:
+    """The :class:`PIRNet` of checked items; the weights must fit the architecture."""
+    from .checkpoint import state_dict_error
+
+    weights = items.weights()
+    try:
+        return PIRNet(cfg, rig, norm, background_uT=bg, state_dict=None, info=info, base=base)._with(weights)
+    except MagrsError as e:
+        if isinstance(e, FormatError):
+            raise
+        raise items.fail("base_model" if base is not None and "base" in str(e) else "config", str(e)) from None
+    except RuntimeError as e:
+        raise items.fail("state_dict", f"does not fit the architecture ({state_dict_error(e)})") from None
 
 
 def _tangent_basis_t(u: Tensor) -> tuple[Tensor, Tensor]:
