@@ -24,6 +24,18 @@ from ..evaluate.table import evaluate, format_table
 from ..io import read_recording
 from ..pipeline import Tracker
 from ..solve.lut import LookupTable
+from .outputs import check_output, check_output_folder
+
+EVALUATE_OUTPUTS = (
+    "table1.json",
+    "fig4_positions_baseline.png",
+    "fig5_errors_baseline.png",
+    "fig6_positions_pirnet_lut.png",
+    "fig7_errors_pirnet_lut.png",
+    "fig8_dynamic.png",
+    "fig9_speed.png",
+)
+"""The files ``magrs evaluate`` writes into ``--out-dir`` (each checked before any work)."""
 
 
 def _err(msg: str) -> None:
@@ -42,6 +54,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from ..learn.pirnet import PIRNetConfig
     from ..learn.train import TrainConfig, train_pirnet
 
+    check_output(args.out, args.real, args.sim, args.model)
     rec = read_recording(args.real)
     sim = _sim_from_file(args.sim) if args.sim else None
     base = None
@@ -70,6 +83,7 @@ def cmd_build_lut(args: argparse.Namespace) -> int:
     """``magrs build-lut``: the lookup table of a PIRNet."""
     from ..learn.pirnet import load_pirnet
 
+    check_output(args.out, args.pirnet)
     model = load_pirnet(args.pirnet)
     t0 = time.perf_counter()
     lut = build_lut_for(model, step_mm=args.step_mm, n_orientations=args.orientations, progress=True)
@@ -116,6 +130,8 @@ def _load_tables(args: argparse.Namespace) -> tuple[LookupTable, Any]:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """``magrs evaluate``: Table I, the dynamic and speed experiments, the figures."""
+    inputs = (args.test, args.lut, args.pirnet, args.dynamic, args.model, args.pirnet_physics, args.lut_physics)
+    check_output_folder(args.out_dir, EVALUATE_OUTPUTS, *inputs)
     test = read_recording(args.test)
     model, phys_model = _load_networks(args)
     lut, phys_lut = _load_tables(args)
@@ -135,6 +151,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """``magrs demo``: the whole method end to end; without ``--out-dir`` into a fresh directory."""
+    if args.out_dir:
+        check_output_folder(args.out_dir, ("table1.json",))
     out = Path(args.out_dir) if args.out_dir else new_demo_dir()
     _err(f"magrs demo: writing into {out}/")
     res = run_demo(out, seconds=args.seconds, physics_share=args.physics_share, log=_err)

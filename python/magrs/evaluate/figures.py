@@ -57,9 +57,15 @@ def _pyplot() -> Any:
 
 
 def _save(fig: Any, path: Path) -> str:
+    """Write a figure atomically (a temporary file beside ``path`` renamed into place)."""
+    from ..io import atomic_output
+
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    _pyplot().close(fig)
+    try:
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, dpi=110, format=Path(path).suffix.lstrip(".") or "png")
+    finally:
+        _pyplot().close(fig)
     return str(path)
 
 

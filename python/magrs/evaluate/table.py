@@ -266,7 +266,10 @@ def evaluate(
         data = FigureData(truth, poses[BASELINE], poses[PIRNET_LUT], result["speed"], poses.get(PIRNET_DIRECT),
                           result.get("dynamic"))  # fmt: skip
         result["figures"] = write_figures(out_dir, data)
-        (out_dir / "table1.json").write_text(json.dumps(jsonable(result), indent=2))
+        from ..io import atomic_output
+
+        with atomic_output(out_dir / "table1.json") as tmp:
+            tmp.write_text(json.dumps(jsonable(result), indent=2))
     return result
 
 
