@@ -1169,6 +1169,96 @@ def write_poses(
             g.create_dataset(k, data=v)
 
 
+class PosesWriter:
+    """Append pose estimates to a poses file as they come (``magrs track --out``; docs/formats.md section 4).
+
+    The datasets are chunked and resizable along T (NaN fill), flushed by
+    :meth:`flush` (the caller's pace) and on :meth:`close`: a tracker stopped
+    by Ctrl-C, a lost port or an error still closes a valid file of every
+    pose appended. K > 1 magnets: ``pose`` (K, 6) per frame, ``covariance``
+    (K, 6, 6) and ``covariance_joint`` (6K, 6K).
+
+    Parameters
+    ----------
+    path : path
+    n_magnets : int
+        K (1: the one-magnet shapes).
+    model, frame : str
+        The file's ``model`` and ``frame`` attributes.
+    covariance, fit_ok : bool
+        Write ``/estimates/covariance`` (and, K > 1, ``covariance_joint``) / ``/estimates/fit_ok``.
+    """
+
+    def __init__(self, path: PathLike, n_magnets: int = 1, *, model: str = "dipole", frame: str = "array",
+                 covariance: bool = False, fit_ok: bool = False, chunk_frames: int = 256) -> None:  # fmt: skip
+        if frame not in ("reference", "array"):
+            raise FormatError(f"frame: expected 'reference' or 'array', got {frame!r}")
+        self.path = Path(path)
+        self.k = int(n_magnets)
+        self.count = 0
+        tail: tuple[int, ...] = (6,) if self.k == 1 else (self.k, 6)
+        try:
+            self._f: Optional[h5py.File] = h5py.File(self.path, "w")
+        except OSError as e:
+            raise MagrsError(f"{path}: cannot create the poses file ({e})") from None
+        self._f.attrs.update({"format": POSES_FORMAT, "version": VERSION, "model": model, "frame": frame})
+        g = self._f.create_group("estimates")
+        c = max(1, int(chunk_frames))
+
+        def grow(name: str, shape: tuple[int, ...], dtype: str, fill: Any) -> h5py.Dataset:
+            return g.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), chunks=(c, *shape),
+                                    dtype=dtype, fillvalue=fill)  # fmt: skip
+
+        self._items = {"pose": grow("pose", tail, "f8", np.nan)}
+        if covariance:
+            self._items["covariance"] = grow("covariance", (*tail[:-1], 6, 6), "f8", np.nan)
+            if self.k > 1:
+                self._items["covariance_joint"] = grow("covariance_joint", (6 * self.k, 6 * self.k), "f8", np.nan)
+        if fit_ok:
+            self._items["fit_ok"] = grow("fit_ok", (), "?", False)
+        self._items["converged"] = grow("converged", (), "?", False)
+        self._items["residual_uT"] = grow("residual_uT", (), "f8", np.nan)
+        self._f.flush()
+
+    def append(self, pose: Any, residual_uT: Any, converged: Any, **items: Any) -> None:
+        """Append k frames: ``pose`` (k, 6) or (k, K, 6), ``residual_uT`` and ``converged`` (k,), and each
+        item the writer was opened with (``covariance``, ``covariance_joint``, ``fit_ok``), else a FormatError."""
+        if self._f is None:
+            raise FormatError(f"{self.path}: writer is closed")
+        vals = {"pose": pose, "residual_uT": residual_uT, "converged": converged, **items}
+        if set(vals) != set(self._items):
+            raise FormatError(f"{self.path}: expected the items {sorted(self._items)}, got {sorted(vals)}")
+        n = np.asarray(residual_uT).reshape(-1).shape[0]
+        arrs = {}
+        for name, d in self._items.items():
+            a = np.asarray(vals[name], dtype=d.dtype)
+            if a.size != n * int(np.prod(d.shape[1:], dtype=np.int64)):
+                raise FormatError(f"{name}: expected {n} frames of shape {d.shape[1:]}, got shape {a.shape}")
+            arrs[name] = a.reshape(n, *d.shape[1:])
+        n0 = self.count
+        for name, d in self._items.items():  # residual_uT last: a torn write leaves it the shortest
+            d.resize(n0 + n, axis=0)
+            d[n0:] = arrs[name]
+        self.count = n0 + n
+
+    def flush(self) -> None:
+        if self._f is not None:
+            self._f.flush()
+
+    def close(self) -> None:
+        """Flush and close the file."""
+        if self._f is not None:
+            self._f.flush()
+            self._f.close()
+            self._f = None
+
+    def __enter__(self) -> PosesWriter:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
 def read_poses(path: PathLike) -> PoseEstimates:
     """Read and validate pose estimates (docs/formats.md section 4); every problem a FormatError naming the item."""
     return _read_file(path, _read_poses)

@@ -87,6 +87,9 @@ class StepResult:
     outside : bool
         The solved centre lies outside the rig's workspace box (with
         ``bounded=True`` the pose was then kept on the box).
+    covariance_joint : ndarray, shape (6K, 6K), optional
+        K > 1 magnets: the joint Cramér–Rao bound (``pose`` is then (K, 6),
+        ``covariance`` (K, 6, 6)); None for one magnet.
     """
 
     pose: np.ndarray
@@ -96,6 +99,7 @@ class StepResult:
     fit_ok: bool = False
     present: bool = False
     outside: bool = False
+    covariance_joint: Optional[np.ndarray] = None
 
 
 def _no_step() -> StepResult:
@@ -210,7 +214,12 @@ class Tracker:
         self._given_model = self.model  # what batch re-fits start from
         self._refitted = False
         if self.n_magnets > 1:
+            from .solve.multi import MultiStep
+
             self._lean = None
+            self._multi = MultiStep(rig, self.n_magnets, source, fit_strength=self.fit_strength,
+                                    fit_background=self.fit_background)  # fmt: skip
+            self._box = rig.workspace.as_array()
             self._init = None if init is None else multi_poses_array("init", init, self.n_magnets)[0]
             self.reset()
             return
@@ -696,24 +705,24 @@ class Tracker:
         )  # fmt: skip
 
     def _multi_step(self, b: np.ndarray) -> StepResult:
-        """:meth:`step` of K magnets: warm-started from the previous frame (identities kept)."""
-        from .solve.multi import localize_multi
-
+        """:meth:`step` of K magnets: warm-started from the previous frame (identities kept;
+        a lost magnet re-placed by a multi-start of its own, else a cold solve matched to the
+        previous frame), through the lean :class:`~magrs.solve.multi.MultiStep`."""
         k = self.n_magnets
         if np.count_nonzero(np.abs(b) < self._range_uT) < 5 * k + self.min_components - 5:
             self._prev = None
-            return StepResult(np.full((k, 6), np.nan), math.nan, np.full((k, 6, 6), np.nan), False)
+            return StepResult(np.full((k, 6), np.nan), math.nan, np.full((k, 6, 6), np.nan), False,
+                              covariance_joint=np.full((6 * k, 6 * k), np.nan))  # fmt: skip
         floor = 10.0 * self.rig.sensor.noise_uT
         restart = max(floor, 3.0 * self._prev_rms) if math.isfinite(self._prev_rms) else None
-        res = localize_multi(b, self.rig, k, init=self._prev, model=self.source, fit_strength=self.fit_strength,
-                             fit_background=self.fit_background, restart_rms_uT=restart, threads=1)  # fmt: skip
-        pose = res.pose[0]
-        ok = bool(np.all(np.isfinite(pose)))
+        res = self._multi.solve(b, self._prev, restart)
+        pose, rms = res["pose"], float(res["residual_uT"])
+        ok = math.isfinite(sum(pose.ravel().tolist()))
         self._prev = pose.copy() if ok else None
-        self._prev_rms = float(res.residual_uT[0]) if ok else math.nan
-        outside = bool(ok and not np.all(in_box(pose[:, :3], self.rig.workspace.as_array())))
-        return StepResult(pose, float(res.residual_uT[0]), res.covariance[0], bool(res.converged[0]),
-                          bool(res.fit_ok[0]), ok, outside)  # fmt: skip
+        self._prev_rms = rms if ok else math.nan
+        outside = bool(ok and not np.all(in_box(pose[:, :3], self._box)))
+        return StepResult(pose, rms, res["covariance"], bool(res["converged"]), bool(res["fit_ok"]), ok, outside,
+                          res["covariance_joint"])  # fmt: skip
 
 
 def _empty(n: int) -> Localization:

@@ -235,8 +235,8 @@ def test_cli_magnets_k(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def
     assert np.nanmax(matched_errors(est.pose, truth)[0]) < 2.0 and est.fit_ok is not None and est.fit_ok.mean() > 0.9
     assert main(["localize", str(rec), "--magnets", "auto", "--out", str(out)]) == 0
     assert "2 magnets (estimated from the data)" in capsys.readouterr().out
-    assert main(["track", "/dev/null", "--magnets", "2"]) == 2
-    assert "--magnets" in capsys.readouterr().err
+    assert main(["track", "/dev/null", "--magnets", "2", "--lut", "table.npz"]) == 2  # refused before the port
+    assert "--lut: K > 1 magnets (n_magnets=2) take a source model only" in capsys.readouterr().err
 
 
 def test_diagnose_and_pirnet_refuse_k_magnets_by_name() -> None:

@@ -1,8 +1,8 @@
 """The hardware-in-the-loop commands of the ``magrs`` CLI.
 
-magrs emulate [PORT] [--trajectory circle|random-walk|static] [--rate HZ] ...
+magrs emulate [PORT] [--trajectory circle|random-walk|static] [--rate HZ] [--magnets K] ...
 magrs record PORT --out REC.h5 [--frames N | --seconds S] [--rig RIG.toml] [--reconnect]
-magrs track PORT [--model M|model.json] [--pirnet P] [--lut L] [--out POSES.h5|.csv] [--json] [--view]
+magrs track PORT [--model M|model.json] [--pirnet P] [--lut L] [--magnets K] [--out POSES.h5|.csv] [--json] [--view]
 
 :func:`add_serial_commands` adds them to the parser of :mod:`magrs.cli.main`; ``track`` builds its
 pipeline with :func:`magrs.cli.pipeline_flags.build_tracker`, so ``--model/--pirnet/--lut`` act as in ``localize``.
@@ -62,20 +62,9 @@ def _print_counters(res: Any, stats_json: Any) -> None:
         print(f"  wrote {stats_json}")
 
 
-def _one_magnet_live(args: argparse.Namespace, command: str) -> None:
-    """The live path (emulator, serial tracker) streams one pose per frame: K > 1 is refused, named."""
-    k = getattr(args, "magnets", 1)
-    if k != 1:
-        raise MagrsError(
-            f"--magnets: {command} streams one magnet so far (K = {k} asked); record the frames and run "
-            "magrs localize --magnets K on the recording (docs/multi.md)"
-        )
-
-
 def cmd_emulate(args: argparse.Namespace) -> int:
     from ..hardware.emulator import Emulator, Faults, run_emulator
 
-    _one_magnet_live(args, "emulate")
     rig = _rig(args)
     fault_seed = args.fault_seed if args.fault_seed is not None else (None if args.seed is None else args.seed + 1)
     faults = Faults(
@@ -100,6 +89,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
         t_start_us=args.t_start_us,
         clock_ppm=args.clock_ppm,
         period_s=args.period,
+        magnets=args.magnets,
     )
     return run_emulator(
         emu,
@@ -159,7 +149,6 @@ def cmd_track(args: argparse.Namespace) -> int:
     from .pipeline_flags import build_tracker
 
     _check_outputs(args, args.out, args.rig, args.model, args.lut, args.pirnet)
-    _one_magnet_live(args, "track")
     rig = _rig(args)
     tracker = build_tracker(rig, args)  # --model/--pirnet/--lut exactly as magrs localize reads them
     res = track(
@@ -180,7 +169,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     )
     info = sys.stderr if args.json else sys.stdout
     lat = latency_stats(res.latency_us)
-    msg = f"magrs track: {res.frames} frames tracked ({res.reason}; {tracker.label}, {tracker.frame} frame)"
+    mags = f", {tracker.n_magnets} magnets" if tracker.n_magnets > 1 else ""
+    msg = f"magrs track: {res.frames} frames tracked ({res.reason}; {tracker.label}{mags}, {tracker.frame} frame)"
     if lat.get("n"):
         msg += f"; latency us mean {lat['mean']:.0f} p50 {lat['p50']:.0f} p99 {lat['p99']:.0f} max {lat['max']:.0f}"
     print(msg, file=info)
@@ -235,7 +225,8 @@ def add_serial_commands(sub: Any) -> None:
     em.add_argument("--clock-ppm", type=float, default=0.0, help="MCU clock rate error, ppm")
     em.add_argument("--no-wait", action="store_true", help="pseudo-terminal: stream before a reader opens it")
     em.add_argument("--linger", type=float, default=2.0, help="pseudo-terminal: keep it open this long at the end")
-    em.add_argument("--magnets", type=int, default=1, metavar="K", help="K magnets (only 1 so far; docs/multi.md)")
+    em.add_argument("--magnets", type=int, metavar="K",
+                    help="K magnets on separate paths (default: the rig's count; docs/multi.md)")  # fmt: skip
     em.set_defaults(func=cmd_emulate)
 
     rc = sub.add_parser("record", help="record frames from a serial port into a recording (HDF5)")
@@ -260,7 +251,8 @@ def add_serial_commands(sub: Any) -> None:
     tr.add_argument("--json", action="store_true", help="one JSON object per frame on stdout")
     tr.add_argument("--view", action="store_true", help="live 3D view (matplotlib)")
     tr.add_argument("--no-display", action="store_true", help="no live status line on the terminal")
-    tr.add_argument("--magnets", type=int, default=1, metavar="K", help="K magnets (only 1 live so far; docs/multi.md)")
+    tr.add_argument("--magnets", type=int, default=1, metavar="K",
+                    help="K magnets at once (default 1; a source model only; docs/multi.md)")  # fmt: skip
     tr.set_defaults(func=cmd_track)
 
 

@@ -19,6 +19,7 @@ stream must show (:meth:`EmulatorReport.expected_counters`).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -35,8 +36,9 @@ from typing import IO, Any, Callable, Optional, Union
 
 import numpy as np
 
+from .._validate import int_option
 from ..errors import MagrsError
-from ..physics.simulation import simulate
+from ..physics.simulation import rig_magnets, simulate
 from ..rig import Rig
 from .protocol import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED, cobs_encode, packet_payload
 
@@ -47,6 +49,8 @@ CIRCLE_RADIUS_MM = 82.5
 """Radius of the ``circle`` trajectory (the seed paper's), mm."""
 CIRCLE_Z_MM = 100.0
 """Height of the ``circle`` trajectory, mm."""
+STATIC_SPACING_MM = 60.0
+"""Spacing of K > 1 magnets along x on the ``static`` trajectory, mm."""
 
 
 def _packet_scale(rig: Rig) -> tuple[float, np.ndarray]:
@@ -130,8 +134,8 @@ class EmittedFrame:
         Wire values (u32).
     counts : ndarray of int16, shape (N, 3)
     status : ndarray of uint8, shape (N,)
-    pose : ndarray, shape (6,)
-        True magnet pose (mm, unit axis).
+    pose : ndarray, shape (6,), or (K, 6) for K > 1 magnets
+        True magnet pose(s) (mm, unit axis), in the order of the emulator's magnets.
     """
 
     index: int
@@ -239,6 +243,15 @@ class Emulator:
         MCU clock rate error: ``t_us`` runs ``1 + clock_ppm·1e-6`` times host time.
     period_s : float
         Period of the ``circle`` trajectory, s.
+    magnets : int, optional
+        K magnets at once (docs/multi.md): ``rig.magnets`` when the rig lists
+        K, else K copies of ``rig.magnet`` (default: the rig's count). The
+        frames are the K fields summed; :attr:`EmittedFrame.pose` is then
+        (K, 6). Paths (:func:`trajectory_poses`): ``circle``, magnet j a
+        phase ``2 pi j / K`` ahead at its own height (the workspace's z range
+        cut in K slices; as ``magrs simulate trajectory --magnets K``);
+        ``static``, the magnets 60 mm apart along x at z = 100 mm;
+        ``random-walk``, one walk per magnet from those places.
     """
 
     def __init__(
@@ -257,6 +270,7 @@ class Emulator:
         t_start_us: int = 0,
         clock_ppm: float = 0.0,
         period_s: float = 4.0,
+        magnets: Optional[int] = None,
     ) -> None:
         if trajectory not in TRAJECTORIES:
             raise MagrsError(f"trajectory: expected one of {', '.join(TRAJECTORIES)}, got {trajectory!r}")
@@ -273,6 +287,12 @@ class Emulator:
         if not (math.isfinite(clock_ppm) and abs(clock_ppm) <= 1e5):
             raise MagrsError(f"clock_ppm: must be finite, within +-100000 ppm, got {clock_ppm!r}")
         self.rig = rig
+        self.n_magnets = len(rig.magnets) if magnets is None else int_option("magnets", magnets, lo=1, hi=8)
+        self._sim_rig = rig
+        if self.n_magnets > 1:
+            self._sim_rig = dataclasses.replace(rig, magnets=rig_magnets(rig, self.n_magnets))
+        elif len(rig.magnets) > 1:
+            raise MagrsError(f"magnets: the rig lists {len(rig.magnets)} magnets, 1 asked (give --magnets K)")
         self.trajectory = trajectory
         self.rate_hz = float(rate_hz)
         self.protocol = protocol
@@ -291,43 +311,47 @@ class Emulator:
         self._rng = np.random.default_rng(seed)
         self._frng = np.random.default_rng(self.faults.seed)
         self.report = EmulatorReport(protocol=protocol)
-        # trajectory state
-        self._walk_pos = np.array([0.0, 0.0, 100.0])
-        self._walk_vel = np.zeros(3)
-        self._walk_axis = np.array([0.0, 0.0, 1.0])
+        # trajectory state: one random walk per magnet
+        k = self.n_magnets
+        self._walk_pos = trajectory_poses(self._sim_rig, "static", np.zeros(1), k)[0].reshape(k, 6)[:, :3].copy()
+        self._walk_vel = np.zeros((k, 3))
+        self._walk_axis = np.tile([0.0, 0.0, 1.0], (k, 1))
         self._seq_extra = 0
         # the simulation needs the magnet's body for exact models later: pass the model name through
-        simulate(rig, np.array([[0.0, 0.0, 100.0, 0.0, 0.0, 1.0]]), model=model)
+        self._simulate(self._poses(0, 1, advance=False), noise=False)
 
     # ------------------------------------------------------------ readings
-    def _poses(self, k0: int, n: int) -> np.ndarray:
-        t = (k0 + np.arange(n)) / self.rate_hz
-        if self.trajectory == "circle":
-            w = 2 * np.pi * t / self.period_s
-            pos = np.column_stack([CIRCLE_RADIUS_MM * np.cos(w), CIRCLE_RADIUS_MM * np.sin(w), np.full(n, CIRCLE_Z_MM)])
-            return np.hstack([pos, np.tile([0.0, 0.0, 1.0], (n, 1))])
-        if self.trajectory == "static":
-            return np.tile([0.0, 0.0, 100.0, 0.0, 0.0, 1.0], (n, 1))
+    def _simulate(self, poses: np.ndarray, noise: Any) -> np.ndarray:
+        """Readings (T, N, 3) uT of poses (T, 6) or (T, K, 6) (the K fields summed)."""
+        return simulate(self._sim_rig, poses, model=self.model, noise=noise, rng=self._rng)
+
+    def _poses(self, k0: int, n: int, advance: bool = True) -> np.ndarray:
+        """True poses of frames ``k0 .. k0 + n - 1``: (n, 6), or (n, K, 6) for K > 1 magnets."""
+        if self.trajectory != "random-walk":
+            return trajectory_poses(self._sim_rig, self.trajectory, (k0 + np.arange(n)) / self.rate_hz,
+                                    self.n_magnets, period_s=self.period_s)  # fmt: skip
+        k = self.n_magnets
+        if not advance:
+            out0 = np.concatenate([self._walk_pos, self._walk_axis], axis=1)
+            return out0[None] if k > 1 else out0
         # random walk: an Ornstein-Uhlenbeck velocity (~60 mm/s), reflected at the workspace walls
         assert self.rig.workspace is not None  # always set by Rig
         lo, hi = self.rig.workspace.as_array()
         dt = 1.0 / self.rate_hz
-        out = np.empty((n, 6))
+        out = np.empty((n, k, 6))
         for i in range(n):
-            self._walk_vel += -2.0 * self._walk_vel * dt + 60.0 * 2.0 * math.sqrt(dt) * self._rng.normal(size=3)
+            self._walk_vel += -2.0 * self._walk_vel * dt + 60.0 * 2.0 * math.sqrt(dt) * self._rng.normal(size=(k, 3))
             p = self._walk_pos + self._walk_vel * dt
-            for a in range(3):
-                if p[a] < lo[a] or p[a] > hi[a]:
-                    self._walk_vel[a] = -self._walk_vel[a]
-                    p[a] = min(max(p[a], lo[a]), hi[a])
+            wall = (p < lo) | (p > hi)
+            self._walk_vel[wall] = -self._walk_vel[wall]
+            p = np.clip(p, lo, hi)
             self._walk_pos = p
-            ax = self._walk_axis + 0.5 * math.sqrt(dt) * self._rng.normal(size=3)
-            if ax[2] < 0.2:  # keep the north pole roughly up, like a hand-held magnet
-                ax[2] = 0.2
-            self._walk_axis = ax / np.linalg.norm(ax)
-            out[i, :3] = p
-            out[i, 3:] = self._walk_axis
-        return out
+            ax = self._walk_axis + 0.5 * math.sqrt(dt) * self._rng.normal(size=(k, 3))
+            ax[:, 2] = np.maximum(ax[:, 2], 0.2)  # keep the north pole roughly up, like a hand-held magnet
+            self._walk_axis = ax / np.linalg.norm(ax, axis=1, keepdims=True)
+            out[i, :, :3] = p
+            out[i, :, 3:] = self._walk_axis
+        return out if k > 1 else out[:, 0]
 
     def frames(self) -> Iterator[EmittedFrame]:
         """The endless stream of frames (without faults, except seq jumps)."""
@@ -337,7 +361,7 @@ class Emulator:
         rc = self.range_counts
         while True:
             poses = self._poses(k, chunk)
-            b = simulate(self.rig, poses, model=self.model, noise=self.noise_uT, rng=self._rng)
+            b = self._simulate(poses, self.noise_uT)
             counts = np.rint(b / self.lsb_uT)
             over = np.abs(counts) >= rc  # rc (N, 3): each sensor axis saturates at its own range
             counts = np.clip(counts, -rc, rc).astype(np.int16)
@@ -643,6 +667,39 @@ class PtyPort:
             os.close(self.master)
 
 
+def trajectory_poses(rig: Rig, trajectory: str, t_s: np.ndarray, k: int = 1, *, period_s: float = 4.0) -> np.ndarray:
+    """True poses of the ``circle`` and ``static`` paths of :class:`Emulator` at times ``t_s`` (T,) s.
+
+    One magnet: (T, 6), the circle of radius 82.5 mm at z = 100 mm (axis up,
+    one turn per ``period_s``), or the array's centre at z = 100 mm. K > 1
+    magnets: (T, K, 6); on the circle, magnet j is a phase ``2 pi j / K``
+    ahead, at height ``z_lo + (z_hi - z_lo) (j + 0.5) / K`` of the rig's
+    workspace (as ``magrs simulate trajectory --magnets K``); static, the
+    magnets 60 mm apart along x, centred, at z = 100 mm. Axes up.
+
+    A stream without seq jumps has frame ``seq - seq_start`` at ``t = index / rate_hz``,
+    so a reader can recompute the truth of every frame it heard.
+    """
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    n = t.shape[0]
+    out = np.zeros((n, k, 6))
+    out[:, :, 5] = 1.0
+    if trajectory == "circle":
+        assert rig.workspace is not None  # always set by Rig
+        lo, hi = rig.workspace.as_array()
+        for j in range(k):
+            w = 2 * np.pi * t / period_s + 2 * np.pi * j / k
+            out[:, j, 0] = CIRCLE_RADIUS_MM * np.cos(w)
+            out[:, j, 1] = CIRCLE_RADIUS_MM * np.sin(w)
+            out[:, j, 2] = CIRCLE_Z_MM if k == 1 else lo[2] + (hi[2] - lo[2]) * (j + 0.5) / k
+    elif trajectory == "static":
+        out[:, :, 0] = (np.arange(k) - (k - 1) / 2.0) * STATIC_SPACING_MM
+        out[:, :, 2] = CIRCLE_Z_MM
+    else:
+        raise MagrsError(f"trajectory: {trajectory!r} is not a function of time (random-walk is stateful)")
+    return out if k > 1 else out[:, 0]
+
+
 def wire_bytes_per_frame(rig: Rig, protocol: str) -> int:
     """Typical bytes per frame on the wire (binary: exact; text: an estimate)."""
     n = rig.n_sensors
@@ -794,5 +851,6 @@ __all__ = [
     "Faults",
     "PtyPort",
     "run_emulator",
+    "trajectory_poses",
     "wire_bytes_per_frame",
 ]

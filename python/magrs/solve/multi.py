@@ -341,3 +341,55 @@ def identity_swaps(estimate: Any, truth: Any) -> int:
             swaps += 1
             last = perm
     return swaps
+
+
+class MultiStep:
+    """The lean per-frame solve of K magnets (:meth:`magrs.Tracker.step`, ``magrs track --magnets K``).
+
+    The per-rig work of :func:`localize_multi` (the magnets' description,
+    noise, range, rotations, workspace, multi-start options, the chi-square
+    thresholds) is done once here; :meth:`solve` calls the core on one frame.
+    A rig changed afterwards is not seen.
+
+    Parameters
+    ----------
+    rig : Rig
+    k : int
+        K magnets (``rig.magnets`` when it lists K, else K copies of ``rig.magnet``).
+    model : str
+        Source model of every magnet.
+    fit_strength, fit_background : bool
+    """
+
+    def __init__(self, rig: Rig, k: int, model: str = "dipole", *, fit_strength: bool = False,
+                 fit_background: bool = False) -> None:  # fmt: skip
+        self.k = int_option("n_magnets", k, lo=1, hi=MAX_MAGNETS)
+        self.n_sensors = rig.n_sensors
+        self.sigma_uT, sigma_arg, range_arg = noise_and_range(rig, None, True)
+        grid, n_starts = batch_options((5, 5, 3), 3, 100, 1)
+        self._positions = rig.sensor_positions
+        self._kw: dict[str, Any] = dict(
+            **magnet_kwargs(rig_magnets(rig, self.k), model), track=False, fit_strength=bool(fit_strength),
+            fit_background=bool(fit_background), sigma_uT=sigma_arg, range_uT=range_arg, rotations=rig.rotations,
+            workspace=rig.workspace.as_array() if rig.workspace is not None else None, grid=grid,
+            n_starts=n_starts, n_seeds=3, max_iterations=100, threads=1,
+        )  # fmt: skip
+        self.unknowns = 5 * self.k + self.k * bool(fit_strength) + 3 * bool(fit_background)
+
+    def solve(
+        self, frame_uT: np.ndarray, prev: Optional[np.ndarray], restart_rms_uT: Optional[float]
+    ) -> dict[str, Any]:
+        """One frame (N, 3) uT (NaN: no reading), warm-started from ``prev`` (K, 6) (None: cold).
+
+        Returns the core's arrays of this frame (``pose`` (K, 6), ``covariance``
+        (K, 6, 6), ``covariance_joint`` (6K, 6K), ``strength`` (K,), scalars
+        ``residual_uT``, ``converged``, ``chi2``, ``n_used``) and ``fit_ok``.
+        """
+        b = np.ascontiguousarray(frame_uT, dtype=np.float64).reshape(1, self.n_sensors, 3)
+        init = None if prev is None else np.ascontiguousarray(prev, dtype=np.float64).reshape(1, self.k, 6)
+        rr = 10.0 * self.sigma_uT if restart_rms_uT is None else float(restart_rms_uT)
+        out = _core.localize_multi(self._positions, b, init=init, restart_rms_uT=rr, **self._kw)
+        res = {name: v[0] for name, v in out.items()}
+        chi2, dof = float(res["chi2"]), int(res["n_used"]) - self.unknowns
+        res["fit_ok"] = math.isfinite(chi2) and (dof <= 0 or chi2 <= _FIT_THRESHOLD.one(dof))
+        return res
