@@ -69,3 +69,54 @@ def test_grid_constructor():
     r = magrs.Rig.grid(3, 4, 25.0)
     assert r.n_sensors == 12 and r.grid_shape == (3, 4)
     np.testing.assert_allclose(r.sensor_positions[0], [-37.5, -25.0, 0])
+
+
+MAGNET_CASES = [
+    ({"moment_Am2": float("nan")}, "magnet.moment_Am2: must be a finite moment > 0"),
+    ({"moment_Am2": 0.0}, "magnet.moment_Am2: must be a finite moment > 0"),
+    ({"moment_Am2": -0.5}, "magnet.moment_Am2: must be a finite moment > 0"),
+    ({"moment_Am2": "1.2"}, "magnet.moment_Am2: must be a number"),
+    ({"outer_radius_mm": "10"}, "magnet.outer_radius_mm: must be a number"),
+    ({"length_mm": True}, "magnet.length_mm: must be a number"),
+    ({"length_mm": float("inf")}, "magnet.length_mm: must be finite"),
+    ({"remanence_T": float("nan")}, "magnet.remanence_T: must be finite"),
+    ({"remanence_T": -1.0}, "magnet.remanence_T: must be finite and > 0"),
+    ({"shape": "cylinder", "inner_radius_mm": -2.0}, "magnet.inner_radius_mm: a size must be >= 0 mm"),
+    ({"shape": "sphere", "outer_radius_mm": -3.0}, "magnet.outer_radius_mm: a size must be >= 0 mm"),
+    ({"inner_radius_mm": 12.0}, "magnet.inner_radius_mm: a ring needs 0 < inner_radius_mm < outer_radius_mm"),
+    ({"shape": "cone"}, "magnet.shape: must be one of"),
+    ({"shape": 3}, "magnet.shape: must be one of"),
+    ({"shape": "dipole"}, "magnet.moment_Am2: a dipole magnet needs a finite moment > 0"),
+]
+
+
+@pytest.mark.parametrize(("kw", "match"), MAGNET_CASES, ids=[str(c[0]) for c in MAGNET_CASES])
+def test_a_magnet_checks_its_values_on_construction(kw, match):
+    with pytest.raises(magrs.MagrsError) as e:
+        magrs.Magnet(**kw)
+    assert match in str(e.value)
+
+
+def test_a_magnet_stores_numbers_as_float():
+    m = magrs.Magnet(outer_radius_mm=np.float32(12.0), length_mm=np.int64(8), moment_Am2=1)
+    assert all(type(getattr(m, k)) is float for k in ("outer_radius_mm", "length_mm", "moment_Am2"))
+    assert m == magrs.Magnet(outer_radius_mm=12.0, length_mm=8.0, moment_Am2=1.0)
+
+
+def test_rig_save_is_atomic(tmp_path, rig):
+    path = tmp_path / "rig.toml"
+    rig.save(path)
+    before = path.read_bytes()
+    bad = magrs.Rig.default()
+    bad.sensor_positions = "not an array"  # to_dict fails: nothing written
+    with pytest.raises(AttributeError):
+        bad.save(path)
+    odd = magrs.Rig.default()
+    odd.name = "lone surrogate \udc80"  # the TOML text is made; writing it fails after the file is opened
+    with pytest.raises(UnicodeEncodeError):
+        odd.save(path)
+    assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["rig.toml"]
+    with pytest.raises(magrs.MagrsError, match="is a folder"):
+        rig.save(tmp_path)
+    with pytest.raises(magrs.MagrsError, match="cannot write there"):
+        rig.save(tmp_path / "missing" / "rig.toml")

@@ -18,7 +18,10 @@ into the sensor axes (``b_sensor = R_i^T b_array``).
 from __future__ import annotations
 
 import math
+import numbers
+import os
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Union
@@ -38,6 +41,7 @@ MU0 = 4e-7 * math.pi
 """Vacuum permeability, T·m/A."""
 
 MAGNET_SHAPES = ("dipole", "sphere", "cylinder", "ring")
+_MAGNET_NUMBERS = ("inner_radius_mm", "outer_radius_mm", "length_mm", "remanence_T", "moment_Am2")
 
 
 @dataclass
@@ -93,13 +97,30 @@ class Magnet:
     remanence_T: float = 1.35
     moment_Am2: Optional[float] = None
 
-    def validate(self) -> None:
-        if self.shape not in MAGNET_SHAPES:
-            raise MagrsError(f"magnet.shape: must be one of {MAGNET_SHAPES}, got {self.shape!r}")
-        for key in ("inner_radius_mm", "outer_radius_mm", "length_mm", "remanence_T", "moment_Am2"):
+    def __post_init__(self) -> None:
+        """Checked on construction (a :class:`MagrsError` naming the field); numbers stored as float."""
+        self.validate()
+        for key in _MAGNET_NUMBERS:
             v = getattr(self, key)
-            if not (v is None and key == "moment_Am2") and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            if v is not None:
+                setattr(self, key, float(v))
+
+    def validate(self) -> None:
+        """A :class:`MagrsError` naming the first bad field: the shape, a value that is not
+        a finite number (strings, bools, NaN), a negative size, a moment or remanence <= 0,
+        a ring without ``0 < inner_radius_mm < outer_radius_mm``."""
+        if not isinstance(self.shape, str) or self.shape not in MAGNET_SHAPES:
+            raise MagrsError(f"magnet.shape: must be one of {MAGNET_SHAPES}, got {self.shape!r}")
+        for key in _MAGNET_NUMBERS:
+            v = getattr(self, key)
+            if v is None and key == "moment_Am2":
+                continue
+            if isinstance(v, bool) or not isinstance(v, numbers.Real):
                 raise MagrsError(f"magnet.{key}: must be a number, got {v!r}")
+            if not math.isfinite(v) and key != "moment_Am2":  # the moment: its own message below
+                raise MagrsError(f"magnet.{key}: must be finite, got {v!r}")
+            if key.endswith("_mm") and v < 0:
+                raise MagrsError(f"magnet.{key}: a size must be >= 0 mm, got {v!r}")
         if self.moment_Am2 is not None and not (math.isfinite(self.moment_Am2) and self.moment_Am2 > 0):
             raise MagrsError(f"magnet.moment_Am2: must be a finite moment > 0 (A m^2), got {self.moment_Am2!r}")
         if self.shape == "dipole":
@@ -524,8 +545,23 @@ class Rig:
             raise MagrsError(f"rig: malformed value ({e})") from None
 
     def save(self, path: Union[str, Path]) -> None:
-        """Write the rig as TOML."""
-        Path(path).write_text(tomli_w.dumps(self.to_dict()))
+        """Write the rig as TOML, atomically (a temporary file beside ``path``, renamed
+        into place: an interrupted save leaves the old file)."""
+        text = tomli_w.dumps(self.to_dict())
+        out = Path(path)
+        if out.is_dir():
+            raise MagrsError(f"{path}: is a folder")
+        try:
+            fd, tmp = tempfile.mkstemp(dir=str(out.parent) or ".", prefix=f".{out.name}.", suffix=".tmp")
+        except OSError as e:
+            raise MagrsError(f"{path}: cannot write there ({e.strerror or e})") from None
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(text)
+            os.replace(tmp, out)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
 
     @classmethod
     def load(cls, path: Union[str, Path]) -> Rig:
@@ -593,7 +629,10 @@ def _magnets_from(tables: Any, with_magnet: bool) -> Optional[list[Magnet]]:
         if not isinstance(t, dict):
             raise MagrsError(f"rig: magnets[{k}] must be a table, got {type(t).__name__}")
         _check_keys(t, f"magnets[{k}]", _TABLE_KEYS["magnet"])
-        out.append(Magnet.from_dict(t))
+        try:
+            out.append(Magnet.from_dict(t))
+        except MagrsError as e:
+            raise MagrsError(f"rig: magnets[{k}]: {e}") from None
     return out
 
 

@@ -72,5 +72,9 @@ def test_rig_magnets_toml_and_replace(tmp_path) -> None:  # type: ignore[no-unty
     d["magnet"] = {"shape": "ring"}
     with pytest.raises(magrs.MagrsError, match="not both"):
         magrs.Rig.from_dict(d)
+    with pytest.raises(magrs.MagrsError, match=r"magnet\.shape"):
+        magrs.Magnet(shape="cone")  # a magnet is checked on construction
+    bad = magrs.Magnet()
+    bad.shape = "cone"  # and again in a rig
     with pytest.raises(magrs.MagrsError, match=r"magnets\[1\]"):
-        magrs.Rig(rig.sensor_positions, magnets=[magrs.Magnet(), magrs.Magnet(shape="cone")])
+        magrs.Rig(rig.sensor_positions, magnets=[magrs.Magnet(), bad])
