@@ -414,3 +414,40 @@ def test_a_simulated_set_written_in_chunks_is_atomic(tmp_path, rig):
         write_simulated_set(path, rig, poses, b, chunk=10)
     assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["sim.h5"]
     assert magrs.read_recording(path).n_frames == 30
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_poses_writer_appends_what_read_poses_reads(tmp_path, k):
+    """io.PosesWriter (``magrs track --out``): batches appended, one file of every row, K = 1 or K magnets."""
+    from magrs.io import PosesWriter
+
+    rng = np.random.default_rng(k)
+    t = 9
+    tail = (6,) if k == 1 else (k, 6)
+    pose = rng.normal(size=(t, *tail))
+    pose[3] = np.nan
+    cov = rng.normal(size=(t, *tail[:-1], 6, 6))
+    joint = rng.normal(size=(t, 6 * k, 6 * k))
+    path = tmp_path / "live.h5"
+    extra = {"covariance_joint": joint} if k > 1 else {}
+    with PosesWriter(path, k, model="dipole (live)", covariance=True, fit_ok=True) as w:
+        for lo, hi in ((0, 4), (4, 5), (5, 9)):
+            w.append(pose[lo:hi], np.arange(lo, hi, dtype=float), np.ones(hi - lo, bool), covariance=cov[lo:hi],
+                     fit_ok=np.arange(lo, hi) % 2 == 0, **{n: v[lo:hi] for n, v in extra.items()})  # fmt: skip
+        with pytest.raises(magrs.FormatError, match=r"expected the items"):
+            w.append(pose[:1], [0.0], [True])  # covariance and fit_ok missing
+        with pytest.raises(magrs.FormatError, match=r"^pose: expected 1 frames"):
+            w.append(pose[:2], [0.0], [True], covariance=cov[:1], fit_ok=[True], **{n: v[:1] for n, v in extra.items()})
+    back = magrs.read_poses(path)
+    np.testing.assert_array_equal(back.pose, pose)
+    np.testing.assert_array_equal(back.covariance, cov)
+    np.testing.assert_array_equal(back.residual_uT, np.arange(t, dtype=float))
+    assert back.fit_ok.tolist() == (np.arange(t) % 2 == 0).tolist() and back.converged.all()
+    assert back.n_magnets == k and back.model == "dipole (live)"
+    if k > 1:
+        np.testing.assert_array_equal(back.covariance_joint, joint)
+    else:
+        assert back.covariance_joint is None
+    with PosesWriter(tmp_path / "empty.h5", k) as w:
+        pass
+    assert magrs.read_poses(tmp_path / "empty.h5").pose.shape == (0, *tail)

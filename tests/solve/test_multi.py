@@ -222,6 +222,29 @@ def test_tracker_takes_n_magnets() -> None:
         magrs.Tracker(RIG, n_magnets=2, lut="table.npz")
 
 
+def test_lean_step_is_the_general_solve_frame_by_frame() -> None:
+    """Tracker(n_magnets=2).step (solve.multi.MultiStep: the per-rig work done once) gives what
+    localize_multi gives on each frame from the same start, bit for bit, lost-magnet fallback included."""
+    from magrs.solve.multi import MultiStep, localize_multi
+
+    truth = _crossing(40)
+    b = magrs.simulate(RIG, truth, noise=True, seed=8)
+    b[20, :, :] += 40.0  # a disturbed frame: the restart threshold and fallbacks act
+    tr = magrs.Tracker(RIG, n_magnets=2, init=truth[0])
+    prev, rms = truth[0], float("nan")
+    for i in range(40):
+        s = tr.step(b[i])
+        restart = max(3.0, 3.0 * rms) if rms == rms else None
+        ref = localize_multi(b[i], RIG, 2, init=prev, restart_rms_uT=restart, threads=1)
+        assert np.array_equal(s.pose, ref.pose[0], equal_nan=True)
+        assert np.array_equal(s.covariance_joint, ref.covariance_joint[0], equal_nan=True)
+        assert s.fit_ok == bool(ref.fit_ok[0]) and s.residual_uT == ref.residual_uT[0]
+        prev, rms = (ref.pose[0], float(ref.residual_uT[0])) if np.isfinite(ref.pose[0]).all() else (None, float("nan"))
+    assert not tr.step(b[20]).fit_ok and tr.step(b[21]).fit_ok
+    cold = MultiStep(RIG, 2).solve(b[0], None, None)  # no start: the cold solve, labels arbitrary
+    assert best_permutation(cold["pose"], truth[0])[1].max() < 1.0 and cold["fit_ok"]
+
+
 def test_cli_magnets_k(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
     from magrs.cli.main import main
 
