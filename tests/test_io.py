@@ -451,3 +451,37 @@ def test_poses_writer_appends_what_read_poses_reads(tmp_path, k):
     with PosesWriter(tmp_path / "empty.h5", k) as w:
         pass
     assert magrs.read_poses(tmp_path / "empty.h5").pose.shape == (0, *tail)
+
+
+def test_k_magnet_reference_orientations_round_trip_and_are_checked(tmp_path):
+    """FORMAT 1a: /frames/orientation (T, K, 4) beside (T, K, 6) poses; each quaternion turns e_z onto
+    its own magnet's axis (checked against rotations written out here, not magrs' quaternion code)."""
+
+    def about_x(deg):  # unit quaternion (w, x, y, z) of a turn about x, and the e_z it yields
+        h = np.radians(deg) / 2
+        return np.array([np.cos(h), np.sin(h), 0.0, 0.0]), np.array([0.0, -np.sin(2 * h), np.cos(2 * h)])
+
+    rig = magrs.Rig(magrs.Rig.default().sensor_positions, magnets=[magrs.Magnet(), magrs.Magnet()])
+    t = 5
+    q = np.zeros((t, 2, 4))
+    pose = np.zeros((t, 2, 6))
+    for i in range(t):
+        for j in range(2):
+            q[i, j], axis = about_x(10.0 * i + 40.0 * j)
+            pose[i, j] = [-30.0 + 60.0 * j, 10.0 * i, 100.0, *axis]
+    q[2, 1] = np.nan  # unknown
+    b = magrs.simulate(rig, pose)
+    path = tmp_path / "k.h5"
+    magrs.write_recording(path, magrs.Recording(rig=rig, t=np.arange(t) / 10.0, B=b, pose=pose, orientation=q))
+    back = magrs.read_recording(path)
+    assert back.orientation.shape == (t, 2, 4)
+    np.testing.assert_allclose(back.orientation, q, atol=1e-12)
+    swapped = q[:, ::-1].copy()  # magnet 1's orientation on magnet 0: refused, the frame and magnet named
+    with pytest.raises(magrs.FormatError, match=r"/frames/orientation frame \d magnet [01] turns e_z 40 deg"):
+        magrs.Recording(rig=rig, t=np.arange(t) / 10.0, B=b, pose=pose, orientation=swapped)
+    with pytest.raises(magrs.FormatError, match=r"expected \(5, 2, 4\) like /frames/pose"):
+        magrs.Recording(rig=rig, t=np.arange(t) / 10.0, B=b, pose=pose, orientation=q[:, 0])
+    w = tmp_path / "w.h5"
+    with magrs.io.RecordingWriter(w, rig, with_pose=True, with_orientation=True) as wr:
+        wr.append(np.arange(t) / 10.0, b, pose=pose, orientation=q)
+    np.testing.assert_allclose(magrs.read_recording(w).orientation, q, atol=1e-12)

@@ -127,7 +127,7 @@ class Recording:
         A per-sensor calibration of another tool. When given, ``B`` and
         ``background`` hold the calibrated readings (applied once, when the
         file was read); the file keeps the raw ones.
-    orientation : ndarray, shape (T, 4), optional
+    orientation : ndarray, shape (T, 4), or (T, K, 4) with K magnets, optional
         Full reference orientation of the magnet body per frame (unit
         quaternion w, x, y, z; NaN rows where unknown), docs/formats.md 1a.
     unreadable_frames : int
@@ -203,8 +203,6 @@ def _check_magnets(rig: Rig, pose: Optional[np.ndarray], orientation: Any, where
         raise FormatError(
             f"{where}: /frames/pose has shape {pose.shape}; the rig has {rig.n_magnets} magnet(s): {want}"
         )
-    if k > 1 and orientation is not None:
-        raise FormatError(f"{where}: /frames/orientation with K > 1 magnets (T, K, 4) is not supported yet")
 
 
 def _real(name: str, value: Any) -> np.ndarray:
@@ -215,13 +213,17 @@ def _real(name: str, value: Any) -> np.ndarray:
     return _validate.unmasked(value, arr)
 
 
-def _check_orientation(q: Any, pose: Optional[np.ndarray], where: str) -> np.ndarray:
-    """Validate ``/frames/orientation`` (T, 4) against ``/frames/pose`` (docs/formats.md 1a)."""
+def _check_orientation(q: Any, pose: Optional[np.ndarray], where: str, k: int = 1) -> np.ndarray:
+    """Validate ``/frames/orientation`` (T, 4), or (T, K, 4) beside (T, K, 6) poses, against
+    ``/frames/pose`` (docs/formats.md 1a)."""
     arr = np.asarray(q, dtype=np.float64)
     if pose is None:
         raise FormatError(f"{where}: /frames/orientation needs /frames/pose")
-    if arr.shape != (pose.shape[0], 4):
-        raise FormatError(f"{where}: /frames/orientation has shape {arr.shape}, expected ({pose.shape[0]}, 4)")
+    if arr.shape != (*pose.shape[:-1], 4):
+        want = ", ".join(str(n) for n in (*pose.shape[:-1], 4))
+        raise FormatError(f"{where}: /frames/orientation has shape {arr.shape}, expected ({want}) like /frames/pose")
+    if pose.ndim == 3:  # K magnets: one row per frame and magnet (row i = frame i // K, magnet i % K)
+        return _check_orientation(arr.reshape(-1, 4), pose.reshape(-1, 6), where, pose.shape[1]).reshape(arr.shape)
     known = ~np.any(np.isnan(arr), axis=1)
     try:
         unit = quaternions_array("/frames/orientation", arr[known], int(known.sum()))
@@ -235,8 +237,9 @@ def _check_orientation(q: Any, pose: Optional[np.ndarray], where: str) -> np.nda
     ang = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
     if ang.size and ang.max() > AXIS_TOL_DEG:
         i = int(np.flatnonzero(known)[np.flatnonzero(both)[np.argmax(ang)]])
+        row = f"row {i}" if k == 1 else f"frame {i // k} magnet {i % k}"
         raise FormatError(
-            f"{where}: /frames/orientation row {i} turns e_z {ang.max():.3g} deg away from the pose axis "
+            f"{where}: /frames/orientation {row} turns e_z {ang.max():.3g} deg away from the pose axis "
             f"(at most {AXIS_TOL_DEG} deg)"
         )
     out = np.full_like(arr, np.nan)
@@ -631,8 +634,8 @@ def _frame_datasets(f: h5py.File, n: int, where: str) -> dict[str, h5py.Dataset]
     nt = b.shape[0]
     for key, d in ds.items():
         want = (nt, *(n if v < 0 else v for v in _FRAME_ITEMS[key][0]))
-        if key == "pose" and d.ndim == 3 and d.shape[0] == nt and d.shape[2] == 6:
-            continue  # K magnets (T, K, 6): K checked against /magnets with the rig
+        if key in ("pose", "orientation") and d.ndim == 3 and d.shape[0] == nt and d.shape[2] == want[-1]:
+            continue  # K magnets (T, K, 6) and (T, K, 4): K checked against /magnets with the rig
         if d.shape != want:
             raise FormatError(f"{where}: /frames/{key} has shape {d.shape}, expected {want} like /frames/B")
     return ds
@@ -870,8 +873,6 @@ class RecordingWriter:
         f = self._f
         f.attrs["format"] = RECORDING_FORMAT
         needs_2 = rig.sensor_orientations is not None or calibration is not None or rig.n_magnets > 1
-        if with_orientation and rig.n_magnets > 1:
-            raise FormatError("with_orientation: /frames/orientation with K > 1 magnets is not supported yet")
         self._pose_tail: tuple[int, ...] = (6,) if rig.n_magnets == 1 else (rig.n_magnets, 6)
         f.attrs["version"] = VERSION_RIG if needs_2 else VERSION
         f.attrs["source"] = source
@@ -897,11 +898,11 @@ class RecordingWriter:
         self._b = grow("B", (self.n, 3), "f8", np.nan)
         self._pose = grow("pose", self._pose_tail, "f8", np.nan) if with_pose else None
         self._config = grow("config", (), "i8", -1) if with_config else None
-        self._orientation = grow("orientation", (4,), "f8", np.nan) if with_orientation else None
+        self._orientation = grow("orientation", (*self._pose_tail[:-1], 4), "f8", np.nan) if with_orientation else None
 
     def append(self, t: Any, B: Any, *, pose: Any = None, config: Any = None, orientation: Any = None) -> None:
         """Append k frames: ``t`` (k,) s, ``B`` (k, N, 3) uT (or one frame: scalar t, (N, 3) B);
-        optional ``pose`` (k, 6), ``config`` (k,), ``orientation`` (k, 4)."""
+        optional ``pose`` (k, 6), ``config`` (k,), ``orientation`` (k, 4); K magnets: (k, K, 6), (k, K, 4)."""
         if self._f is None:
             raise FormatError(f"{self.path}: writer is closed")
         tt = np.atleast_1d(np.asarray(t, dtype=np.float64))
@@ -930,8 +931,9 @@ class RecordingWriter:
         elif config is not None:
             raise FormatError("config: this writer was opened without configuration ids (with_config=False)")
         if self._orientation is not None:
-            oo = np.full((k, 4), np.nan) if orientation is None else np.asarray(orientation, dtype=np.float64)
-            oo = _check_orientation(oo.reshape(k, 4), pp, "orientation")
+            o_tail = (*self._pose_tail[:-1], 4)
+            oo = np.full((k, *o_tail), np.nan) if orientation is None else np.asarray(orientation, dtype=np.float64)
+            oo = _check_orientation(oo.reshape(k, *o_tail), pp, "orientation")
             self._orientation.resize(n0 + k, axis=0)
             self._orientation[n0:] = oo
         elif orientation is not None:
