@@ -245,6 +245,20 @@ impl BodySource {
         }
     }
 
+    /// [`BodySource::field_rotated`] with its gradient `∂B/∂r` (array axes),
+    /// `None` inside the material: the exact ring/cylinder gradient is
+    /// analytic ([`super::exact::ring_field_and_gradient`]), the sphere's the
+    /// dipole's, the octupole model's a 4th-order central difference.
+    pub fn field_gradient_rotated(
+        &self,
+        r: &Vector3<f64>,
+        rot: &Matrix3<f64>,
+        k: f64,
+    ) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+        let (b, g) = self.body_eval(&(rot.transpose() * r), true)?;
+        Some((rot * b * k, rot * g * rot.transpose() * k))
+    }
+
     fn frame(u: &Vector3<f64>) -> Matrix3<f64> {
         let (e1, e2) = tangent_basis(u);
         Matrix3::from_columns(&[e1, e2, *u])

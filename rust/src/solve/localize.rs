@@ -17,6 +17,8 @@
 //! the readings at or beyond them. Without them (all `None`) every weight is
 //! 1 and no rotation is applied: results are bit-identical to the plain case.
 
+use std::cell::RefCell;
+
 use nalgebra::{Const, Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
@@ -24,6 +26,7 @@ use super::solver::{solve, LmOptions, Problem, Termination};
 use crate::error::{Error, Result};
 use crate::geometry::{exp_map, retract_pose, tangent_basis, PoseState};
 use crate::physics::fields::{dipole_matrix, Source};
+use crate::physics::jacobian::SensorJacobian;
 use crate::physics::model::ForwardModel;
 
 /// What is estimated besides the pose.
@@ -956,10 +959,30 @@ pub fn localize_batch<S: Source>(
     }
 }
 
+/// How the pose problem of a composed model gets its Jacobian.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ModelJacobian {
+    /// The analytic Jacobian of the composed model
+    /// ([`ForwardModel::predict_frame_jacobian`]): one pass over the sensors.
+    #[default]
+    Analytic,
+    /// Forward differences in the 5 tangent coordinates ([`pose_jacobian`]):
+    /// five more model evaluations per linearisation (the reference path).
+    FiniteDifference,
+}
+
+/// Per-problem scratch buffers (one frame's readings, Jacobians, residuals).
+#[derive(Default)]
+struct Scratch {
+    buf: Vec<Vector3<f64>>,
+    jac: Vec<SensorJacobian>,
+}
+
 /// The pose problem of one frame for a composed forward model (a calibrated
 /// rig, [`ForwardModel`]): the pose is in the model's reference frame
-/// (array pose and marker offset applied by the model). The Jacobian is a
-/// central difference in the 5 tangent coordinates (steps 1e-4 mm and
+/// (array pose and marker offset applied by the model). The Jacobian is the
+/// model's analytic one ([`ModelJacobian::Analytic`], the default) or a
+/// forward difference in the 5 tangent coordinates (steps 1e-4 mm and
 /// 1e-6 rad), each column one frame prediction.
 pub struct ModelPoseProblem<'a> {
     model: &'a ForwardModel,
@@ -968,6 +991,8 @@ pub struct ModelPoseProblem<'a> {
     t: f64,
     t0: f64,
     r0: Option<UnitQuaternion<f64>>,
+    jacobian: ModelJacobian,
+    scratch: RefCell<Scratch>,
 }
 
 impl<'a> ModelPoseProblem<'a> {
@@ -980,6 +1005,7 @@ impl<'a> ModelPoseProblem<'a> {
         t: f64,
         t0: f64,
     ) -> Self {
+        let n = readings.len();
         ModelPoseProblem {
             model,
             readings,
@@ -987,6 +1013,11 @@ impl<'a> ModelPoseProblem<'a> {
             t,
             t0,
             r0: None,
+            jacobian: ModelJacobian::default(),
+            scratch: RefCell::new(Scratch {
+                buf: vec![Vector3::zeros(); n],
+                jac: Vec::new(),
+            }),
         }
     }
 
@@ -997,21 +1028,35 @@ impl<'a> ModelPoseProblem<'a> {
         self
     }
 
-    fn residual(&self, x: &PoseState, buf: &mut [Vector3<f64>], out: &mut [f64]) -> f64 {
-        self.model
-            .predict_frame_oriented(&x.position, &x.axis, self.r0.as_ref(), self.t, self.t0, buf);
-        let mut c = 0.0;
-        for i in 0..buf.len() {
-            let r = weighted_residual(&buf[i], &self.readings[i], &self.weights[i]);
+    /// Choose how the Jacobian is computed.
+    pub fn with_jacobian(mut self, jacobian: ModelJacobian) -> Self {
+        self.jacobian = jacobian;
+        self
+    }
+
+    /// The weighted sum of squares of the readings in `buf` against the frame.
+    fn ss(&self, buf: &[Vector3<f64>]) -> f64 {
+        buf.iter()
+            .zip(self.readings)
+            .zip(self.weights)
+            .map(|((b, r), w)| weighted_residual(b, r, w).norm_squared())
+            .sum()
+    }
+
+    /// Normal equations of the finite-difference Jacobian; `buf` holds the
+    /// readings at `x`.
+    fn normal_fd(&self, x: &PoseState, buf: &[Vector3<f64>], jtj: &mut SMatrix<f64, 5, 5>, jtr: &mut SVector<f64, 5>) {
+        let jac = pose_jacobian(self.model, x, self.r0.as_ref(), self.t, self.t0, self.weights, buf);
+        for (i, (b, w)) in buf.iter().zip(self.weights).enumerate() {
+            let r = weighted_residual(b, &self.readings[i], w);
             for a in 0..3 {
-                out[3 * i + a] = r[a];
-                c += r[a] * r[a];
+                let row = &jac[3 * i + a];
+                *jtj += row * row.transpose();
+                *jtr += row * r[a];
             }
         }
-        c
     }
 }
-
 /// Forward-difference Jacobian of one frame's weighted readings in the 5
 /// tangent pose coordinates of [`retract_pose`]: row `3i + a` is
 /// `w[i][a] · ∂B[i][a]/∂x` (0 where the weight is 0); `at` holds the model's
@@ -1055,23 +1100,43 @@ impl Problem<Const<5>> for ModelPoseProblem<'_> {
     }
 
     fn cost(&self, x: &PoseState) -> f64 {
-        let n = self.readings.len();
-        let mut buf = vec![Vector3::zeros(); n];
-        let mut r = vec![0.0; 3 * n];
-        self.residual(x, &mut buf, &mut r)
+        let mut s = self.scratch.borrow_mut();
+        let buf = &mut s.buf;
+        self.model
+            .predict_frame_oriented(&x.position, &x.axis, self.r0.as_ref(), self.t, self.t0, buf);
+        self.ss(buf)
     }
 
     fn linearize(&self, x: &PoseState, jtj: &mut SMatrix<f64, 5, 5>, jtr: &mut SVector<f64, 5>) -> f64 {
-        let n = self.readings.len();
-        let mut buf = vec![Vector3::zeros(); n];
-        let mut r0 = vec![0.0; 3 * n];
-        let c = self.residual(x, &mut buf, &mut r0);
-        let jac = pose_jacobian(self.model, x, self.r0.as_ref(), self.t, self.t0, self.weights, &buf);
+        let mut s = self.scratch.borrow_mut();
+        let Scratch { buf, jac } = &mut *s;
         jtj.fill(0.0);
         jtr.fill(0.0);
-        for k in 0..3 * n {
-            *jtj += jac[k] * jac[k].transpose();
-            *jtr += jac[k] * r0[k];
+        let r0 = self.r0.as_ref();
+        if self.jacobian == ModelJacobian::FiniteDifference {
+            self.model
+                .predict_frame_oriented(&x.position, &x.axis, r0, self.t, self.t0, buf);
+            self.normal_fd(x, buf, jtj, jtr);
+            return self.ss(buf);
+        }
+        jac.resize(buf.len(), SensorJacobian::zeros());
+        self.model
+            .predict_frame_jacobian(&x.position, &x.axis, r0, self.t, self.t0, buf, jac);
+        let mut c = 0.0;
+        for (i, (b, w)) in buf.iter().zip(self.weights).enumerate() {
+            if w.iter().all(|&v| v == 0.0) {
+                continue;
+            }
+            let r = weighted_residual(b, &self.readings[i], w);
+            c += r.norm_squared();
+            // weighted rows: w_a · J[a, :] (0 where the weight is 0)
+            let mut jw = jac[i];
+            for a in 0..3 {
+                let wa = w[a];
+                jw.row_mut(a).apply(|v| *v = if wa == 0.0 { 0.0 } else { *v * wa });
+            }
+            *jtj += jw.transpose() * jw;
+            *jtr += jw.transpose() * r;
         }
         c
     }
@@ -1082,6 +1147,27 @@ impl Problem<Const<5>> for ModelPoseProblem<'_> {
 
     fn state_norm(&self, x: &PoseState) -> f64 {
         x.position.norm() + 1.0
+    }
+}
+
+/// Settings of [`localize_with_model_opts`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelLocalizeOptions {
+    /// Solver settings.
+    pub lm: LmOptions,
+    /// How the Jacobian is computed.
+    pub jacobian: ModelJacobian,
+    /// Frames in parallel (on the current rayon pool), else one after the other.
+    pub parallel: bool,
+}
+
+impl Default for ModelLocalizeOptions {
+    fn default() -> Self {
+        ModelLocalizeOptions {
+            lm: LmOptions::default(),
+            jacobian: ModelJacobian::Analytic,
+            parallel: true,
+        }
     }
 }
 
@@ -1097,6 +1183,42 @@ pub fn localize_with_model(
     init: &[PoseState],
     t: &[f64],
     lm: &LmOptions,
+) -> Result<Vec<FrameResult>> {
+    let opts = ModelLocalizeOptions {
+        lm: *lm,
+        ..ModelLocalizeOptions::default()
+    };
+    localize_with_model_opts(model, readings, weights, init, t, &opts)
+}
+
+/// [`localize_with_model`] with the Jacobian chosen (the analytic and the
+/// finite-difference paths give the same poses within the solver's
+/// tolerance).
+pub fn localize_with_model_jacobian(
+    model: &ForwardModel,
+    readings: &[Vector3<f64>],
+    weights: &[Vector3<f64>],
+    init: &[PoseState],
+    t: &[f64],
+    lm: &LmOptions,
+    jacobian: ModelJacobian,
+) -> Result<Vec<FrameResult>> {
+    let opts = ModelLocalizeOptions {
+        lm: *lm,
+        jacobian,
+        parallel: true,
+    };
+    localize_with_model_opts(model, readings, weights, init, t, &opts)
+}
+
+/// [`localize_with_model`] with every setting.
+pub fn localize_with_model_opts(
+    model: &ForwardModel,
+    readings: &[Vector3<f64>],
+    weights: &[Vector3<f64>],
+    init: &[PoseState],
+    t: &[f64],
+    opts: &ModelLocalizeOptions,
 ) -> Result<Vec<FrameResult>> {
     let n = model.n_sensors();
     if readings.len() != init.len() * n || weights.len() != readings.len() || t.len() != init.len() {
@@ -1116,41 +1238,61 @@ pub fn localize_with_model(
         });
     }
     let t0 = t.first().copied().unwrap_or(0.0);
-    Ok((0..init.len())
-        .into_par_iter()
-        .map(|k| {
-            let rd = &readings[k * n..(k + 1) * n];
-            let w = &weights[k * n..(k + 1) * n];
-            let r0 = model.frame_orientation(k).copied();
-            let pb = ModelPoseProblem::new(model, rd, w, t[k], t0).oriented(r0);
-            let rep = solve::<Const<5>, _>(&pb, init[k], lm);
-            let mut cov = SMatrix::<f64, 9, 9>::zeros();
-            match rep.jtj.try_inverse() {
-                Some(inv) => cov.fixed_view_mut::<5, 5>(0, 0).copy_from(&inv),
-                None => cov.fill(f64::NAN),
+    let frame = |k: usize| {
+        let rd = &readings[k * n..(k + 1) * n];
+        let w = &weights[k * n..(k + 1) * n];
+        solve_model_frame(model, rd, w, &init[k], t[k], t0, k, opts)
+    };
+    Ok(if opts.parallel {
+        (0..init.len()).into_par_iter().map(frame).collect()
+    } else {
+        (0..init.len()).map(frame).collect()
+    })
+}
+
+/// One frame `k` of [`localize_with_model_opts`].
+#[allow(clippy::too_many_arguments)]
+fn solve_model_frame(
+    model: &ForwardModel,
+    rd: &[Vector3<f64>],
+    w: &[Vector3<f64>],
+    init: &PoseState,
+    t: f64,
+    t0: f64,
+    k: usize,
+    opts: &ModelLocalizeOptions,
+) -> FrameResult {
+    let r0 = model.frame_orientation(k).copied();
+    let pb = ModelPoseProblem::new(model, rd, w, t, t0)
+        .oriented(r0)
+        .with_jacobian(opts.jacobian);
+    let rep = solve::<Const<5>, _>(&pb, *init, &opts.lm);
+    let mut cov = SMatrix::<f64, 9, 9>::zeros();
+    match rep.jtj.try_inverse() {
+        Some(inv) => cov.fixed_view_mut::<5, 5>(0, 0).copy_from(&inv),
+        None => cov.fill(f64::NAN),
+    }
+    let mut s = pb.scratch.borrow_mut();
+    let buf = &mut s.buf;
+    model.predict_frame_oriented(&rep.x.position, &rep.x.axis, r0.as_ref(), t, t0, buf);
+    let mut ss = 0.0;
+    let mut used = 0;
+    for i in 0..rd.len() {
+        for a in 0..3 {
+            if w[i][a] != 0.0 {
+                ss += (buf[i][a] - rd[i][a]).powi(2);
+                used += 1;
             }
-            let mut buf = vec![Vector3::zeros(); n];
-            model.predict_frame_oriented(&rep.x.position, &rep.x.axis, r0.as_ref(), t[k], t0, &mut buf);
-            let mut ss = 0.0;
-            let mut used = 0;
-            for i in 0..n {
-                for a in 0..3 {
-                    if w[i][a] != 0.0 {
-                        ss += (buf[i][a] - rd[i][a]).powi(2);
-                        used += 1;
-                    }
-                }
-            }
-            FrameResult {
-                state: rep.x,
-                cost: rep.cost,
-                rms: (ss / used.max(1) as f64).sqrt(),
-                iterations: rep.iterations,
-                termination: rep.termination,
-                n_used: used,
-                multistart: false,
-                covariance: cov,
-            }
-        })
-        .collect())
+        }
+    }
+    FrameResult {
+        state: rep.x,
+        cost: rep.cost,
+        rms: (ss / used.max(1) as f64).sqrt(),
+        iterations: rep.iterations,
+        termination: rep.termination,
+        n_used: used,
+        multistart: false,
+        covariance: cov,
+    }
 }
