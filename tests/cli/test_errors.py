@@ -390,3 +390,30 @@ def test_masked_readings_have_their_mask_honoured_by_localize():
     want = magrs.localize(np.where(mask, np.nan, b), RIG)
     np.testing.assert_array_equal(got.pose, want.pose)
     assert np.allclose(got.pose[0, :3], truth[0, :3], atol=1e-3)
+
+
+def test_k_magnet_inputs_refused_by_name_where_one_magnet_is_all_that_acts(tmp_path, capsys):
+    """docs/multi.md "what is supported with K magnets": the one-magnet paths refuse a K-magnet
+    recording or option in one line naming it (K = 2 recording from magrs simulate --magnets 2)."""
+    two = tmp_path / "two.h5"
+    one = _recording(tmp_path / "one.h5")
+    sim = ["simulate", "trajectory", "--magnets", "2", "--seconds", "0.5", "--rate", "20", "--out", str(two)]
+    assert main(sim) == 0
+    capsys.readouterr()
+    _refused(capsys, "--magnets: the recording holds 2 magnets; give --magnets 2", "localize", two, "--out",
+             tmp_path / "p.h5")  # fmt: skip
+    _refused(capsys, "--sim " + str(two) + ": 2 magnets; PIRNet", "train", "--real", one, "--sim", two, "--out",
+             tmp_path / "m.pt")  # fmt: skip
+    _refused(capsys, "--real " + str(two) + ": 2 magnets; PIRNet", "train", "--real", two, "--out", tmp_path / "m.pt")
+    _refused(capsys, "test " + str(two) + ": 2 magnets", "evaluate", two, "--lut", tmp_path / "t.npz", "--out-dir",
+             tmp_path / "ev")  # fmt: skip
+    _refused(capsys, "--bounded: not supported with K > 1 magnets", "localize", two, "--magnets", "2", "--bounded",
+             "--out", tmp_path / "p.h5")  # fmt: skip
+    for flag, value in (("--model", tmp_path / "model.json"), ("--pirnet", tmp_path / "p.pt"),
+                        ("--lut", tmp_path / "t.npz")):  # fmt: skip
+        _refused(capsys, f"{flag}: K > 1 magnets (n_magnets=2) take a source model only", "track", "/dev/null",
+                 "--magnets", "2", flag, value)  # fmt: skip
+    _refused(capsys, "--magnets: must be in [1, 8], got 0", "emulate", "--magnets", "0", "--frames", "1")
+    three = tmp_path / "three.toml"
+    magrs.Rig(RIG.sensor_positions, magnets=[magrs.Magnet()] * 3).save(three)
+    _refused(capsys, "--magnets: 2 asked, the rig lists 3 magnets", "emulate", "--rig", three, "--magnets", "2")

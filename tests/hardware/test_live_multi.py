@@ -71,9 +71,9 @@ def test_emulator_paths_of_k_magnets():
 
 def test_emulator_refuses_a_magnet_count_the_rig_cannot_give():
     three = magrs.Rig(RIG.sensor_positions, magnets=[magrs.Magnet()] * 3)
-    with pytest.raises(magrs.MagrsError, match=r"poses: 2 magnets given, the rig lists 3"):
+    with pytest.raises(magrs.MagrsError, match=r"^magnets: 2 asked, the rig lists 3 magnets"):
         Emulator(three, magnets=2)
-    with pytest.raises(magrs.MagrsError, match=r"^magnets: the rig lists 3 magnets, 1 asked"):
+    with pytest.raises(magrs.MagrsError, match=r"^magnets: 1 asked, the rig lists 3 magnets"):
         Emulator(three, magnets=1)
     with pytest.raises(magrs.MagrsError, match=r"^magnets: "):
         Emulator(RIG, magnets=0)

@@ -75,7 +75,24 @@ def cmd_emulate(args: argparse.Namespace) -> int:
         seq_jump=args.seq_jump,
         seed=fault_seed,
     )
-    emu = Emulator(
+    try:
+        emu = _emulator(Emulator, rig, args, faults)
+    except MagrsError as e:
+        raise MagrsError(f"--{e}") if str(e).startswith("magnets:") else e from None
+    return run_emulator(
+        emu,
+        args.port,
+        baudrate=args.baud,
+        frames=args.frames,
+        seconds=args.seconds,
+        fault_log=args.fault_log,
+        wait=not args.no_wait,
+        linger_s=args.linger,
+    )
+
+
+def _emulator(cls: Any, rig: Rig, args: argparse.Namespace, faults: Any) -> Any:
+    return cls(
         rig,
         trajectory=args.trajectory,
         rate_hz=args.rate,
@@ -90,16 +107,6 @@ def cmd_emulate(args: argparse.Namespace) -> int:
         clock_ppm=args.clock_ppm,
         period_s=args.period,
         magnets=args.magnets,
-    )
-    return run_emulator(
-        emu,
-        args.port,
-        baudrate=args.baud,
-        frames=args.frames,
-        seconds=args.seconds,
-        fault_log=args.fault_log,
-        wait=not args.no_wait,
-        linger_s=args.linger,
     )
 
 

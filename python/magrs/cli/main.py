@@ -76,6 +76,9 @@ def cmd_localize(args: argparse.Namespace) -> int:
         raise MagrsError(f"--rig: {rig.n_sensors} sensors but the recording has {rec.rig.n_sensors}")
     if getattr(args, "magnets", 1) != 1:
         return _localize_multi(args, rec, rig)
+    if rig.n_magnets > 1 or (rec.pose is not None and rec.pose.ndim == 3):
+        k = rec.pose.shape[1] if rec.pose is not None and rec.pose.ndim == 3 else rig.n_magnets
+        raise MagrsError(f"--magnets: the recording holds {k} magnets; give --magnets {k} (or auto; docs/multi.md)")
     tracker = build_tracker(rig, args)
     bg = None if tracker.raw_readings else rec.background_mean_uT()
     null_bg = rec.background_mean_uT() if tracker.raw_readings and tracker.model is None else None

@@ -42,8 +42,16 @@ def _err(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def _one_magnet(rec: Any, flag: str, path: str) -> Any:
+    """``rec`` when it holds one magnet, else the one-line refusal of PIRNet and evaluate (docs/multi.md)."""
+    k = rec.pose.shape[1] if rec.pose is not None and rec.pose.ndim == 3 else rec.rig.n_magnets
+    if k > 1:
+        raise MagrsError(f"{flag} {path}: {k} magnets; PIRNet, its lookup table and evaluate take one (docs/multi.md)")
+    return rec
+
+
 def _sim_from_file(path: str) -> tuple[np.ndarray, np.ndarray]:
-    rec = read_recording(path)
+    rec = _one_magnet(read_recording(path), "--sim", path)
     if rec.pose is None:
         raise MagrsError(f"--sim {path}: the simulated set needs reference poses (/frames/pose)")
     return rec.pose, rec.B
@@ -55,7 +63,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from ..learn.train import TrainConfig, train_pirnet
 
     check_output(args.out, args.real, args.sim, args.model)
-    rec = read_recording(args.real)
+    rec = _one_magnet(read_recording(args.real), "--real", args.real)
     sim = _sim_from_file(args.sim) if args.sim else None
     base = None
     if args.model:
@@ -132,10 +140,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     """``magrs evaluate``: Table I, the dynamic and speed experiments, the figures."""
     inputs = (args.test, args.lut, args.pirnet, args.dynamic, args.model, args.pirnet_physics, args.lut_physics)
     check_output_folder(args.out_dir, EVALUATE_OUTPUTS, *inputs)
-    test = read_recording(args.test)
+    test = _one_magnet(read_recording(args.test), "test", args.test)
     model, phys_model = _load_networks(args)
     lut, phys_lut = _load_tables(args)
-    dyn = read_recording(args.dynamic) if args.dynamic else None
+    dyn = _one_magnet(read_recording(args.dynamic), "--dynamic", args.dynamic) if args.dynamic else None
     physics = None
     if args.model:
         from ..physics.model import CalibratedModel

@@ -289,10 +289,10 @@ class Emulator:
         self.rig = rig
         self.n_magnets = len(rig.magnets) if magnets is None else int_option("magnets", magnets, lo=1, hi=8)
         self._sim_rig = rig
+        if len(rig.magnets) not in (1, self.n_magnets):
+            raise MagrsError(f"magnets: {self.n_magnets} asked, the rig lists {len(rig.magnets)} magnets (rig.magnets)")
         if self.n_magnets > 1:
             self._sim_rig = dataclasses.replace(rig, magnets=rig_magnets(rig, self.n_magnets))
-        elif len(rig.magnets) > 1:
-            raise MagrsError(f"magnets: the rig lists {len(rig.magnets)} magnets, 1 asked (give --magnets K)")
         self.trajectory = trajectory
         self.rate_hz = float(rate_hz)
         self.protocol = protocol
