@@ -710,9 +710,8 @@ def load_pirnet(path: Union[str, Path]) -> PIRNet:
         raise FormatError(f"{path}: not a magrs PIRNet model (no format {MODEL_FORMAT!r})")
     version = items.get("version")
     if isinstance(version, bool) or version not in SUPPORTED_VERSIONS:
-        raise items.fail(
-            "version", f"{version!r} is not supported ({', '.join(str(v) for v in SUPPORTED_VERSIONS)})"[:200]
-        )
+        known = ", ".join(str(v) for v in SUPPORTED_VERSIONS)
+        raise FormatError(f"{path}: PIRNet model item version: version {version!r} is not supported ({known})"[:300])
     cfg = _checkpoint_config(items)
     norm = items.dataclass_of("normalization", Normalization, lambda k, v: _norm_value(items, k, v))
     try:
