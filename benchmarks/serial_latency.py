@@ -8,7 +8,8 @@ completed each packet (its ``0x00`` delimiter) to the pose, and the frames lost.
 ``--magnets 1,2`` (the default) runs one row per K in the same run: K magnets
 (``magrs emulate --magnets K``: circles a phase 2 pi / K apart at the workspace's
 height slices) tracked with ``n_magnets=K`` (identities kept), with the mean
-position error against the emulator's truth after the first frame's permutation.
+position error against the emulator's truth after the first frame's permutation; ``step us``
+is the median cost of ``Tracker(n_magnets=K).step`` alone on the same circle's frames (no port).
 
     python benchmarks/serial_latency.py [--seconds 20] [--rate 200] [--protocol binary] [--magnets 1,2]
                                         [--json out.json]
@@ -22,6 +23,7 @@ import platform
 import shutil
 import subprocess
 import sys
+import time
 from typing import Any
 
 import numpy as np
@@ -66,6 +68,21 @@ def run(k: int, args: argparse.Namespace) -> dict[str, Any]:
     return row
 
 
+def step_us(k: int, n: int = 400) -> float:
+    """Median cost (us) of ``Tracker(n_magnets=k).step`` alone on ``n`` noisy frames of the emulator's
+    circle (no port, no display): what the tracker adds to each frame's latency."""
+    rig = magrs.Rig.default()
+    truth = trajectory_poses(rig, "circle", np.arange(n) / 200.0, k)
+    frames = magrs.simulate(rig, truth, noise=True, seed=0, clip=True)
+    tr = magrs.Tracker(rig, n_magnets=k)
+    cost = []
+    for b in frames:
+        t0 = time.perf_counter()
+        tr.step(b)
+        cost.append(time.perf_counter() - t0)
+    return float(np.median(cost[1:]) * 1e6)  # the first frame is a cold solve
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -76,14 +93,17 @@ def main() -> int:
     ap.add_argument("--json", help="also write the figures as JSON")
     args = ap.parse_args()
     rows = [run(int(k), args) for k in args.magnets.split(",")]
+    for r in rows:
+        r["step_us_median"] = step_us(r["magnets"])
     print(f"magrs {magrs.__version__}, Python {platform.python_version()}, {platform.machine()}")
     print(f"{args.rate:g} Hz ({args.protocol}, {args.trajectory}) over ~{args.seconds:g} s per row; "
           "packet-to-pose latency (us):")  # fmt: skip
     print(f"  {'K':>2} {'frames':>7} {'mean':>8} {'p50':>8} {'p99':>8} {'max':>8} {'>1ms':>6} {'lost':>5} "
-          f"{'err mm':>7} {'swaps':>5}")  # fmt: skip
+          f"{'err mm':>7} {'swaps':>5} {'step us':>8}")  # fmt: skip
     for r in rows:
         lat = r["latency_us"]
-        err = f"{r['pos_err_mm_mean']:7.3f} {r['identity_swaps']:5d}" if "pos_err_mm_mean" in r else ""
+        err = f"{r['pos_err_mm_mean']:7.3f} {r['identity_swaps']:5d}" if "pos_err_mm_mean" in r else " " * 13
+        err += f" {r['step_us_median']:8.1f}"
         print(f"  {r['magnets']:2d} {r['frames']:7d} {lat['mean']:8.1f} {lat['p50']:8.1f} {lat['p99']:8.1f} "
               f"{lat['max']:8.1f} {r['over_1ms']:6d} {r['lost_frames']:5d} {err}")  # fmt: skip
     if args.json:
