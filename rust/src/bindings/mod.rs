@@ -15,9 +15,8 @@
 //! `ValueError`); a panic inside the core is caught and reported the same
 //! way, never as `PanicException`.
 
-use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, Mutex};
 
 use nalgebra::Vector3;
 use numpy::ndarray::{ArrayView2, ArrayView3};
@@ -135,17 +134,31 @@ pub(super) fn frame_orientations(
     Ok(Some(Arc::new(crate::physics::model::parse_frame_orientations(&rows)?)))
 }
 
-/// A thread pool of `k` workers, built once per size and kept (building one
-/// costs about a millisecond, far more than a warm-started frame).
+/// The thread pool of `k` workers: one shared pool for the process, the one of
+/// the most recent size, kept between calls (building one costs about a
+/// millisecond, far more than a warm-started frame). A call with another size
+/// replaces it; the old pool's workers exit once the calls still running on it
+/// end, so a process that tried many sizes holds one pool, not one per size.
+/// At most `max(1024, 4 x the cores)` workers (the Python layer allows 4 x the CPU count).
 pub(super) fn pool(k: usize) -> Result<Arc<rayon::ThreadPool>, Error> {
-    static POOLS: OnceLock<Mutex<HashMap<usize, Arc<rayon::ThreadPool>>>> = OnceLock::new();
-    let mut pools = POOLS
-        .get_or_init(Default::default)
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner());
-    if let Some(p) = pools.get(&k) {
-        return Ok(p.clone());
+    static POOL: Mutex<Option<(usize, Arc<rayon::ThreadPool>)>> = Mutex::new(None);
+    let cap = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .saturating_mul(4)
+        .max(1024);
+    if k > cap {
+        return Err(Error::Invalid {
+            arg: "threads",
+            message: format!("must be <= {cap}, got {k}"),
+        });
     }
+    let mut kept = POOL.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some((size, p)) = kept.as_ref() {
+        if *size == k {
+            return Ok(p.clone());
+        }
+    }
+    *kept = None; // drop the old pool before building the new one
     let p = Arc::new(
         rayon::ThreadPoolBuilder::new()
             .num_threads(k)
@@ -155,7 +168,7 @@ pub(super) fn pool(k: usize) -> Result<Arc<rayon::ThreadPool>, Error> {
                 message: e.to_string(),
             })?,
     );
-    pools.insert(k, p.clone());
+    *kept = Some((k, p.clone()));
     Ok(p)
 }
 
