@@ -21,9 +21,10 @@ fn calibration_data(
     readings: &PyReadonlyArray3<'_, f64>,
     weights: &PyReadonlyArray3<'_, f64>,
     orientations: Option<PyReadonlyArray2<'_, f64>>,
+    n_magnets: usize,
 ) -> Result<CalibrationData, Error> {
     let p = super::poses("poses", &poses.as_array(), 1.0)?;
-    let orientations = super::frame_orientations(orientations, p.len())?;
+    let orientations = super::frame_orientations(orientations, p.len() / n_magnets.max(1))?;
     let r = readings.as_array();
     let n = r.shape()[1];
     let measured = vectors3("readings", &r, n)?;
@@ -44,12 +45,27 @@ fn calibration_data(
     })
 }
 
+/// The number of magnets K of a model spec, refusing `what` (a solve that
+/// fits or profiles the poses) when K > 1.
+fn magnets_of(model_json: &str, what: Option<&str>) -> Result<usize, Error> {
+    let k = ForwardModel::from_json(model_json)?.n_magnets();
+    match what {
+        Some(w) if k > 1 => Err(Error::Invalid {
+            arg: "model",
+            message: format!("{w} with {k} magnets (more_magnets) is not supported: the reference poses of several magnets are held fixed"),
+        }),
+        _ => Ok(k),
+    }
+}
+
 /// Fit the model parameters at `paths` (JSON pointers) to readings (T, N, 3)
 /// with weights 1/sigma (T, N, 3) at reference poses (T, 6) and times (T,);
 /// with `fit_poses=True` the poses are starts and are fitted jointly (blind
 /// calibration, Schur-complement LM), returned as `poses`, and `jtj` is the
 /// parameters' information with every pose free. `orientations` (T, 4):
-/// per-frame reference orientations of the magnet body (FORMAT 1a).
+/// per-frame reference orientations of the magnet body (FORMAT 1a). A model
+/// of K magnets (`more_magnets`) takes K poses per frame, (T·K, 6)
+/// frame-major, held fixed (`fit_poses` refused).
 #[pyfunction]
 #[pyo3(signature = (model_json, paths, steps, poses, t, readings, weights, *, max_iterations = 50, fit_poses = false, orientations = None))]
 pub(super) fn calibrate<'py>(
@@ -65,7 +81,8 @@ pub(super) fn calibrate<'py>(
     fit_poses: bool,
     orientations: Option<PyReadonlyArray2<'py, f64>>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let data = calibration_data(&poses, &t, &readings, &weights, orientations)?;
+    let k = magnets_of(model_json, fit_poses.then_some("fit_poses"))?;
+    let data = calibration_data(&poses, &t, &readings, &weights, orientations, k)?;
     let res = py.allow_threads(|| {
         guarded("calibrate", || {
             let pb = CalibrationProblem::new(model_json, paths, steps, &data)?;
@@ -125,6 +142,7 @@ type ResidualsAndJacobian<'py> = (Bound<'py, numpy::PyArray1<f64>>, Bound<'py, n
 /// `paths`; with `profile_poses=True` each frame's pose directions are
 /// projected out (what the parameters explain when the poses are free).
 /// `orientations` (T, 4): per-frame reference orientations (FORMAT 1a).
+/// K magnets (`more_magnets`): poses (T·K, 6) frame-major, `profile_poses` refused.
 #[pyfunction]
 #[pyo3(signature = (model_json, paths, steps, poses, t, readings, weights, *, profile_poses = false, orientations = None))]
 pub(super) fn model_jacobian<'py>(
@@ -139,7 +157,8 @@ pub(super) fn model_jacobian<'py>(
     profile_poses: bool,
     orientations: Option<PyReadonlyArray2<'py, f64>>,
 ) -> PyResult<ResidualsAndJacobian<'py>> {
-    let data = calibration_data(&poses, &t, &readings, &weights, orientations)?;
+    let k = magnets_of(model_json, profile_poses.then_some("profile_poses"))?;
+    let data = calibration_data(&poses, &t, &readings, &weights, orientations, k)?;
     let (r, j) = py.allow_threads(|| {
         guarded("model_jacobian", || {
             let pb = CalibrationProblem::new(model_json, paths, steps, &data)?;
@@ -178,6 +197,16 @@ pub(super) fn localize_model<'py>(
     orientations: Option<PyReadonlyArray2<'py, f64>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let mut model = ForwardModel::from_json(model_json)?;
+    if model.n_magnets() > 1 {
+        return Err(Error::Invalid {
+            arg: "model",
+            message: format!(
+                "localize_model solves one magnet; this model has {} (more_magnets): use magrs.localize(n_magnets=K)",
+                model.n_magnets()
+            ),
+        }
+        .into());
+    }
     let n = model.n_sensors();
     let r = vectors3("readings", &readings.as_array(), n)?;
     let w = vectors3("weights", &weights.as_array(), n)?;

@@ -72,7 +72,8 @@ pub(super) fn field_batch<'py>(
 /// Readings (T, N, 3) of a composed forward model (JSON spec, see
 /// `magrs.effects`) for reference poses (T, 6) at times (T,) s; optional
 /// per-frame reference orientations (T, 4) of the magnet body (FORMAT 1a,
-/// NaN rows: the shortest-arc frame).
+/// NaN rows: the shortest-arc frame). A model of K magnets (`more_magnets`)
+/// takes K poses per frame, (T·K, 6) frame-major, and sums their fields.
 #[pyfunction]
 #[pyo3(signature = (model_json, poses, t, *, orientations = None))]
 pub(super) fn simulate_model<'py>(
@@ -84,11 +85,11 @@ pub(super) fn simulate_model<'py>(
 ) -> PyResult<Bound<'py, numpy::PyArray3<f64>>> {
     let mut model = ForwardModel::from_json(model_json)?;
     let p = super::poses("poses", &poses.as_array(), 1.0)?;
-    model.set_frame_orientations(super::frame_orientations(orientations, p.len())?);
+    model.set_frame_orientations(super::frame_orientations(orientations, p.len() / model.n_magnets())?);
     let t: Vec<f64> = t.as_array().iter().copied().collect();
     let n = model.n_sensors();
     let out = py.allow_threads(|| guarded("simulate_model", || model.predict(&p, &t)))?;
     let flat: Vec<f64> = out.iter().flat_map(|b| [b.x, b.y, b.z]).collect();
-    let arr = Array3::from_shape_vec((p.len(), n, 3), flat).map_err(|e| MagrsError::new_err(e.to_string()))?;
+    let arr = Array3::from_shape_vec((out.len() / n, n, 3), flat).map_err(|e| MagrsError::new_err(e.to_string()))?;
     Ok(arr.into_pyarray(py))
 }

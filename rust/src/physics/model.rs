@@ -64,6 +64,16 @@
 //! 9. `saturation`: readings clipped at `±range_uT` (on `sensors`, or all).
 //!
 //! Every continuous parameter enters smoothly, so the LM can fit it.
+//!
+//! **K magnets** (`more_magnets` in the spec, magnets 1..K-1; `source` is
+//! magnet 0): every frame has K poses, consecutive (frame-major), and steps
+//! 1-5 act on each magnet (its own body and strength, its image, its track
+//! for the time lag and skew); their fields and the iron moments they induce
+//! add, then steps 6-9 act once on the sum. The terms that describe one
+//! magnet ([`MAGNET_DEPENDENT`]) and per-frame orientations are refused; the
+//! single-frame functions ([`ForwardModel::source_frame`],
+//! [`ForwardModel::predict_frame`]) place magnet 0 alone. K = 1 runs the
+//! one-magnet code unchanged.
 
 use std::sync::Arc;
 
@@ -108,12 +118,31 @@ pub struct ModelSpec {
     /// the array axes.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub sensor_orientations: Vec<[f64; 4]>,
-    /// The magnet.
+    /// The magnet (magnet 0 when there are several).
     pub source: SourceSpec,
+    /// Further magnets present at once (magnets 1..K-1, each its own body
+    /// and strength; empty: one magnet). With K magnets every frame has K
+    /// poses, consecutive (frame-major: pose `k·K + j` is magnet `j` of frame
+    /// `k`), and their fields add before the environment and the sensor
+    /// response. The terms that describe one magnet
+    /// ([`MAGNET_DEPENDENT`]) are refused with K > 1.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub more_magnets: Vec<SourceSpec>,
     /// Effects, in any order (they act in the documented order).
     #[serde(default)]
     pub effects: Vec<Effect>,
 }
+
+/// The catalogue terms that describe the magnet itself (its body, strength,
+/// magnetisation or the point the reference system tracks on it): a model
+/// of K > 1 magnets refuses them, since one set of parameters would not say
+/// which magnet they belong to.
+pub const MAGNET_DEPENDENT: [&str; 4] = [
+    "moment_scale",
+    "finite_magnet_size",
+    "magnetization_tilt",
+    "marker_offset",
+];
 
 /// A faulty sensor axis (see [`super::terms::FaultySensor`]).
 #[derive(Debug, Clone, Copy)]
@@ -131,6 +160,8 @@ pub struct ForwardModel {
     pub(super) sensors: Vec<Vector3<f64>>,
     pub(super) body: Option<Body>,
     pub(super) strength: f64,
+    /// Magnets 1..K-1 (body, strength uT·mm³); empty for one magnet.
+    pub(super) more: Vec<(Option<Body>, f64)>,
     pub(super) magnetization: Vector3<f64>,
     pub(super) marker: Option<Vector3<f64>>,
     pub(super) array_rot: Matrix3<f64>,
@@ -262,6 +293,25 @@ impl ModelBuilder {
                 format!("must be finite and > 0, got {}", src.strength_uT_mm3),
             ));
         }
+        let more = spec
+            .more_magnets
+            .iter()
+            .enumerate()
+            .map(|(j, m)| {
+                if !(m.strength_uT_mm3.is_finite() && m.strength_uT_mm3 > 0.0) {
+                    return Err(invalid(
+                        "more_magnets",
+                        format!(
+                            "magnet {}: strength must be finite and > 0, got {}",
+                            j + 1,
+                            m.strength_uT_mm3
+                        ),
+                    ));
+                }
+                let body = body_from(&m.shape, m.inner_radius_mm, m.outer_radius_mm, m.length_mm, &m.model)?;
+                Ok((body, m.strength_uT_mm3))
+            })
+            .collect::<Result<Vec<_>>>()?;
         let model = ForwardModel {
             sensors: spec.sensor_positions_mm.iter().map(|s| Vector3::from(*s)).collect(),
             body: body_from(
@@ -272,6 +322,7 @@ impl ModelBuilder {
                 &src.model,
             )?,
             strength: src.strength_uT_mm3,
+            more,
             magnetization: Vector3::z(),
             marker: None,
             array_rot: Matrix3::identity(),
@@ -358,9 +409,20 @@ impl ForwardModel {
         let mut builder = ModelBuilder::nominal(spec)?;
         let n = spec.sensor_positions_mm.len();
         let mut seen = std::collections::HashSet::new();
+        let k = 1 + spec.more_magnets.len();
         for e in &spec.effects {
             if !e.repeatable() && !seen.insert(e.name()) {
                 return Err(invalid("effects", format!("{} appears more than once", e.name())));
+            }
+            if k > 1 && MAGNET_DEPENDENT.contains(&e.name()) {
+                return Err(invalid(
+                    "effects",
+                    format!(
+                        "{} describes one magnet; a model of {k} magnets (more_magnets) takes only the terms \
+                         that do not depend on the magnet",
+                        e.name()
+                    ),
+                ));
             }
             e.validate(n)?;
             e.install(&mut builder)?;
@@ -373,10 +435,15 @@ impl ForwardModel {
         self.sensors.len()
     }
 
-    /// Field of the magnet body turned by `rot` (body -> array axes) at `r`
-    /// from its centre, strength `k`.
-    fn body_field(&self, r: &Vector3<f64>, rot: &Matrix3<f64>, k: f64) -> Vector3<f64> {
-        match self.body {
+    /// Number of magnets K (poses per frame).
+    pub fn n_magnets(&self) -> usize {
+        1 + self.more.len()
+    }
+
+    /// Field of the magnet body `body` (`None`: a point dipole) turned by
+    /// `rot` (body -> array axes) at `r` from its centre, strength `k`.
+    fn body_field_of(&self, body: Option<Body>, r: &Vector3<f64>, rot: &Matrix3<f64>, k: f64) -> Vector3<f64> {
+        match body {
             None => dipole_field(r, &(rot * self.magnetization), k),
             Some(body) => BodySource {
                 body,
@@ -443,16 +510,116 @@ impl ForwardModel {
     /// Field of the magnet (and its soft-iron image) at point `x` for the
     /// magnet at `p` turned by `rot` (array frame).
     fn magnet_field_at(&self, x: &Vector3<f64>, p: &Vector3<f64>, rot: &Matrix3<f64>) -> Vector3<f64> {
-        let k = self.strength;
-        let mut b = self.body_field(&(x - p), rot, k);
+        self.magnet_field_of(self.body, self.strength, x, p, rot)
+    }
+
+    /// [`Self::magnet_field_at`] of a magnet of body `body` and strength `k`.
+    fn magnet_field_of(
+        &self,
+        body: Option<Body>,
+        k: f64,
+        x: &Vector3<f64>,
+        p: &Vector3<f64>,
+        rot: &Matrix3<f64>,
+    ) -> Vector3<f64> {
+        let mut b = self.body_field_of(body, &(x - p), rot, k);
         if let Some((zp, si)) = self.image {
             if si != 0.0 {
                 let pi = Vector3::new(p.x, p.y, 2.0 * zp - p.z);
                 let ri = Matrix3::from_diagonal(&Vector3::new(-1.0, -1.0, 1.0)) * rot;
-                b += self.body_field(&(x - pi), &ri, si * k);
+                b += self.body_field_of(body, &(x - pi), &ri, si * k);
             }
         }
         b
+    }
+
+    /// K > 1: the summed field of every magnet (each with its image) at `x`,
+    /// the magnets placed at `placed` (centre, body rotation; array frame).
+    fn magnets_field_at(&self, x: &Vector3<f64>, placed: &[(Vector3<f64>, Matrix3<f64>)]) -> Vector3<f64> {
+        let (p0, r0) = &placed[0];
+        let mut b = self.magnet_field_at(x, p0, r0);
+        for ((p, rot), (body, k)) in placed[1..].iter().zip(&self.more) {
+            b += self.magnet_field_of(*body, *k, x, p, rot);
+        }
+        b
+    }
+
+    /// K > 1: the source part at sensor `i` of the magnets at `placed`, with
+    /// the `local_iron` dipoles they induce together (`moments`).
+    fn magnets_source_at(
+        &self,
+        placed: &[(Vector3<f64>, Matrix3<f64>)],
+        moments: &[Vector3<f64>],
+        i: usize,
+    ) -> Vector3<f64> {
+        let s = &self.sensors[i];
+        let mut b = self.magnets_field_at(s, placed);
+        for ((x, _), m) in self.iron.iter().zip(moments) {
+            b += dipole_field(&(s - x), m, 1.0);
+        }
+        b
+    }
+
+    /// K > 1: the `local_iron` dipoles induced by the summed field of the magnets at `placed`.
+    fn magnets_iron_moments(&self, placed: &[(Vector3<f64>, Matrix3<f64>)]) -> Vec<Vector3<f64>> {
+        self.iron
+            .iter()
+            .map(|(x, c)| self.magnets_field_at(x, placed) * *c)
+            .collect()
+    }
+
+    /// K > 1: each magnet's track (its pose in every frame) from frame-major poses (T·K).
+    fn tracks(&self, poses: &[PoseState]) -> Vec<Vec<PoseState>> {
+        let k = self.n_magnets();
+        (0..k)
+            .map(|j| poses.iter().skip(j).step_by(k).copied().collect())
+            .collect()
+    }
+
+    /// K > 1: the magnets of frame `f` at time `t[f] + dt` (interpolated along
+    /// their tracks when `dt != 0`), placed in the array frame.
+    fn placed_magnets(
+        &self,
+        tracks: &[Vec<PoseState>],
+        t: &[f64],
+        f: usize,
+        dt: f64,
+    ) -> Vec<(Vector3<f64>, Matrix3<f64>)> {
+        tracks
+            .iter()
+            .map(|tr| {
+                let (p, u, r0) = self.pose_at(tr, t, f, dt);
+                self.array_frame_body(&p, &u, r0.as_ref())
+            })
+            .collect()
+    }
+
+    /// K > 1: the source part at sensor `i` of frame `f` (time lag and the sensor's skew applied).
+    fn magnets_source_sensor_of(&self, tracks: &[Vec<PoseState>], t: &[f64], f: usize, i: usize) -> Vector3<f64> {
+        let dt = self.skew.as_ref().map(|v| v[i]).unwrap_or(0.0) - self.lag;
+        let placed = self.placed_magnets(tracks, t, f, dt);
+        self.magnets_source_at(&placed, &self.magnets_iron_moments(&placed), i)
+    }
+
+    /// K > 1: the source part (T·N) of every frame.
+    fn magnets_source_fields(&self, poses: &[PoseState], t: &[f64]) -> Vec<Vector3<f64>> {
+        let n = self.n_sensors();
+        let tracks = self.tracks(poses);
+        let mut out = vec![Vector3::zeros(); t.len() * n];
+        out.par_chunks_mut(n).enumerate().for_each(|(f, o)| {
+            if self.skew.is_some() {
+                for (i, b) in o.iter_mut().enumerate() {
+                    *b = self.magnets_source_sensor_of(&tracks, t, f, i);
+                }
+            } else {
+                let placed = self.placed_magnets(&tracks, t, f, -self.lag);
+                let moments = self.magnets_iron_moments(&placed);
+                for (i, b) in o.iter_mut().enumerate() {
+                    *b = self.magnets_source_at(&placed, &moments, i);
+                }
+            }
+        });
+        out
     }
 
     /// The `local_iron` dipoles (uT·mm³ vectors) induced by the magnet.
@@ -561,12 +728,19 @@ impl ForwardModel {
     ) -> Result<()> {
         self.check_times(poses, t)?;
         let n = self.n_sensors();
-        if i >= n || fields.len() != poses.len() * n {
+        if i >= n || fields.len() != t.len() * n {
             return Err(invalid("fields", format!("sensor {i} of {n}, {} fields", fields.len())));
         }
-        fields.par_chunks_mut(n).enumerate().for_each(|(k, o)| {
-            o[i] = self.source_sensor_of(poses, t, k, i);
-        });
+        if self.more.is_empty() {
+            fields.par_chunks_mut(n).enumerate().for_each(|(k, o)| {
+                o[i] = self.source_sensor_of(poses, t, k, i);
+            });
+        } else {
+            let tracks = self.tracks(poses);
+            fields.par_chunks_mut(n).enumerate().for_each(|(f, o)| {
+                o[i] = self.magnets_source_sensor_of(&tracks, t, f, i);
+            });
+        }
         if fields
             .iter()
             .skip(i)
@@ -647,9 +821,27 @@ impl ForwardModel {
         Effect::acts_on_source(name)
     }
 
-    /// The source part (T·N) for all frames, see [`ForwardModel::source_frame`].
+    /// The source part (T·N) for all frames, see [`ForwardModel::source_frame`];
+    /// with K magnets `poses` holds T·K poses (frame-major) and the K fields add.
     pub fn source_fields(&self, poses: &[PoseState], t: &[f64]) -> Result<Vec<Vector3<f64>>> {
         self.check_times(poses, t)?;
+        let n = self.n_sensors();
+        let out = if self.more.is_empty() {
+            self.single_source_fields(poses, t)
+        } else {
+            self.magnets_source_fields(poses, t)
+        };
+        if let Some(bad) = out.iter().position(|b| b.iter().any(|v| !v.is_finite())) {
+            let s = self.sensors[bad % n];
+            return Err(Error::InsideMagnet {
+                point_mm: [s.x, s.y, s.z],
+            });
+        }
+        Ok(out)
+    }
+
+    /// One magnet: the source part (T·N) of every frame.
+    fn single_source_fields(&self, poses: &[PoseState], t: &[f64]) -> Vec<Vector3<f64>> {
         let n = self.n_sensors();
         let mut out = vec![Vector3::zeros(); poses.len() * n];
         out.par_chunks_mut(n).enumerate().for_each(|(k, o)| {
@@ -662,13 +854,7 @@ impl ForwardModel {
                 self.source_frame_oriented(&p, &u, r0.as_ref(), o);
             }
         });
-        if let Some(bad) = out.iter().position(|b| b.iter().any(|v| !v.is_finite())) {
-            let s = self.sensors[bad % n];
-            return Err(Error::InsideMagnet {
-                point_mm: [s.x, s.y, s.z],
-            });
-        }
-        Ok(out)
+        out
     }
 
     /// Apply the response part to source fields (T·N) at times `t`.
@@ -683,12 +869,23 @@ impl ForwardModel {
     }
 
     fn check_times(&self, poses: &[PoseState], t: &[f64]) -> Result<()> {
-        if poses.len() != t.len() {
+        let k = self.n_magnets();
+        if poses.len() != t.len() * k {
             return Err(Error::Shape {
                 arg: "t",
-                expected: format!("({},)", poses.len()),
+                expected: format!(
+                    "({},) for {} poses of {k} magnets per frame",
+                    poses.len() / k,
+                    poses.len()
+                ),
                 got: format!("({},)", t.len()),
             });
+        }
+        if k > 1 && self.frame_orientations.is_some() {
+            return Err(invalid(
+                "orientations",
+                format!("per-frame reference orientations of {k} magnets are not supported (none of the terms a model of several magnets takes needs them)"),
+            ));
         }
         if let Some(i) = t.iter().position(|v| !v.is_finite()) {
             return Err(Error::NonFinite {

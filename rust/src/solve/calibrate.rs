@@ -115,8 +115,14 @@ impl<'a> CalibrationProblem<'a> {
             .and_then(Value::as_array)
             .map(Vec::len)
             .unwrap_or(0);
-        let t = data.poses.len();
-        if data.t.len() != t || data.measured.len() != t * n || data.weights.len() != t * n {
+        // K magnets (`more_magnets` in the spec): K poses per frame, frame-major
+        let k = 1 + base
+            .pointer("/more_magnets")
+            .and_then(Value::as_array)
+            .map(Vec::len)
+            .unwrap_or(0);
+        let t = data.t.len();
+        if data.poses.len() != t * k || data.measured.len() != t * n || data.weights.len() != t * n {
             return Err(Error::Shape {
                 arg: "readings",
                 expected: format!("{t} frames x {n} sensors"),
