@@ -10,6 +10,7 @@ __all__ = [
     "FrameSolver",
     "LookupTable",
     "MagrsError",
+    "ModelSolver",
     "__version__",
     "calibrate",
     "check_model",
@@ -97,7 +98,14 @@ def simulate_model(
     magnet frame is where ``marker_offset`` and ``magnetization_tilt`` live; a given
     orientation is turned by the shortest arc onto the pose axis when they differ. The
     same keyword, with the same meaning, exists on ``calibrate``, ``model_jacobian`` and
-    ``localize_model``."""
+    ``localize_model``.
+
+    A spec of K > 1 magnets (``more_magnets``: magnets 1..K-1, ``source`` magnet 0) takes
+    K poses per frame, ``poses`` (T*K, 6) frame-major, and sums their fields before the
+    sensor-side terms; it refuses ``orientations`` and the magnet-dependent terms
+    (moment_scale, finite_magnet_size, magnetization_tilt, marker_offset). ``calibrate``
+    and ``model_jacobian`` take such a spec with the poses held fixed (``fit_poses`` and
+    ``profile_poses`` refused); ``localize_model`` refuses it."""
 
 def calibrate(
     model_json: str,
@@ -190,6 +198,41 @@ class FrameSolver:
     ) -> tuple[npt.NDArray[np.float64], float, npt.NDArray[np.float64], bool, float, int, float]:
         """Frame (N, 3) uT, start (1, 6) or None (multi-start): pose (6,), residual_uT,
         covariance (6, 6), converged, chi2, n_used, ``|C b|²`` (NaN without ``null_map``)."""
+
+@final
+class ModelSolver:
+    """A composed forward model (model.json) parsed and composed once, solved for many
+    batches or single frames (what ``localize_model`` does per call, without re-reading
+    the JSON). ``jacobian``: ``"analytic"`` (the model's pose Jacobian, default) or
+    ``"finite_difference"`` (forward differences, the reference path)."""
+
+    def __new__(cls, model_json: str, *, max_iterations: int = 100, jacobian: str = "analytic") -> ModelSolver: ...
+    @property
+    def n_sensors(self) -> int: ...
+    def localize(
+        self,
+        readings: npt.NDArray[np.float64],
+        weights: npt.NDArray[np.float64],
+        init: npt.NDArray[np.float64],
+        t: npt.NDArray[np.float64],
+        *,
+        init_in_array_frame: bool = True,
+        orientations: Optional[npt.NDArray[np.float64]] = None,
+        threads: Optional[int] = None,
+    ) -> dict[str, npt.NDArray[np.generic]]:
+        """``localize_model`` with this model: frames (T, N, 3) uT, weights (T, N, 3) 1/uT,
+        starts (T, 6), times (T,) s; ``threads`` workers (None: every core)."""
+
+    def solve(
+        self,
+        frame: npt.NDArray[np.float64],
+        weights: npt.NDArray[np.float64],
+        init: npt.NDArray[np.float64],
+        t_s: float = 0.0,
+    ) -> tuple[npt.NDArray[np.float64], float, npt.NDArray[np.float64], bool, float, int, float]:
+        """One frame (N, 3) uT with weights (N, 3) from ``init`` (6,) in the reference frame,
+        on the calling thread: pose (6,), residual_uT, covariance (6, 6), converged, chi2
+        (the weighted cost), n_used, NaN."""
 
 # ---- PIRNet lookup-table compensation (rust/src/lut.rs) ----
 @final

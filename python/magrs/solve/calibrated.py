@@ -1,7 +1,7 @@
 """Localisation with a calibrated forward model (model.json of ``magrs diagnose``).
 
 :func:`localize_calibrated` solves each frame with the composed model in
-Rust (``_core.localize_model``) and returns the same :class:`Localization` as
+Rust (a ``_core.ModelSolver`` kept per model spec, :func:`model_solver`) and returns the same :class:`Localization` as
 :func:`magrs.localize`; :func:`refit_calibrated` re-fits the ambient field
 and/or the magnet strength of a calibrated model on a batch of frames, every
 frame's pose free (the joint Schur-complement LM of the diagnosis), for a rig
@@ -10,6 +10,8 @@ that was moved or a magnet that was swapped after the diagnosis.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from dataclasses import replace
 from typing import Any, Optional
 
@@ -32,6 +34,31 @@ from .source import localize_source
 
 REFIT_MAX_FRAMES = 1000
 """At most this many frames (evenly spaced) enter a joint re-fit."""
+
+
+SOLVER_CACHE = 8
+"""At most this many composed models are kept parsed (:func:`model_solver`)."""
+
+_solvers: OrderedDict[tuple[str, int], _core.ModelSolver] = OrderedDict()
+_solvers_lock = threading.Lock()
+
+
+def model_solver(spec_json: str, max_iterations: int = 100) -> _core.ModelSolver:
+    """The core's solver of a model spec (JSON), parsed and composed once: the last
+    :data:`SOLVER_CACHE` specs are kept, so a model solved batch after batch (a chunked
+    ``Tracker.localize``, a live batch loop) is not re-read per call."""
+    key = (spec_json, max_iterations)
+    with _solvers_lock:
+        solver = _solvers.get(key)
+        if solver is not None:
+            _solvers.move_to_end(key)
+            return solver
+    solver = _core.ModelSolver(spec_json, max_iterations=max_iterations)
+    with _solvers_lock:
+        _solvers[key] = solver
+        while len(_solvers) > SOLVER_CACHE:
+            _solvers.popitem(last=False)
+    return solver
 
 
 def _times(t: Optional[Any], n_frames: int) -> np.ndarray:
@@ -93,14 +120,13 @@ def localize_calibrated(
             raise MagrsError(f"init: expected shape (6,) or ({b.shape[0]}, 6), got {x0.shape}")
     bad = ~np.all(np.isfinite(x0), axis=1)
     x0 = np.where(bad[:, None], np.array([0.0, 0.0, 100.0, 0.0, 0.0, 1.0]), x0)
-    out = _core.localize_model(
-        model.spec_json,
+    out = model_solver(model.spec_json, int(max_iterations)).localize(
         np.nan_to_num(b),
         w,
         np.ascontiguousarray(x0, dtype=np.float64),
         tt,
         init_in_array_frame=init_in_array_frame,
-        max_iterations=int(max_iterations),
+        threads=threads,
     )
     res = Localization.from_core(out)
     if bad.any():  # no usable start: no solution

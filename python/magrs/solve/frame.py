@@ -179,6 +179,7 @@ class CalibratedStep:
     def __init__(self, model: CalibratedModel, min_components: int) -> None:
         self.model = model
         self.spec_json = model.spec_json
+        self.solver = _core.ModelSolver(self.spec_json, max_iterations=100)  # parsed and composed once
         self.min_components = int(min_components)
         w = model.weights(np.zeros((1, model.n_sensors, 3)))[0]
         w.setflags(write=False)
@@ -224,14 +225,13 @@ class CalibratedStep:
 
     def solve(self, b: np.ndarray, w: np.ndarray, prev: np.ndarray, t: Optional[np.ndarray]) -> Localization:
         """One frame ``b`` (N, 3) with weights ``w``, warm-started from ``prev`` (1, 6) in the model's frame."""
-        d = _core.localize_model(
-            self.spec_json,
+        d = self.solver.localize(
             np.nan_to_num(b)[None],
             w[None],
             prev,
             self.zero_t if t is None else t,
             init_in_array_frame=False,
-            max_iterations=100,
+            threads=1,
         )
         return Localization.from_core(d)
 

@@ -2,17 +2,25 @@
 //! path of `magrs.Tracker.step`). Everything but the frame, the start and
 //! the restart threshold is parsed and checked once, when the solver is
 //! built; a call returns a tuple (no dict, two small arrays).
+//! `ModelSolver`: the same for a composed forward model (model.json), for
+//! batches (`localize`, the dict of `localize_model`) and single frames
+//! (`solve`, the tuple).
 
 use nalgebra::{Matrix3, Vector3};
 use numpy::ndarray::{Array1, Array2};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2, PyReadonlyArray3};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
-use super::localize::{rotation_matrices, workspace_box, ScalarOrAxes};
-use super::{guarded, poses, vectors2};
+use super::localize::{results_dict, rotation_matrices, workspace_box, ScalarOrAxes};
+use super::{guarded, poses, run_batch, vectors2, vectors3};
 use crate::error::Error;
 use crate::physics::fields::AnySource;
-use crate::solve::localize::{localize_batch, Batch, LocalizeOptions, SensorAxes, Unknowns};
+use crate::physics::model::ForwardModel;
+use crate::solve::localize::{
+    localize_batch, localize_with_model_opts, Batch, FrameResult, LocalizeOptions, ModelJacobian, ModelLocalizeOptions,
+    SensorAxes, Unknowns,
+};
 use crate::solve::solver::LmOptions;
 
 /// One frame's answer: pose (6,), RMS residual (uT), covariance (6, 6),
@@ -221,4 +229,188 @@ impl FrameSolver {
             },
         }
     }
+}
+
+/// A composed forward model (model.json) parsed, validated and composed
+/// once (sensor points, response matrices, faults and clipping levels), then
+/// solved for as many batches or single frames as the caller likes: what
+/// `localize_model` does per call, without re-reading the JSON.
+#[pyclass(name = "ModelSolver", module = "magrs._core", frozen)]
+pub(super) struct ModelSolver {
+    model: ForwardModel,
+    opts: ModelLocalizeOptions,
+}
+
+/// The Jacobian of a name (`"analytic"` or `"finite_difference"`).
+fn jacobian_of(name: &str) -> Result<ModelJacobian, Error> {
+    match name {
+        "analytic" => Ok(ModelJacobian::Analytic),
+        "finite_difference" => Ok(ModelJacobian::FiniteDifference),
+        other => Err(Error::Invalid {
+            arg: "jacobian",
+            message: format!("expected \"analytic\" or \"finite_difference\", got {other:?}"),
+        }),
+    }
+}
+
+#[pymethods]
+impl ModelSolver {
+    #[new]
+    #[pyo3(signature = (model_json, *, max_iterations = 100, jacobian = "analytic"))]
+    fn new(model_json: &str, max_iterations: usize, jacobian: &str) -> PyResult<Self> {
+        let model = ForwardModel::from_json(model_json)?;
+        if max_iterations == 0 {
+            return Err(Error::Invalid {
+                arg: "max_iterations",
+                message: "must be >= 1".into(),
+            }
+            .into());
+        }
+        let opts = ModelLocalizeOptions {
+            lm: LmOptions {
+                max_iterations,
+                ..LmOptions::default()
+            },
+            jacobian: jacobian_of(jacobian)?,
+            parallel: true,
+        };
+        Ok(ModelSolver { model, opts })
+    }
+
+    /// Number of sensors of the model.
+    #[getter]
+    fn n_sensors(&self) -> usize {
+        self.model.n_sensors()
+    }
+
+    /// `localize_model` with this model: frames (T, N, 3) with weights
+    /// (T, N, 3), starts (T, 6) in the array frame (or, with
+    /// `init_in_array_frame=False`, the reference frame), times (T,);
+    /// `orientations` (T, 4) per-frame body orientations; `threads` as for
+    /// `localize` (None: every core). Returns the results dict of
+    /// `localize_model`.
+    #[pyo3(signature = (readings, weights, init, t, *, init_in_array_frame = true, orientations = None, threads = None))]
+    #[allow(clippy::too_many_arguments)]
+    fn localize<'py>(
+        &self,
+        py: Python<'py>,
+        readings: PyReadonlyArray3<'py, f64>,
+        weights: PyReadonlyArray3<'py, f64>,
+        init: PyReadonlyArray2<'py, f64>,
+        t: PyReadonlyArray1<'py, f64>,
+        init_in_array_frame: bool,
+        orientations: Option<PyReadonlyArray2<'py, f64>>,
+        threads: Option<usize>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let n = self.model.n_sensors();
+        let r = vectors3("readings", &readings.as_array(), n)?;
+        let w = vectors3("weights", &weights.as_array(), n)?;
+        let mut x0 = poses("init", &init.as_array(), 1.0)?;
+        let t: Vec<f64> = t.as_array().iter().copied().collect();
+        let oriented = super::frame_orientations(orientations, x0.len())?;
+        let with_orientations;
+        // the kept model has no per-frame orientations; a copy gets them
+        let model = match oriented {
+            None => &self.model,
+            o => {
+                let mut m = self.model.clone();
+                m.set_frame_orientations(o);
+                with_orientations = m;
+                &with_orientations
+            }
+        };
+        if init_in_array_frame {
+            for (k, s) in x0.iter_mut().enumerate() {
+                let (p, u) = model.reference_pose_oriented(&s.position, &s.axis, model.frame_orientation(k));
+                s.position = p;
+                s.axis = u;
+            }
+        }
+        let res = py.allow_threads(|| {
+            guarded("ModelSolver.localize", || {
+                run_batch(threads, x0.len(), |parallel| {
+                    let opts = ModelLocalizeOptions { parallel, ..self.opts };
+                    localize_with_model_opts(model, &r, &w, &x0, &t, &opts)
+                })
+            })
+        })?;
+        let d = results_dict(py, &res)?;
+        d.set_item("chi2", d.get_item("cost")?)?;
+        Ok(d)
+    }
+
+    /// One frame (N, 3) with weights (N, 3) at time `t_s`, from `init` (6,)
+    /// in the model's reference frame, on the calling thread. Returns
+    /// `(pose (6,), residual_uT, covariance (6, 6), converged, chi2, n_used,
+    /// nan)` (the answer tuple of `FrameSolver.solve`; chi2 the weighted cost).
+    #[pyo3(signature = (frame, weights, init, t_s = 0.0))]
+    fn solve<'py>(
+        &self,
+        py: Python<'py>,
+        frame: PyReadonlyArray2<'py, f64>,
+        weights: PyReadonlyArray2<'py, f64>,
+        init: PyReadonlyArray1<'py, f64>,
+        t_s: f64,
+    ) -> PyResult<FrameAnswer<'py>> {
+        let n = self.model.n_sensors();
+        let r = vectors2("frame", &frame.as_array())?;
+        let w = vectors2("weights", &weights.as_array())?;
+        for (arg, v) in [("frame", &r), ("weights", &w)] {
+            if v.len() != n {
+                return Err(Error::Shape {
+                    arg,
+                    expected: format!("({n}, 3)"),
+                    got: format!("({}, 3)", v.len()),
+                }
+                .into());
+            }
+        }
+        let i = init.as_array();
+        let x0 = poses(
+            "init",
+            &i.view()
+                .into_shape_with_order((1, i.len()))
+                .map_err(|_| shape_err(i.len()))?,
+            1.0,
+        )?;
+        let opts = ModelLocalizeOptions {
+            parallel: false,
+            ..self.opts
+        };
+        let res = py.allow_threads(|| {
+            guarded("ModelSolver.solve", || {
+                localize_with_model_opts(&self.model, &r, &w, &x0, &[t_s], &opts)
+            })
+        })?;
+        let fr = &res[0];
+        let c6 = fr.covariance6();
+        Ok((
+            pose_array(fr).into_pyarray(py),
+            fr.rms,
+            Array2::from_shape_fn((6, 6), |(i, j)| c6[(i, j)]).into_pyarray(py),
+            fr.converged(),
+            fr.cost,
+            fr.n_used,
+            f64::NAN,
+        ))
+    }
+}
+
+fn shape_err(len: usize) -> Error {
+    Error::Shape {
+        arg: "init",
+        expected: "(6,)".into(),
+        got: format!("({len},)"),
+    }
+}
+
+/// The (6,) pose of a frame result (position, axis).
+fn pose_array(fr: &FrameResult) -> Array1<f64> {
+    Array1::from_iter((0..6).map(|k| {
+        if k < 3 {
+            fr.state.position[k]
+        } else {
+            fr.state.axis[k - 3]
+        }
+    }))
 }

@@ -5,7 +5,7 @@
 //! This file holds the module init, the error mapping, the shared array
 //! conversions and the thread pools; the functions live one file per domain:
 //! [`fields`] (`field_batch`, `simulate_model`), [`localize`] (`localize`,
-//! `termination_names`), [`frame`] (`FrameSolver`: one live frame per call), [`calibrate`] (`calibrate`, `model_jacobian`,
+//! `termination_names`), [`frame`] (`FrameSolver`: one live frame per call; `ModelSolver`: a composed model kept parsed), [`calibrate`] (`calibrate`, `model_jacobian`,
 //! `localize_model`, `check_model`), [`multi`] (`localize_multi`) and [`lut`] (`LookupTable`,
 //! `lut_corrections`, `slerp`).
 //!
@@ -206,6 +206,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(localize::localize, m)?)?;
     m.add_function(wrap_pyfunction!(localize::termination_names, m)?)?;
     m.add_class::<frame::FrameSolver>()?;
+    m.add_class::<frame::ModelSolver>()?;
     m.add_function(wrap_pyfunction!(multi::localize_multi, m)?)?;
     m.add_function(wrap_pyfunction!(fields::simulate_model, m)?)?;
     m.add_function(wrap_pyfunction!(calibrate::check_model, m)?)?;
