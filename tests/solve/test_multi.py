@@ -262,12 +262,13 @@ def test_cli_magnets_k(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def
     assert "--lut: K > 1 magnets (n_magnets=2) take a source model only" in capsys.readouterr().err
 
 
-def test_diagnose_and_pirnet_refuse_k_magnets_by_name() -> None:
+def test_diagnose_blind_and_pirnet_refuse_k_magnets_by_name() -> None:
+    # diagnose of K magnets with reference poses: tests/diagnose/test_multi_magnet.py
     rig = magrs.Rig(RIG.sensor_positions, magnets=[magrs.Magnet(), magrs.Magnet()])
     truth = _unit(TWO)
     rec = magrs.Recording(rig=rig, t=np.arange(3.0), B=magrs.simulate(rig, truth), pose=truth)
-    with pytest.raises(magrs.MagrsError, match="diagnose supports one magnet"):
-        magrs.diagnose.diagnose(rec)
+    with pytest.raises(magrs.MagrsError, match=r"2 magnets .* no reference poses"):
+        magrs.diagnose.diagnose(rec, blind=True)
     train = pytest.importorskip("magrs.learn.train")
     with pytest.raises(magrs.MagrsError, match="PIRNet learns one magnet"):
         train.pairs_from_recording(rec)

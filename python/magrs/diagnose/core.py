@@ -20,6 +20,13 @@ noise floor:
 
 **Blind** (no reference poses, :mod:`.blind`): every configuration's pose is
 an unknown fitted jointly with the parameters; frame effects are not tested.
+
+**K magnets** (reference poses (T, K, 6), ``/magnets/<k>``): the core sums the
+K fields before the sensor-side terms, and the selection tries only the
+catalogue terms that do not depend on the magnet; the magnet-dependent ones
+(:attr:`magrs.effects.Effect.magnet_dependent`: moment scale, finite size,
+magnetisation tilt, marker offset) are not tried and the report says so
+(``not_tried``). Blind diagnosis and the held-out localisation need one magnet.
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ import numpy as np
 from .._json import jsonable
 from ..errors import MagrsError
 from ..io import Recording
+from ..physics.effects import CATALOGUE
 from ..physics.model import CalibratedModel
 from ..rig import Rig
 from . import blind as _blind
@@ -78,6 +86,10 @@ class Diagnosis:
     figures: dict[str, Any] = field(default_factory=dict, repr=False)
     #: What the data cannot fix (blind mode): directions along which the poses absorb a parameter.
     gauge: list[str] = field(default_factory=list)
+    #: Magnets present at once (K); with K > 1 the report lists what was not tried and why.
+    n_magnets: int = 1
+    #: Catalogue terms the diagnosis did not try (``{"name", "reason"}``): the magnet-dependent ones with K > 1.
+    not_tried: list[dict[str, str]] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -99,6 +111,9 @@ class Diagnosis:
         d["rejected"] = self.rejected
         if self.gauge:
             d["gauge"] = self.gauge
+        if self.n_magnets > 1:
+            d["n_magnets"] = self.n_magnets
+            d["not_tried"] = self.not_tried
         return d
 
     def write(self, out_dir: PathLike) -> dict[str, Path]:
@@ -132,7 +147,9 @@ def diagnose(
     Parameters
     ----------
     rec : Recording
-        With reference poses (``/frames/pose``), or ``blind=True``.
+        With reference poses (``/frames/pose``), or ``blind=True``. K magnets
+        at once (poses (T, K, 6)): only the terms that do not depend on the
+        magnet are tried (see the module docs); not blind.
     rig : Rig, optional
         Nominal rig (default: the one in the recording).
     nominal : str
@@ -171,18 +188,42 @@ def diagnose(
 
 
 def _check_diagnosable(rec: Recording, blind: bool) -> None:
-    """Refuse, naming the item, a recording with nothing to diagnose: no frames, no readings, no known pose."""
-    if rec.rig.n_magnets > 1 or (rec.pose is not None and rec.pose.ndim == 3):
+    """Refuse, naming the item, a recording with nothing to diagnose: no frames,
+    no readings, no known pose; K magnets without reference poses (blind)."""
+    k = n_magnets_of(rec)
+    if k > 1 and (blind or rec.pose is None):
         raise MagrsError(
-            f"recording: {rec.rig.n_magnets} magnets (/magnets/<k>); diagnose supports one magnet so far "
-            "(docs/multi.md: localize K magnets with magrs localize --magnets K)"
+            f"recording: {k} magnets (/magnets/<k>) and no reference poses (/frames/pose (T, K, 6)) or blind=True; "
+            "a diagnosis of several magnets needs their reference poses (docs/multi.md)"
         )
     if rec.n_frames == 0:
         raise MagrsError("recording: /frames holds no frames, nothing to diagnose")
     if not np.isfinite(rec.B).any():
         raise MagrsError("recording: /frames/B holds no finite reading, nothing to diagnose")
-    if not blind and rec.pose is not None and not np.all(np.isfinite(rec.pose), axis=1).any():
+    if not blind and rec.pose is not None and not np.isfinite(rec.pose.reshape(len(rec.pose), -1)).all(axis=1).any():
         raise MagrsError("recording: /frames/pose has no known reference pose (every row NaN); diagnose it blind")
+
+
+def n_magnets_of(rec: Recording) -> int:
+    """Magnets K of a recording: its reference poses' (T, K, 6), else its rig's magnets."""
+    if rec.pose is not None and rec.pose.ndim == 3:
+        return int(rec.pose.shape[1])
+    return int(rec.rig.n_magnets)
+
+
+#: Why a magnet-dependent term is not tried with K > 1 magnets (the report's ``not_tried``).
+NOT_TRIED_K = (
+    "describes one magnet (its body, strength, magnetisation or the tracked point on it); "
+    "with {k} magnets one set of parameters would not say which magnet it belongs to, so it is not tried "
+    "(the fields of the {k} magnets are summed with their nominal bodies)"
+)
+
+
+def magnet_terms_not_tried(k: int) -> list[dict[str, str]]:
+    """The catalogue terms a diagnosis of ``k`` > 1 magnets does not try, with the reason (empty for one magnet)."""
+    if k <= 1:
+        return []
+    return [{"name": n, "reason": NOT_TRIED_K.format(k=k)} for n, c in CATALOGUE.items() if c.magnet_dependent]
 
 
 def fit_figures(data: Data, pred: np.ndarray, chi2_per_dof: float) -> dict[str, float]:
@@ -234,7 +275,8 @@ def _diagnose(
 ) -> Diagnosis:
     """The steps: noise floor and reduction, locate, select, simplify, report."""
     data_all = prepare(rec, rig, settings.max_groups)
-    hold, fit_idx = _split(len(data_all.poses), settings.holdout_fraction, blind)
+    # K magnets: no held-out localisation (one magnet only), every configuration is fitted
+    hold, fit_idx = _split(len(data_all.poses), settings.holdout_fraction, blind or data_all.n_magnets > 1)
     model = Model(rig, nominal, data_all.subset(fit_idx), free_poses=blind)
     if blind:
         model = _blind.refine_nominal_poses(model)
@@ -242,12 +284,16 @@ def _diagnose(
     nominal_pred = model.predict([])
     before_pred = _before_prediction(sim, rec, data_all, fit_idx, nominal_pred)
     say("locating the mismatch")
-    loc = locate(model.data, before_pred)
+    loc = locate(model.data.nearest_magnet_view(), before_pred)
     chi2_0 = float(np.sum(weighted_residuals(model.data, nominal_pred) ** 2))
     before = fit_figures(model.data, nominal_pred, chi2_0 / ctx.dof(0))
     st = State(model, [], chi2_0)
     add_discrete_terms(ctx, st, nominal_pred)
-    st = forward_selection(ctx, st, candidate_pool(rig, nominal, model.data, blind))
+    k = model.data.n_magnets
+    pool = [c for c in candidate_pool(rig, nominal, model.data, blind) if k == 1 or not c.magnet_dependent]
+    for skip in magnet_terms_not_tried(k):
+        say(f"  not tried ({k} magnets): {skip['name']}")
+    st = forward_selection(ctx, st, pool)
     simplify(ctx, st)
     st = validate_final(ctx, st)
     return _report(ctx, st, rec, data_all, hold, loc, before, nominal_pred)
@@ -279,8 +325,14 @@ def _report(
         before=before,
         after=after,
         effects=effect_entries(st.accepted),
-        confounded=confounded({e.name for e in st.accepted}),
-        unexplained=unexplained(data, final_pred, after["chi2_per_dof"], n_unknowns, ctx.settings.chi2_target),
+        confounded=[
+            pair
+            for pair in confounded({e.name for e in st.accepted})
+            if data.n_magnets == 1 or not any(CATALOGUE[n].magnet_dependent for n in pair)
+        ],
+        unexplained=unexplained(
+            data.nearest_magnet_view(), final_pred, after["chi2_per_dof"], n_unknowns, ctx.settings.chi2_target
+        ),
         localization=localization,
         locate=loc,
         rejected=ctx.rejected,
@@ -288,6 +340,8 @@ def _report(
         mode=_blind.MODE if ctx.blind else SUPERVISED,
         noise_source=data.noise_source,
         gauge=_blind.gauge_notes(st.accepted) if ctx.blind else [],
+        n_magnets=data.n_magnets,
+        not_tried=magnet_terms_not_tried(data.n_magnets),
         figures={
             "before_z": loc,
             "after_map": np.sqrt((z * z).sum(axis=0) / np.maximum((data.w > 0).sum(axis=0), 1)),

@@ -26,7 +26,7 @@ class Data:
     """Configuration means and their weights (G configurations, N sensors)."""
 
     rig: Rig
-    poses: np.ndarray  # (G, 6) reference pose per configuration, mm and unit axis
+    poses: np.ndarray  # (G, 6) reference pose per configuration, mm and unit axis; (G, K, 6) for K > 1 magnets
     t: np.ndarray  # (G,) mean time, s
     mean: np.ndarray  # (G, N, 3) configuration means, uT (NaN where masked)
     w: np.ndarray  # (G, N, 3) weights sqrt(n)/sigma, 1/uT, 0 where masked
@@ -52,6 +52,20 @@ class Data:
             ss_within=self.ss_within[idx],
             n_rep=self.n_rep[idx],
         )
+
+    @property
+    def n_magnets(self) -> int:
+        """Magnets K present at once (``poses`` is (G, K, 6) when K > 1)."""
+        return 1 if self.poses.ndim == 2 else int(self.poses.shape[1])
+
+    def nearest_magnet_view(self) -> Data:
+        """The data with one pose per configuration, (G, 6): with K > 1
+        magnets the lowest one (nearest the array, whose field dominates), for
+        the bands and regions of the report that speak of one magnet."""
+        if self.poses.ndim == 2:
+            return self
+        j = np.argmin(self.poses[:, :, 2], axis=1)
+        return dataclasses.replace(self, poses=self.poses[np.arange(len(self.poses)), j])
 
     @property
     def n_residuals(self) -> int:
@@ -185,7 +199,7 @@ def prepare(rec: Recording, rig: Rig, max_groups: int) -> Data:
     b = rec.B
     if rec.pose is None:
         raise MagrsError("diagnose: the recording has no reference poses (/frames/pose); use blind=True")
-    known = ~np.any(np.isnan(rec.pose), axis=1)
+    known = ~np.any(np.isnan(rec.pose.reshape(len(rec.pose), -1)), axis=1)  # every magnet's pose known
     ids = rec.config if rec.config is not None else np.arange(len(b))
     clip, clipped = clip_level(b, rig, rec.config)
     _, inv = np.unique(ids, return_inverse=True)
@@ -206,7 +220,8 @@ def prepare(rec: Recording, rig: Rig, max_groups: int) -> Data:
     order = keep[np.argsort(tg[keep], kind="stable")]
     if len(edges):  # the ends of each block of consecutive frames: no neighbour to interpolate a lag from
         w[order[np.isin(order, keep[edges])]] = 0.0
-    step = np.linalg.norm(np.diff(rec.pose[known][:, :3], axis=0), axis=1) if known.sum() > 1 else np.zeros(1)
+    positions = rec.pose[known][..., :3].reshape(int(known.sum()), -1)  # (T_known, 3K)
+    step = np.linalg.norm(np.diff(positions, axis=0), axis=1) if known.sum() > 1 else np.zeros(1)
     return Data(
         rig=rig,
         poses=rec.pose[first][order],

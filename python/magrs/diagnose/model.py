@@ -12,7 +12,8 @@ import numpy as np
 
 from .. import _core
 from ..physics.effects import Effect, model_spec
-from ..rig import Rig
+from ..physics.simulation import rig_magnets
+from ..rig import Magnet, Rig
 from .data import Data
 
 
@@ -54,10 +55,27 @@ def copy_terms(terms: list[Term]) -> list[Term]:
     return [t.copy() for t in terms]
 
 
+def source_spec(magnet: Magnet, nominal: str) -> dict[str, Any]:
+    """The core's source spec of one magnet with the ``nominal`` source model."""
+    return {
+        "model": nominal,
+        "shape": magnet.shape,
+        "inner_radius_mm": float(magnet.inner_radius_mm if magnet.shape == "ring" else 0.0),
+        "outer_radius_mm": float(magnet.outer_radius_mm),
+        "length_mm": float(magnet.length_mm),
+        "strength_uT_mm3": float(magnet.strength_uT_mm3),
+    }
+
+
 class Model:
     """The nominal source (``nominal``) plus terms, over ``data``. With
     ``free_poses`` (blind mode) every configuration's pose is an unknown too:
-    fitted jointly and profiled out of screening Jacobians."""
+    fitted jointly and profiled out of screening Jacobians.
+
+    With K > 1 magnets (``data.poses`` (G, K, 6)) the spec lists magnets
+    1..K-1 in ``more_magnets`` (each its body, ``rig.magnets``), the core sums
+    their fields before the sensor-side terms, and the poses go to the core
+    as (G·K, 6), frame-major."""
 
     def __init__(self, rig: Rig, nominal: str, data: Data, free_poses: bool = False) -> None:
         self.rig = rig
@@ -68,8 +86,19 @@ class Model:
     def spec(self, terms: list[Term]) -> dict[str, Any]:
         """The forward-model spec (``ModelSpecDict``) of the source plus ``terms``."""
         d = model_spec(self.rig, self.nominal, [])
+        k = self.data.n_magnets
+        if k > 1:
+            mags = rig_magnets(self.rig, k)
+            d["source"] = source_spec(mags[0], self.nominal)
+            d["more_magnets"] = [source_spec(m, self.nominal) for m in mags[1:]]
         d["effects"] = [t.spec() for t in terms]
         return d
+
+    @property
+    def core_poses(self) -> np.ndarray:
+        """The poses as the core takes them: (G, 6), or (G·K, 6) frame-major for K magnets."""
+        p = self.data.poses
+        return p if p.ndim == 2 else np.ascontiguousarray(p.reshape(-1, 6))
 
     def paths(self, terms: list[Term], only: Optional[int] = None) -> tuple[list[str], list[float]]:
         """JSON pointers and steps of the free parameters (of term ``only``, or all)."""
@@ -84,11 +113,11 @@ class Model:
 
     def _args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         d = self.data
-        return d.poses, d.t, np.nan_to_num(d.mean), d.w
+        return self.core_poses, d.t, np.nan_to_num(d.mean), d.w
 
     def predict(self, terms: list[Term]) -> np.ndarray:
         """Predicted readings (G, N, 3), uT."""
-        return _core.simulate_model(json.dumps(self.spec(terms)), self.data.poses, self.data.t)
+        return _core.simulate_model(json.dumps(self.spec(terms)), self.core_poses, self.data.t)
 
     def wres(self, terms: list[Term]) -> np.ndarray:
         """Weighted residuals (G, N, 3), noise sigmas (0 where masked)."""

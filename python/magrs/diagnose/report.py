@@ -138,6 +138,19 @@ def _fit_html(d: Any) -> str:
     )
 
 
+def _magnets_html(d: Any) -> str:
+    """With K > 1 magnets: what the diagnosis supports and the terms it did not try."""
+    k = int(getattr(d, "n_magnets", 1))
+    if k <= 1:
+        return ""
+    names = ", ".join(html.escape(r["name"]) for r in d.not_tried) or "none"
+    return (
+        f"<p>{k} magnets at once: their fields are summed with their nominal bodies, and only the catalogue "
+        f"terms that do not depend on the magnet were tried. Not tried (they describe one magnet): {names}. "
+        "No held-out localisation (the calibrated localiser solves one magnet).</p>"
+    )
+
+
 def html_report(d: Any) -> str:
     """The report page for a :class:`magrs.diagnose.Diagnosis`."""
     figs = _figures(d)
@@ -163,7 +176,7 @@ def html_report(d: Any) -> str:
 padding:4px 8px;text-align:left;vertical-align:top}}code{{font-size:11px}}figure{{display:inline-block;margin:8px}}
 img{{max-width:100%}}.bad{{color:#a00}}</style></head><body>
 <h1>magrs diagnosis</h1>
-<p>Mode: {html.escape(d.mode)}. Noise floor {d.noise_floor_uT:.3f} uT per reading ({html.escape(d.noise_source)}).</p>{"".join(f"<p class='gauge'>Not observable: {html.escape(g)}.</p>" for g in d.gauge)}
+<p>Mode: {html.escape(d.mode)}. Noise floor {d.noise_floor_uT:.3f} uT per reading ({html.escape(d.noise_source)}).</p>{_magnets_html(d)}{"".join(f"<p class='gauge'>Not observable: {html.escape(g)}.</p>" for g in d.gauge)}
 <h2>Where the mismatch lives</h2><p>{html.escape(d.locate["summary"])}. Clipped readings: {d.locate["clipped_readings"]}.</p>
 <h2>Fit</h2>{_fit_html(d)}{loc_html}
 <h2>Effects found</h2><table><tr><th>effect</th><th>what physics was left out</th><th>evidence</th>

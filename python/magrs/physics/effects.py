@@ -148,6 +148,10 @@ class Effect:
     """Only seen in a moving (dynamic) recording."""
     sets_reference_frame: ClassVar[bool] = False
     """A calibrated model holding it localises in the frame of the reference poses."""
+    magnet_dependent: ClassVar[bool] = False
+    """It describes the magnet itself (body, strength, magnetisation, the tracked
+    point on it): a model of K > 1 magnets refuses it (the core's
+    ``MAGNET_DEPENDENT``), and the diagnosis of a K-magnet recording does not try it."""
     concentrated_by_nature: ClassVar[bool] = False
     """Its improvement may sit at a few sensors by its nature (per-sensor offsets,
     a small object near some sensors): the diagnosis accepts such a term without
@@ -526,6 +530,7 @@ class MomentScale(Effect):
         "tolerance, temperature)"
     )
     fit: ClassVar[tuple[Param, ...]] = (Param("scale", "1", 1.0, 1e-6),)
+    magnet_dependent: ClassVar[bool] = True
 
     @classmethod
     def implausible(cls, params: dict[str, Any]) -> Optional[str]:
@@ -557,6 +562,7 @@ class FiniteMagnetSize(Effect):
     left_out: ClassVar[str] = (
         "the magnet was modelled as a point dipole; near the array the field of its real body differs"
     )
+    magnet_dependent: ClassVar[bool] = True
 
     @staticmethod
     def of(rig: Rig) -> FiniteMagnetSize:
@@ -592,6 +598,7 @@ class MagnetizationTilt(Effect):
     )
     # fitted as a rotation vector in the magnet frame [e1, e2, u]; a turn about u changes nothing
     fit: ClassVar[tuple[Param, ...]] = (Param("rotation_deg", "deg", 0.0, 1e-3, (3,), free=(0, 1)),)
+    magnet_dependent: ClassVar[bool] = True
     needs_reference: ClassVar[bool] = True
 
     @classmethod
@@ -642,6 +649,7 @@ class MarkerOffset(Effect):
         "gripper) offset from it"
     )
     fit: ClassVar[tuple[Param, ...]] = (Param("offset_mm", "mm", 0.0, 1e-3, (3,)),)
+    magnet_dependent: ClassVar[bool] = True
     needs_reference: ClassVar[bool] = True
     sets_reference_frame: ClassVar[bool] = True
 
