@@ -485,3 +485,25 @@ def test_k_magnet_reference_orientations_round_trip_and_are_checked(tmp_path):
     with magrs.io.RecordingWriter(w, rig, with_pose=True, with_orientation=True) as wr:
         wr.append(np.arange(t) / 10.0, b, pose=pose, orientation=q)
     np.testing.assert_allclose(magrs.read_recording(w).orientation, q, atol=1e-12)
+
+
+def test_poses_writer_file_torn_mid_write_reads_its_complete_rows(tmp_path):
+    """A live writer killed between its datasets' resizes leaves some one row longer: read_poses reads
+    the rows every dataset holds, with a RecoveryWarning; a file written whole stays strict."""
+    from magrs.io import PosesWriter, RecoveryWarning
+
+    path = tmp_path / "torn.h5"
+    pose = np.tile([1.0, 2.0, 90.0, 0.0, 0.0, 1.0], (6, 2, 1))
+    with PosesWriter(path, 2, fit_ok=True) as w:
+        w.append(pose, np.full(6, 0.3), np.ones(6, bool), fit_ok=np.ones(6, bool))
+    with h5py.File(path, "a") as f:  # the state of a kill after the pose's resize, before residual_uT's
+        f["estimates/pose"].resize(7, axis=0)
+        f["estimates/fit_ok"].resize(7, axis=0)
+    with pytest.warns(RecoveryWarning, match="without its last 1 rows"):
+        back = magrs.read_poses(path)
+    assert back.pose.shape == (6, 2, 6) and back.fit_ok.shape == (6,)
+    np.testing.assert_array_equal(back.pose, pose)
+    with h5py.File(path, "a") as f:
+        del f.attrs["appended"]  # not a live writer's file: the shapes must agree
+    with pytest.raises(magrs.FormatError, match=r"/estimates/residual_uT has shape \(6,\), expected \(7,\)"):
+        magrs.read_poses(path)

@@ -1178,7 +1178,11 @@ class PosesWriter:
     :meth:`flush` (the caller's pace) and on :meth:`close`: a tracker stopped
     by Ctrl-C, a lost port or an error still closes a valid file of every
     pose appended. K > 1 magnets: ``pose`` (K, 6) per frame, ``covariance``
-    (K, 6, 6) and ``covariance_joint`` (6K, 6K).
+    (K, 6, 6) and ``covariance_joint`` (6K, 6K). The root attribute
+    ``appended`` marks such a file: :func:`read_poses` then reads the rows
+    that every dataset holds (a writer killed mid-write, even by SIGKILL, can
+    leave the last rows of some unwritten; they are dropped with a
+    :class:`RecoveryWarning`).
 
     Parameters
     ----------
@@ -1203,7 +1207,8 @@ class PosesWriter:
             self._f: Optional[h5py.File] = h5py.File(self.path, "w")
         except OSError as e:
             raise MagrsError(f"{path}: cannot create the poses file ({e})") from None
-        self._f.attrs.update({"format": POSES_FORMAT, "version": VERSION, "model": model, "frame": frame})
+        self._f.attrs.update({"format": POSES_FORMAT, "version": VERSION, "model": model, "frame": frame,
+                              "appended": True})  # fmt: skip
         g = self._f.create_group("estimates")
         c = max(1, int(chunk_frames))
 
@@ -1272,11 +1277,29 @@ def _read_item(f: h5py.File, name: str, where: str, kinds: str = "iuf") -> Optio
     if d is None:
         return None
     _validate.check_memory(f"{where}: /{name}", 8 * d.size)
-    return _read_small(d, where)
+    arr = _read_small(d, where)
+    rows = _appended_rows(f)
+    return arr if rows is None or arr.ndim == 0 else arr[:rows]
+
+
+def _appended_rows(f: h5py.File) -> Optional[int]:
+    """A poses file of :class:`PosesWriter` (root attribute ``appended``): the rows that every
+    ``/estimates`` dataset holds (a writer killed mid-write can leave the last rows of some
+    unwritten); None for a file written whole (its shapes must agree)."""
+    g = f.get("estimates")
+    if not f.attrs.get("appended", False) or not isinstance(g, h5py.Group):
+        return None
+    n = [d.shape[0] for d in g.values() if isinstance(d, h5py.Dataset) and d.ndim >= 1]
+    return min(n) if n else None
 
 
 def _read_poses(f: h5py.File, where: str) -> PoseEstimates:
     _check_header(f, POSES_FORMAT, where)
+    rows = _appended_rows(f)
+    longest = rows if rows is None else max(d.shape[0] for d in f["estimates"].values() if getattr(d, "ndim", 0) >= 1)
+    if rows is not None and longest is not None and longest > rows:
+        warnings.warn(RecoveryWarning(f"{where}: read without its last {longest - rows} rows (a live writer "
+                                      "stopped mid-write left them unwritten)"), stacklevel=3)  # fmt: skip
     for name in ("estimates/pose", "estimates/residual_uT", "estimates/converged"):
         if name not in f:
             raise FormatError(f"{where}: missing dataset /{name}")

@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -198,3 +199,26 @@ def test_track_two_magnets_port_death_keeps_a_valid_poses_file(tmp_path):
     ref = _truth_by_seq(np.array([o["seq"] for o in printed]), 200.0)
     perm, _ = best_permutation(f.pose[0], ref[0])
     assert np.median(np.linalg.norm(f.pose[..., :3] - ref[:, list(perm), :3], axis=-1)) < 0.5
+
+
+def test_track_two_magnets_sigkilled_leaves_a_readable_poses_file(tmp_path):
+    """``magrs track --magnets 2 --out x.h5`` killed by SIGKILL at a random moment, 3 times: each file
+    reads back (rows a torn write left incomplete dropped with a warning), holding poses near the truth."""
+    import random
+    import warnings
+
+    rng = random.Random(7)
+    with emulator("--magnets", "2", "--rate", "400") as (_emu, port):
+        for i in range(3):
+            out = tmp_path / f"killed-{i}.h5"
+            tr, _lines = _tracker_until(port, out, 50)
+            time.sleep(rng.uniform(0.1, 1.0))
+            tr.send_signal(signal.SIGKILL)
+            tr.communicate(timeout=30)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", magrs.io.RecoveryWarning)
+                f = magrs.read_poses(out)
+            assert f.pose.shape[1:] == (2, 6) and f.pose.shape[0] >= 1
+            assert f.covariance_joint.shape == (f.pose.shape[0], 12, 12)
+            ok = np.isfinite(f.pose).all(axis=(1, 2))
+            assert ok.mean() > 0.9 and np.all(np.abs(np.hypot(f.pose[ok, :, 0], f.pose[ok, :, 1]) - 82.5) < 3.0)
