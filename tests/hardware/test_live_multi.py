@@ -222,3 +222,21 @@ def test_track_two_magnets_sigkilled_leaves_a_readable_poses_file(tmp_path):
             assert f.covariance_joint.shape == (f.pose.shape[0], 12, 12)
             ok = np.isfinite(f.pose).all(axis=(1, 2))
             assert ok.mean() > 0.9 and np.all(np.abs(np.hypot(f.pose[ok, :, 0], f.pose[ok, :, 1]) - 82.5) < 3.0)
+
+
+def test_live_status_line_and_pipeline_options_of_k_magnets():
+    """The one-line status names each magnet's centre; a built Tracker fixes K (n_magnets refused beside it)."""
+    import io
+
+    from magrs.hardware.live import _Display, live_pipeline
+    from magrs.hardware.protocol import Counters
+    from magrs.pipeline import Tracker
+
+    out = io.StringIO()
+    tp = TrackedPose(1, 0.0, np.array([[10.0, -20.0, 80.0, 0, 0, 1], [-30.0, 40.0, 120.0, 0, 0, 1]]), 0.31, True, 500.0)
+    _Display(out).update(1, tp, Counters(), force=True)
+    line = out.getvalue()
+    assert "0:   10.0  -20.0   80.0" in line and "1:  -30.0   40.0  120.0" in line and "res  0.310 uT" in line
+    with pytest.raises(magrs.MagrsError, match=r"^tracker: .*n_magnets cannot act with it"):
+        live_pipeline(RIG, Tracker(RIG), n_magnets=2)
+    assert live_pipeline(RIG, n_magnets=3).n_magnets == 3
