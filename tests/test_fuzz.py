@@ -1,6 +1,6 @@
-"""Fuzz suite (issue 13): malformed recordings, model.json, rig TOML and serial byte streams give
-a MagrsError (a ValueError) or a valid result, never another exception, and never change the
-input; valid inputs round-trip exactly.
+"""Fuzz suite (issue 13): malformed recordings, model.json, rig TOML, lookup tables (.npz), PIRNet
+checkpoints (.pt) and serial byte streams give a MagrsError (a ValueError) or a valid result,
+never another exception, and never change the input; valid inputs round-trip exactly.
 
 Example counts are modest here (``MAGRS_FUZZ_EXAMPLES``, default 25 per test, the whole file
 in well under a minute); ``benchmarks/fuzz.py`` runs >= 2,000 per file type.
@@ -403,6 +403,146 @@ def test_byte_streams_never_raise_and_every_frame_fits(chunks, cuts, protocol, w
         assert not np.isinf(f.B).any()
     c = acq.counters
     assert c.frames == len(frames)
+
+
+# ------------------------------------------------------ lookup tables
+_LUT_ITEMS = [
+    "format",
+    "version",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "orientations",
+    "dpos_mm",
+    "rotvec_rad",
+    "estimates",
+    "rig",
+    "model",
+    "k_orient",
+    "max_angle_rad",
+    "background_uT",
+    "base_model",
+]
+_lut_values = st.one_of(
+    _arrays,
+    _attr_values.map(np.asarray),
+    _json_values().map(lambda v: np.array(json.dumps(v))),
+    st.just(np.array([1.0, "a"], dtype=object)),  # pickled on writing, refused on reading
+)
+_lut_edit = st.one_of(
+    st.tuples(st.just("replace"), st.sampled_from(_LUT_ITEMS), _lut_values),
+    st.tuples(st.just("delete"), st.sampled_from(_LUT_ITEMS)),
+    st.tuples(st.just("rig"), st.sampled_from(_RIG_PATHS), st.one_of(st.just(_DELETE), _json_values())),
+)
+
+
+def _base_lut() -> dict[str, np.ndarray]:
+    path = WORK / "base-lut.npz"
+    if not path.exists():
+        from magrs.physics.datasets import fibonacci_sphere
+        from magrs.solve.lut import LookupTable
+
+        ori = fibonacci_sphere(3)
+        xs, ys, zs = np.array([-10.0, 10.0]), np.array([-5.0, 5.0]), np.array([50.0, 90.0])
+        d = np.full((2, 2, 2, 3, 3), 0.5)
+        LookupTable(xs, ys, zs, ori, d, d * 0.01, RIG, background_uT=np.ones((6, 3)), model="fuzz").save(path)
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _damaged(path: Path, damage) -> None:
+    raw = bytearray(path.read_bytes())
+    if damage and damage[0] == "truncate":
+        raw = raw[: int(len(raw) * damage[1])]
+    elif damage:
+        for where, data in damage[1]:
+            i = int(where * max(len(raw) - len(data), 0))
+            raw[i : i + len(data)] = data
+    path.write_bytes(bytes(raw))
+
+
+@FUZZ
+@given(st.lists(_lut_edit, max_size=4), _damage, st.booleans())
+def test_malformed_lookup_tables_give_a_format_error_or_a_table(edits, damage, as_npy):
+    from magrs.solve.lut import LookupTable
+
+    _count("lut")
+    items = _base_lut()
+    for e in edits:
+        if e[0] == "replace":
+            items[e[1]] = e[2]
+        elif e[0] == "delete":
+            items.pop(e[1], None)
+        else:
+            doc = RIG.to_dict()
+            with contextlib.suppress(KeyError, IndexError, TypeError):
+                _set_path(doc, e[1], e[2] if e[2] is _DELETE else copy.deepcopy(e[2]))
+            items["rig"] = np.array(json.dumps(doc))
+    path = WORK / ("fuzz-lut.npy" if as_npy else "fuzz-lut.npz")
+    with open(path, "wb") as f:
+        if as_npy:
+            np.save(f, items.get("dpos_mm", np.zeros(3)), allow_pickle=True)
+        else:
+            np.savez(f, **items)
+    _damaged(path, damage)
+    got = _read_safely(LookupTable.load, path)
+    if isinstance(got, MagrsError):
+        assert "\n" not in str(got) and str(path) in str(got), str(got)
+    else:
+        assert got.dpos_mm.shape == (*got.shape, 3) and np.isfinite(got.dpos_mm).all()
+        got.apply(np.array([0.0, 0.0, 70.0, 0.0, 0.0, 1.0]))
+
+
+# ------------------------------------------------------ PIRNet checkpoints
+def _base_checkpoint() -> Path:
+    path = WORK / "base.pt"
+    if not path.exists():
+        from magrs.learn.pirnet import Normalization, PIRNet, PIRNetConfig
+
+        PIRNet(PIRNetConfig(rows=2, cols=3, features=4, blocks=1, hidden=8), RIG, Normalization()).save(path)
+    return path
+
+
+def _checkpoint_paths() -> list[tuple]:
+    torch = pytest.importorskip("torch")
+    d = torch.load(_base_checkpoint(), weights_only=True)
+    plain = {k: v for k, v in d.items() if k != "state_dict"}
+    return [p for p in _paths(plain) if p] + [("state_dict", k) for k in d["state_dict"]] + [("state_dict",)]
+
+
+def _tensors():
+    torch = pytest.importorskip("torch")
+    return _arrays.filter(lambda a: a.dtype.kind in "fiub").map(lambda a: torch.from_numpy(np.array(a)))
+
+
+@FUZZ
+@given(st.data(), _damage)
+def test_malformed_checkpoints_give_a_format_error_or_a_model(data, damage):
+    torch = pytest.importorskip("torch")
+    from magrs.learn.pirnet import PIRNet, load_pirnet
+
+    _count("checkpoint")
+    d = torch.load(_base_checkpoint(), weights_only=True)
+    paths = _checkpoint_paths()
+    values = st.one_of(st.just(_DELETE), _json_values(), _tensors())
+    for p, v in data.draw(st.lists(st.tuples(st.sampled_from(paths), values), max_size=4)):
+        with contextlib.suppress(KeyError, IndexError, TypeError), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a path into a tensor put there by an earlier edit
+            _set_path(d, p, v)
+    if data.draw(st.booleans()):
+        d = data.draw(_json_values())  # not a dict at all
+    path = WORK / "fuzz.pt"
+    torch.save(d, path)
+    _damaged(path, damage)
+    got = _read_safely(load_pirnet, path)
+    if isinstance(got, MagrsError):
+        msg = str(got)
+        assert "\n" not in msg and "weights_only" not in msg and str(path) in msg, msg
+    else:
+        assert isinstance(got, PIRNet)
+        for k, t in got.net.state_dict().items():
+            assert not t.is_floating_point() or bool(torch.isfinite(t).all()), k
+        assert got.corrected_field(np.array([[0.0, 0.0, 70.0, 0.0, 0.0, 1.0]])).shape == (1, 6, 3)
 
 
 # ------------------------------------------------------------ round trips

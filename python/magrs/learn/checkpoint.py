@@ -44,6 +44,12 @@ def _one_line(e: BaseException) -> str:
     return f"truncated or corrupt: {_one_line_raw(e)}"
 
 
+def one_line(text: str, limit: int = 400) -> str:
+    """``text`` on one line (whitespace runs collapsed: a value's repr may span lines), at most ``limit`` characters."""
+    flat = " ".join(text.split())
+    return flat if len(flat) <= limit else flat[: limit - 3] + "..."
+
+
 def _one_line_raw(e: BaseException) -> str:
     lines = str(e).strip().splitlines()
     return f"{type(e).__name__}: {(lines[0] if lines else '')[:200]}"
@@ -69,9 +75,9 @@ def read_checkpoint(path: Union[str, Path]) -> Any:
 def _check_members(path: Path) -> None:
     """The CRC-32 of every member of a torch zip checkpoint (torch does not check them,
     so flipped bytes in the weights would load silently); members stored without a CRC pass."""
-    if not zipfile.is_zipfile(path):
-        return  # a legacy or foreign file: torch.load judges it
     try:
+        if not zipfile.is_zipfile(path):
+            return  # a legacy or foreign file: torch.load judges it
         with zipfile.ZipFile(path) as z:
             for info in z.infolist():
                 if info.CRC != 0 or info.file_size == 0:
@@ -99,8 +105,8 @@ class CheckpointItems:
         self.doc, self.path = doc, path
 
     def fail(self, name: str, why: str) -> FormatError:
-        """The error for item ``name``."""
-        return FormatError(f"{self.path}: PIRNet model item {name}: {why}")
+        """The error for item ``name`` (one line)."""
+        return FormatError(one_line(f"{self.path}: PIRNet model item {name}: {why}"))
 
     def get(self, name: str, default: Any = None) -> Any:
         """The raw item (``default`` when absent)."""
@@ -130,8 +136,12 @@ class CheckpointItems:
 
     def number(self, name: str, v: Any, *, positive: bool = False) -> float:
         """A finite real number (``> 0`` when ``positive``)."""
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise self.fail(name, f"must be a finite number, got {v!r}")
+        try:
+            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+        except OverflowError:  # an int beyond float
+            ok = False
+        if not ok:
+            raise self.fail(name, f"must be a finite number, got {v!r}"[:200])
         if positive and not v > 0:
             raise self.fail(name, f"must be > 0, got {v!r}")
         return float(v)
@@ -182,4 +192,4 @@ def state_dict_error(e: BaseException) -> str:
     return "; ".join(lines[1:] or lines)[:300]
 
 
-__all__ = ["CONFIG_LIMITS", "CheckpointItems", "read_checkpoint", "state_dict_error"]
+__all__ = ["CONFIG_LIMITS", "CheckpointItems", "one_line", "read_checkpoint", "state_dict_error"]

@@ -703,22 +703,22 @@ def load_pirnet(path: Union[str, Path]) -> PIRNet:
     Opened with ``torch.load(weights_only=True)``; every item is checked
     (:mod:`magrs.learn.checkpoint`): a :class:`~magrs.errors.FormatError` naming
     the item for a wrong type, shape, range, NaN weight or unknown key."""
-    from .checkpoint import CheckpointItems, read_checkpoint
+    from .checkpoint import CheckpointItems, one_line, read_checkpoint
 
     items = CheckpointItems(read_checkpoint(path), path)
-    if items.get("format") != MODEL_FORMAT:
+    if not isinstance(items.get("format"), str) or items.get("format") != MODEL_FORMAT:
         raise FormatError(f"{path}: not a magrs PIRNet model (no format {MODEL_FORMAT!r})")
     version = items.get("version")
-    if isinstance(version, bool) or version not in SUPPORTED_VERSIONS:
+    if type(version) is not int or version not in SUPPORTED_VERSIONS:
         known = ", ".join(str(v) for v in SUPPORTED_VERSIONS)
-        raise FormatError(f"{path}: PIRNet model item version: version {version!r} is not supported ({known})"[:300])
+        raise items.fail("version", f"version {version!r} is not supported ({known})")
     cfg = _checkpoint_config(items)
     norm = items.dataclass_of("normalization", Normalization, lambda k, v: _norm_value(items, k, v))
     try:
         rig = Rig.from_dict(items.require("rig"))
     except MagrsError as e:  # names rig.<key> itself
         if str(e).startswith("rig"):
-            raise FormatError(f"{path}: PIRNet model item {e}") from None
+            raise FormatError(one_line(f"{path}: PIRNet model item {e}")) from None
         raise items.fail("rig", str(e)) from None
     bg = items.array("background_uT", items.get("background_uT"), (rig.n_sensors, 3))
     base = items.get("base_model")
@@ -748,14 +748,14 @@ def _checkpoint_config(items: Any) -> PIRNetConfig:
                 raise items.fail(name, f"must be true or false, got {v!r}"[:200])
             return v
         if key == "arch":
-            if v not in ARCHS:
+            if not isinstance(v, str) or v not in ARCHS:
                 raise items.fail(name, f"must be one of {ARCHS}, got {v!r}"[:200])
             return v
         return items.number(name, v, positive=True)
 
     cfg = items.dataclass_of("config", PIRNetConfig, check)
     arch = items.get("arch", items.table("config").get("arch", "grid"))  # files before the point set: the grid
-    if arch not in ARCHS:
+    if not isinstance(arch, str) or arch not in ARCHS:
         raise items.fail("arch", f"must be one of {ARCHS}, got {arch!r}"[:200])
     return dataclasses.replace(cfg, arch=arch)
 
@@ -775,13 +775,18 @@ def _checkpoint_model(
 
     weights = items.weights()
     try:
-        return PIRNet(cfg, rig, norm, background_uT=bg, state_dict=None, info=info, base=base)._with(weights)
+        model = PIRNet(cfg, rig, norm, background_uT=bg, state_dict=None, info=info, base=base)._with(weights)
     except MagrsError as e:
         if isinstance(e, FormatError):
             raise
         raise items.fail("base_model" if base is not None and "base" in str(e) else "config", str(e)) from None
     except RuntimeError as e:
         raise items.fail("state_dict", f"does not fit the architecture ({state_dict_error(e)})") from None
+    torch = require_torch()
+    for k, t in model.net.state_dict().items():  # float64 weights beyond float32 overflow on loading
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise items.fail(f"state_dict[{k!r}]", "overflows the network's float32 weights")
+    return model
 
 
 def _tangent_basis_t(u: Tensor) -> tuple[Tensor, Tensor]:

@@ -208,7 +208,8 @@ class LookupTable:
         except FileNotFoundError:
             raise FormatError(f"{path}: no such lookup table file") from None
         except Exception as e:  # OSError, ValueError, zip errors: not a readable .npz
-            raise FormatError(f"{path}: not a readable lookup table ({type(e).__name__}: {e})") from None
+            why = " ".join(str(e).split())[:200]
+            raise FormatError(f"{path}: not a readable lookup table ({type(e).__name__}: {why})") from None
         if not isinstance(z, np.lib.npyio.NpzFile):
             raise FormatError(f"{path}: not a lookup table (a single .npy array; a table is the .npz of build-lut)")
         with z:
@@ -222,7 +223,8 @@ class _NpzItems:
         self.z, self.path = z, path
 
     def fail(self, name: str, why: str) -> FormatError:
-        return FormatError(f"{self.path}: lookup table item {name}: {why}")
+        flat = " ".join(f"{self.path}: lookup table item {name}: {why}".split())  # one line
+        return FormatError(flat if len(flat) <= 400 else flat[:397] + "...")
 
     def has(self, name: str) -> bool:
         return name in self.z.files
@@ -272,7 +274,7 @@ def _lut_rig(items: _NpzItems) -> Rig:
         return Rig.from_dict(doc)
     except MagrsError as e:  # names rig.<key> itself
         if str(e).startswith("rig"):
-            raise FormatError(f"{items.path}: lookup table item {e}") from None
+            raise items.fail(str(e).split(":", 1)[0], str(e).split(":", 1)[-1].strip()) from None
         raise items.fail("rig", str(e)) from None
     except (TypeError, KeyError, AttributeError, IndexError, OverflowError, RecursionError) as e:
         raise items.fail("rig", f"malformed ({type(e).__name__}: {e})") from None
