@@ -174,3 +174,56 @@ def _params_of(name, rig):
     """Valid parameters of every catalogue term for the rig (the effect's own neutral start, else a drawn one)."""
     e = magrs.effects.draw_effect(name, rig, seed=1)
     return e.to_dict()["params"]
+
+
+def test_two_magnets_over_a_steel_plane_image_found(tmp_path):
+    """The terms acting on the source add over the magnets: a permeable plane
+    images each of the two magnets, and the diagnosis finds its depth and strength."""
+    rig = two_magnet_rig()
+    rng = np.random.default_rng(3)
+    g, rep = 40, 15
+    poses = draw_poses(rig, g, rng)
+    clean = magpylib_fields(rig, poses, image=(-12.0, 0.5)) + np.array([15.0, 5.0, -40.0])
+    config = np.repeat(np.arange(g), rep)
+    b = np.clip(clean[config] + rng.normal(0.0, SIGMA_UT, (g * rep, rig.n_sensors, 3)), -800.0, 800.0)
+    rec = magrs.Recording(rig=rig, t=np.arange(g * rep) * 0.01, B=b, pose=poses[config], config=config)
+    rep_ = diagnose(through_file(tmp_path, rec)).to_json()
+    fitted = {e["name"]: e["params"] for e in rep_["effects"]}
+    assert "soft_iron_image" in fitted and "background_field" in fitted, list(fitted)
+    assert abs(fitted["soft_iron_image"]["plane_z_mm"] + 12.0) < 0.2
+    assert abs(fitted["soft_iron_image"]["strength"] - 0.5) < 0.01
+    assert np.max(np.abs(np.subtract(fitted["background_field"]["field_uT"], [15.0, 5.0, -40.0]))) < 0.1
+    assert rep_["after"]["chi2_per_dof"] <= 1.3 and not rep_["unexplained"]["significant"]
+
+
+def _moving_pair(tt: np.ndarray) -> np.ndarray:
+    """(T, 2, 6) poses of two magnets on their own paths at times ``tt`` (s)."""
+    w = 2 * np.pi * 0.25
+    p = np.zeros((len(tt), 2, 6))
+    p[:, 0, :3] = np.column_stack([50 * np.cos(w * tt), 50 * np.sin(w * tt), 100 + 20 * np.sin(0.7 * w * tt)])
+    p[:, 1, :3] = np.column_stack(
+        [-40 * np.cos(1.3 * w * tt + 1), 45 * np.sin(1.3 * w * tt + 1), np.full_like(tt, 120.0)]
+    )
+    a = [
+        np.column_stack([0.4 * np.cos(w * tt), 0.3 * np.sin(w * tt), np.ones_like(tt)]),
+        np.column_stack([np.sin(w * tt), np.full_like(tt, 0.2), np.full_like(tt, 0.6)]),
+    ]
+    for j in range(2):
+        p[:, j, 3:] = a[j] / np.linalg.norm(a[j], axis=1, keepdims=True)
+    return p
+
+
+def test_two_moving_magnets_time_lag_found():
+    """A lag between the readings and the reference poses of two moving
+    magnets: each magnet's pose is interpolated along its own track."""
+    rig = two_magnet_rig()
+    t = np.arange(1200) / 100.0
+    lag_s = 0.02
+    clean = magpylib_fields(rig, _moving_pair(t - lag_s)) + np.array([10.0, -20.0, -35.0])
+    b = clean + np.random.default_rng(5).normal(0.0, SIGMA_UT, clean.shape)
+    rec = magrs.Recording(rig=rig, t=t, B=b, pose=_moving_pair(t))
+    rep = diagnose(rec, max_groups=400).to_json()
+    fitted = {e["name"]: e["params"] for e in rep["effects"]}
+    assert "time_lag" in fitted, list(fitted)
+    assert abs(fitted["time_lag"]["lag_s"] - lag_s) < 5e-4
+    assert rep["after"]["chi2_per_dof"] <= 1.3 and not rep["unexplained"]["significant"]
