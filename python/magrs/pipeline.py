@@ -106,6 +106,10 @@ def _no_step() -> StepResult:
     return StepResult(np.full(6, np.nan), math.nan, np.full((6, 6), np.nan), False)
 
 
+MULTI_LOST_FRAMES = 10
+"""K > 1 magnets, :meth:`Tracker.step`: frames in a row still lost after the fallbacks before the
+track takes the new solution (until then it stays on the last frame explained)."""
+
 _FAR_POSE = np.array([[0.0, 0.0, 1e7, 0.0, 0.0, 1.0]])
 """A magnet 10 km away: a calibrated model's prediction there is its background alone."""
 
@@ -565,6 +569,7 @@ class Tracker:
         """Forget the track: the next :meth:`step` starts from ``init`` (or cold)."""
         self._prev: Optional[np.ndarray] = self._init  # the base physics' last estimate
         self._prev_rms = math.nan
+        self._lost_frames = 0  # K > 1 magnets: frames in a row still lost after the fallbacks
         self.outside_table = 0  # queries clamped onto the table's grid in the last batch
 
     def step(self, frame_uT: Any, t_s: Optional[float] = None) -> StepResult:
@@ -707,7 +712,15 @@ class Tracker:
     def _multi_step(self, b: np.ndarray) -> StepResult:
         """:meth:`step` of K magnets: warm-started from the previous frame (identities kept;
         a lost magnet re-placed by a multi-start of its own, else a cold solve matched to the
-        previous frame), through the lean :class:`~magrs.solve.multi.MultiStep`."""
+        previous frame), through the lean :class:`~magrs.solve.multi.MultiStep`.
+
+        A frame still lost after the fallbacks (no solution, or a residual above the restart
+        threshold ``max(10 sigma, 3 x the track's RMS)``: a glitch, a burst of noise) does not
+        move the track: the next frame starts from, and is matched to, the last frame explained,
+        so a glitch cannot swap the identities; a frame after a lost one that the warm start
+        does not explain (not ``fit_ok``) is also solved cold (matched to that last frame) and
+        the better of the two kept. After ``MULTI_LOST_FRAMES`` lost frames in a row the track
+        takes the new solution (the scene changed)."""
         k = self.n_magnets
         if np.count_nonzero(np.abs(b) < self._range_uT) < 5 * k + self.min_components - 5:
             self._prev = None
@@ -716,10 +729,18 @@ class Tracker:
         floor = 10.0 * self.rig.sensor.noise_uT
         restart = max(floor, 3.0 * self._prev_rms) if math.isfinite(self._prev_rms) else None
         res = self._multi.solve(b, self._prev, restart)
+        if self._lost_frames and self._prev is not None and not res["fit_ok"]:  # after a glitch: also cold
+            cold = self._multi.solve_cold_matched(b, self._prev)
+            res = cold if cold["residual_uT"] < res["residual_uT"] or res["residual_uT"] != res["residual_uT"] else res
         pose, rms = res["pose"], float(res["residual_uT"])
         ok = math.isfinite(sum(pose.ravel().tolist()))
-        self._prev = pose.copy() if ok else None
-        self._prev_rms = rms if ok else math.nan
+        lost = self._prev is not None and restart is not None and not (ok and rms <= restart)
+        if lost and self._lost_frames < MULTI_LOST_FRAMES:
+            self._lost_frames += 1  # the track (identities, RMS) stays on the last frame explained
+        else:
+            self._lost_frames = 0
+            self._prev = pose.copy() if ok else None
+            self._prev_rms = rms if ok else math.nan
         outside = bool(ok and not np.all(in_box(pose[:, :3], self._box)))
         return StepResult(pose, rms, res["covariance"], bool(res["converged"]), bool(res["fit_ok"]), ok, outside,
                           res["covariance_joint"])  # fmt: skip

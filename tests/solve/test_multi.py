@@ -224,7 +224,8 @@ def test_tracker_takes_n_magnets() -> None:
 
 def test_lean_step_is_the_general_solve_frame_by_frame() -> None:
     """Tracker(n_magnets=2).step (solve.multi.MultiStep: the per-rig work done once) gives what
-    localize_multi gives on each frame from the same start, bit for bit, lost-magnet fallback included."""
+    localize_multi gives on each frame from the same start, bit for bit, lost-magnet fallback included;
+    a frame still lost after the fallbacks (frame 20) leaves the track on the frame before."""
     from magrs.solve.multi import MultiStep, localize_multi
 
     truth = _crossing(40)
@@ -239,10 +240,30 @@ def test_lean_step_is_the_general_solve_frame_by_frame() -> None:
         assert np.array_equal(s.pose, ref.pose[0], equal_nan=True)
         assert np.array_equal(s.covariance_joint, ref.covariance_joint[0], equal_nan=True)
         assert s.fit_ok == bool(ref.fit_ok[0]) and s.residual_uT == ref.residual_uT[0]
-        prev, rms = (ref.pose[0], float(ref.residual_uT[0])) if np.isfinite(ref.pose[0]).all() else (None, float("nan"))
+        if restart is None or ref.residual_uT[0] <= restart:  # else lost: the track stays where it was
+            prev, rms = ref.pose[0], float(ref.residual_uT[0])
+        assert (i == 20) == (s.residual_uT > 3.0 * 0.3 * 10)  # only the disturbed frame is lost
     assert not tr.step(b[20]).fit_ok and tr.step(b[21]).fit_ok
     cold = MultiStep(RIG, 2).solve(b[0], None, None)  # no start: the cold solve, labels arbitrary
     assert best_permutation(cold["pose"], truth[0])[1].max() < 1.0 and cold["fit_ok"]
+
+
+def test_step_keeps_identities_through_glitches_and_crossings() -> None:
+    """Live tracking (Tracker.step) of two magnets on crossing paths with four frames of garbage (a burst
+    of 200 uT noise, a solution far from the truth): no identity swap on the good frames after them."""
+    truth = _crossing(300)
+    b = magrs.simulate(RIG, truth, noise=True, seed=2)
+    bad = [80, 150, 151, 220]
+    b[bad] = np.random.default_rng(0).normal(0.0, 200.0, b[bad].shape)
+    tr = magrs.Tracker(RIG, n_magnets=2, init=truth[0])
+    steps = [tr.step(f) for f in b]
+    good = np.setdiff1d(np.arange(300), bad)
+    est = np.stack([s.pose for s in steps])[good]
+    std = np.stack([np.sqrt(np.trace(s.covariance[:, :3, :3], axis1=1, axis2=2)) for s in steps])[good]
+    assert identity_swaps(est, truth[good]) == 0
+    err = np.linalg.norm(est[..., :3] - truth[good, :, :3], axis=-1)  # identities as given by init
+    assert np.all(err < 5.0 * std) and np.median(err) < 0.5  # 2.7 mm at the crossing's closest approach
+    assert not any(steps[i].fit_ok for i in bad)
 
 
 def test_cli_magnets_k(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]

@@ -393,3 +393,27 @@ class MultiStep:
         chi2, dof = float(res["chi2"]), int(res["n_used"]) - self.unknowns
         res["fit_ok"] = math.isfinite(chi2) and (dof <= 0 or chi2 <= _FIT_THRESHOLD.one(dof))
         return res
+
+    def solve_cold_matched(self, frame_uT: np.ndarray, anchor: np.ndarray) -> dict[str, Any]:
+        """A cold solve of one frame, its interchangeable magnets put in the order nearest to
+        ``anchor`` (K, 6) (the last poses of a track: identities kept across a lost stretch)."""
+        res = self.solve(frame_uT, None, None)
+        perm = self._nearest_order(res["pose"], np.asarray(anchor, dtype=np.float64))
+        if perm != list(range(self.k)):
+            idx = [6 * j + c for j in perm for c in range(6)]
+            res["pose"], res["covariance"] = res["pose"][perm], res["covariance"][perm]
+            res["covariance_joint"] = res["covariance_joint"][np.ix_(idx, idx)]
+            res["strength"] = res["strength"][perm]
+        return res
+
+    def _nearest_order(self, pose: np.ndarray, anchor: np.ndarray) -> list[int]:
+        """The order of ``pose``'s magnets (swapping only interchangeable ones) nearest to ``anchor``."""
+        groups = self._kw["groups"]
+        best: tuple[float, list[int]] = (math.inf, list(range(self.k)))
+        for perm in itertools.permutations(range(self.k)):
+            if any(groups[p] != groups[j] for j, p in enumerate(perm)):
+                continue
+            d = float(sum(np.linalg.norm(pose[p, :3] - anchor[j, :3]) for j, p in enumerate(perm)))
+            if d < best[0]:
+                best = (d, list(perm))
+        return best[1]
