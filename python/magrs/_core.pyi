@@ -1,6 +1,6 @@
 # Hand-written stubs of the compiled core; checked against the module by
 # `python -m mypy.stubtest magrs._core` in CI.
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Optional, Union, final
 
 import numpy as np
@@ -222,6 +222,21 @@ class ModelSolver:
     ) -> dict[str, npt.NDArray[np.generic]]:
         """``localize_model`` with this model: frames (T, N, 3) uT, weights (T, N, 3) 1/uT,
         starts (T, 6), times (T,) s; ``threads`` workers (None: every core)."""
+
+    def track(
+        self,
+        readings: npt.NDArray[np.float64],
+        weights: npt.NDArray[np.float64],
+        t: npt.NDArray[np.float64],
+        fallback: Callable[[int], Optional[npt.NDArray[np.float64]]],
+        *,
+        restart_rms_uT: float = 3.0,
+        threads: Optional[int] = None,
+    ) -> dict[str, npt.NDArray[np.generic]]:
+        """Track frames (T, N, 3): each from the previous frame's solution; the first frame
+        (of each worker's chunk) and a frame whose warm solve fails (not converged, or RMS
+        above ``max(restart_rms_uT, 3 x previous)``) start from ``fallback(k)``, a pose (6,)
+        in the array frame or None (no solution). The results dict of ``localize``."""
 
     def solve(
         self,

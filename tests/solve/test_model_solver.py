@@ -11,6 +11,7 @@ from magrs import _core
 from magrs.evaluate.bench import bench_model, trajectory
 from magrs.physics.effects import CATALOGUE, FiniteMagnetSize, draw_effect, model_json
 from magrs.solve.calibrated import localize_calibrated, model_solver
+from magrs.solve.source import localize_source
 
 RIG = magrs.Rig.default()
 TIME_TERMS = ("time_lag", "sensor_time_skew", "offset_drift")
@@ -112,3 +113,55 @@ def test_bad_arguments_are_named() -> None:
     with pytest.raises(magrs.MagrsError, match="threads"):
         s.localize(np.zeros((2, 25, 3)), np.ones((2, 25, 3)), np.tile([0.0, 0, 100, 0, 0, 1], (2, 1)), np.zeros(2),
                    threads=0)  # fmt: skip
+
+
+def test_model_track_gives_the_poses_of_the_nominal_started_solve() -> None:
+    """Tracking with the model (each frame from the previous solution) against every
+    frame started from the nominal localiser's track: the same minima; a jump in the
+    trajectory falls back to the nominal cold solve of that frame."""
+    model, terms = bench_model(RIG)
+    truth = trajectory(300, seed=4)
+    truth[150:, :3] += [40.0, -30.0, 10.0]  # a jump
+    t = np.arange(len(truth)) / 200.0
+    b = magrs.simulate(RIG, truth, effects=terms, noise=True, seed=6)
+    b[100, :5] += 200.0  # a frame no pose explains: its warm solve fails (RMS far above 3 uT)
+    w = model.weights(b)
+    calls: list[int] = []
+    nominal = localize_source(np.where(w > 0, b, np.nan), RIG, fit_background=True, track=True, threads=1).pose
+
+    def fallback(k: int) -> np.ndarray:
+        calls.append(k)
+        return nominal[k]
+
+    solver = model_solver(model.spec_json)
+    d = solver.track(b, w, t, fallback, restart_rms_uT=3.0, threads=1)
+    ref = solver.localize(b, w, nominal, t, threads=1)
+    assert calls[:2] == [0, 100] and len(calls) <= 4, calls
+    ok = np.arange(len(truth)) != 100
+    assert d["converged"][ok].all()
+    np.testing.assert_allclose(d["pose"][ok], ref["pose"][ok], atol=1e-5)
+    assert d["multistart"][100] and not d["multistart"][1:100].any()
+    assert d["iterations"][100] > ref["iterations"][100]  # both solves counted
+    # two workers: a fallback at each chunk head, the same poses
+    heads: list[int] = []
+    d2 = solver.track(b, w, t, lambda k: heads.append(k) or nominal[k], threads=2)
+    assert heads[:1] == [0] and 100 in heads and len(heads) >= 3, heads  # frame 0, 100 and a chunk head
+    np.testing.assert_allclose(d2["pose"][ok], ref["pose"][ok], atol=1e-5)
+    # the calibrated localiser's track is this one (its fallback: the nominal cold solve)
+    loc = localize_calibrated(model, b, t, track=True, threads=1)
+    np.testing.assert_allclose(loc.pose[ok], ref["pose"][ok], atol=1e-5)
+
+
+def test_model_track_without_a_start_and_a_failing_fallback() -> None:
+    model, terms = bench_model(RIG)
+    truth = trajectory(20, seed=4)
+    t = np.arange(len(truth)) / 200.0
+    b = magrs.simulate(RIG, truth, effects=terms, noise=True, seed=6)
+    w = model.weights(b)
+    solver = model_solver(model.spec_json)
+    d = solver.track(b, w, t, lambda k: None)  # no start at all: no solution, no crash
+    assert np.isnan(d["pose"]).all() and not d["converged"].any()
+    with pytest.raises(ZeroDivisionError):
+        solver.track(b, w, t, lambda k: 1 / 0)
+    with pytest.raises(magrs.MagrsError, match="fallback"):
+        solver.track(b, w, t, "not callable")

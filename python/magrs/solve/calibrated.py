@@ -92,8 +92,11 @@ def localize_calibrated(
         ``init`` is in the array frame (the nominal localiser's) rather than
         the model's reference frame.
     track : bool
-        Cold starts from the nominal localiser tracking along the batch
-        (cheaper than one multi-start per frame).
+        Track with the model along the batch: each frame starts from the previous
+        frame's solution; the first frame of each worker's chunk, and a frame whose
+        warm solve fails (not converged, or an RMS residual above
+        ``max(10 sigma, 3 x previous)``), start from the nominal localiser's cold
+        solve of that frame (much cheaper than one nominal solve per frame).
 
     Returns
     -------
@@ -106,6 +109,8 @@ def localize_calibrated(
     check_memory(f"readings ({b.shape[0]} frames)", b.shape[0] * SOLVE_BYTES_PER_FRAME)
     w = model.weights(b)
     tt = _times(t, b.shape[0])
+    if init is None and track:
+        return _track(model, b, w, tt, int(max_iterations), threads)
     if init is None:
         masked = np.where(w > 0, b, np.nan)
         x0 = localize_source(
@@ -132,6 +137,28 @@ def localize_calibrated(
     if bad.any():  # no usable start: no solution
         res.pose[bad] = np.nan
         res.converged[bad] = False
+    return res
+
+
+def _track(
+    model: CalibratedModel, b: np.ndarray, w: np.ndarray, t: np.ndarray, max_iterations: int, threads: Optional[int]
+) -> Localization:
+    """Track with the model itself (``ModelSolver.track``): each frame from the previous
+    frame's solution; the first frame (of each worker's chunk) and a frame whose warm
+    solve fails start from the nominal localiser's cold solve of that frame."""
+    masked = np.where(w > 0, b, np.nan)
+    rig, nominal = model.rig, model.nominal
+
+    def fallback(k: int) -> Optional[np.ndarray]:
+        pose = localize_source(masked[k : k + 1], rig, model=nominal, fit_background=True, threads=1).pose[0]
+        return pose if np.all(np.isfinite(pose)) else None
+
+    sigma = float(np.min(rig.noise_uT_axes))
+    out = model_solver(model.spec_json, max_iterations).track(
+        np.nan_to_num(b), w, t, fallback, restart_rms_uT=10.0 * sigma, threads=threads
+    )
+    res = Localization.from_core(out)
+    res.converged &= np.all(np.isfinite(res.pose), axis=1)
     return res
 
 

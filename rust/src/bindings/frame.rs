@@ -6,6 +6,8 @@
 //! batches (`localize`, the dict of `localize_model`) and single frames
 //! (`solve`, the tuple).
 
+use std::sync::Mutex;
+
 use nalgebra::{Matrix3, Vector3};
 use numpy::ndarray::{Array1, Array2};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
@@ -15,11 +17,12 @@ use pyo3::types::PyDict;
 use super::localize::{results_dict, rotation_matrices, workspace_box, ScalarOrAxes};
 use super::{guarded, poses, run_batch, vectors2, vectors3};
 use crate::error::Error;
+use crate::geometry::PoseState;
 use crate::physics::fields::AnySource;
 use crate::physics::model::ForwardModel;
 use crate::solve::localize::{
-    localize_batch, localize_with_model_opts, Batch, FrameResult, LocalizeOptions, ModelJacobian, ModelLocalizeOptions,
-    SensorAxes, Unknowns,
+    localize_batch, localize_with_model_opts, track_with_model, Batch, FrameResult, LocalizeOptions, ModelJacobian,
+    ModelLocalizeOptions, SensorAxes, Unknowns,
 };
 use crate::solve::solver::LmOptions;
 
@@ -334,6 +337,84 @@ impl ModelSolver {
                 })
             })
         })?;
+        let d = results_dict(py, &res)?;
+        d.set_item("chi2", d.get_item("cost")?)?;
+        Ok(d)
+    }
+
+    /// Track frames (T, N, 3) with weights (T, N, 3) at times (T,): each
+    /// frame starts from the previous frame's solution; a frame whose warm
+    /// solve fails (not converged, or an RMS above `max(restart_rms_uT, 3 ×
+    /// the previous RMS)`), the first frame and the first of each worker's
+    /// chunk start from `fallback(k)`: a pose (6,) in the array frame (the
+    /// nominal localiser's solve of frame `k`), or None (the frame then has no
+    /// solution). Returns the results dict of `localize`.
+    #[pyo3(signature = (readings, weights, t, fallback, *, restart_rms_uT = 3.0, threads = None))]
+    #[allow(clippy::too_many_arguments)]
+    fn track<'py>(
+        &self,
+        py: Python<'py>,
+        readings: PyReadonlyArray3<'py, f64>,
+        weights: PyReadonlyArray3<'py, f64>,
+        t: PyReadonlyArray1<'py, f64>,
+        fallback: PyObject,
+        restart_rms_uT: f64,
+        threads: Option<usize>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let n = self.model.n_sensors();
+        let r = vectors3("readings", &readings.as_array(), n)?;
+        let w = vectors3("weights", &weights.as_array(), n)?;
+        let t: Vec<f64> = t.as_array().iter().copied().collect();
+        if !fallback.bind(py).is_callable() {
+            return Err(Error::Invalid {
+                arg: "fallback",
+                message: "expected a callable k -> pose (6,) or None".into(),
+            }
+            .into());
+        }
+        let failure: Mutex<Option<PyErr>> = Mutex::new(None);
+        let model = &self.model;
+        let start = |k: usize| -> Option<PoseState> {
+            let got = Python::with_gil(|py| -> PyResult<Option<Vec<f64>>> {
+                let v = fallback.call1(py, (k,))?;
+                if v.is_none(py) {
+                    return Ok(None);
+                }
+                Ok(Some(v.extract::<Vec<f64>>(py)?))
+            });
+            match got {
+                Ok(Some(v)) if v.len() == 6 && v.iter().all(|x| x.is_finite()) => {
+                    let u = Vector3::new(v[3], v[4], v[5]);
+                    if u.norm() == 0.0 {
+                        return None;
+                    }
+                    let (p, u) = model.reference_pose_oriented(&Vector3::new(v[0], v[1], v[2]), &u.normalize(), None);
+                    Some(PoseState {
+                        position: p,
+                        axis: u,
+                        strength: 1.0,
+                        background: Vector3::zeros(),
+                    })
+                }
+                Ok(_) => None,
+                Err(e) => {
+                    let mut f = failure.lock().unwrap_or_else(|p| p.into_inner());
+                    f.get_or_insert(e);
+                    None
+                }
+            }
+        };
+        let res = py.allow_threads(|| {
+            guarded("ModelSolver.track", || {
+                run_batch(threads, t.len(), |parallel| {
+                    let opts = ModelLocalizeOptions { parallel, ..self.opts };
+                    track_with_model(model, &r, &w, &t, &opts, restart_rms_uT, start)
+                })
+            })
+        })?;
+        if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+            return Err(e);
+        }
         let d = results_dict(py, &res)?;
         d.set_item("chi2", d.get_item("cost")?)?;
         Ok(d)

@@ -1296,3 +1296,89 @@ fn solve_model_frame(
         covariance: cov,
     }
 }
+
+/// Track frames with a composed forward model: frame `k` starts from the
+/// solution of frame `k − 1` (reference frame); a frame whose warm solve
+/// fails (not converged, or an RMS residual above `max(restart_rms, 3 ×
+/// previous RMS)`) is solved again from `fallback(k)` and keeps the better of
+/// the two (lower cost), as the source tracker does with its multi-start.
+/// `fallback(k)`: a start for frame `k` in the reference frame (e.g. the
+/// nominal localiser's cold solve), `None` when there is none (the frame then
+/// has no solution, NaN, and the next frame asks again). In parallel
+/// (`opts.parallel`), the frames are split into one contiguous chunk per
+/// worker, each chunk's first frame started from `fallback`.
+pub fn track_with_model<F>(
+    model: &ForwardModel,
+    readings: &[Vector3<f64>],
+    weights: &[Vector3<f64>],
+    t: &[f64],
+    opts: &ModelLocalizeOptions,
+    restart_rms: f64,
+    fallback: F,
+) -> Result<Vec<FrameResult>>
+where
+    F: Fn(usize) -> Option<PoseState> + Sync,
+{
+    let n = model.n_sensors();
+    let n_frames = t.len();
+    if readings.len() != n_frames * n || weights.len() != readings.len() {
+        return Err(Error::Shape {
+            arg: "readings",
+            expected: format!("({n_frames}, {n}, 3) with weights of the same shape"),
+            got: format!("{} readings, {} weights", readings.len(), weights.len()),
+        });
+    }
+    let t0 = t.first().copied().unwrap_or(0.0);
+    let chunks = if opts.parallel {
+        rayon::current_num_threads().clamp(1, n_frames.max(1))
+    } else {
+        1
+    };
+    let size = n_frames.div_ceil(chunks).max(1);
+    let run = |c: usize| -> Vec<FrameResult> {
+        let mut out = Vec::with_capacity(size);
+        let mut prev: Option<(PoseState, f64)> = None;
+        for k in c * size..((c + 1) * size).min(n_frames) {
+            let rd = &readings[k * n..(k + 1) * n];
+            let w = &weights[k * n..(k + 1) * n];
+            let solve_from = |x: &PoseState| solve_model_frame(model, rd, w, x, t[k], t0, k, opts);
+            let warm = prev.map(|(x, rms)| (solve_from(&x), restart_rms.max(3.0 * rms)));
+            let res = match warm {
+                Some((r, limit)) if r.converged() && r.rms <= limit => r,
+                warm => match fallback(k) {
+                    Some(x0) => {
+                        let mut cold = solve_from(&x0);
+                        cold.multistart = true;
+                        match warm {
+                            Some((r, _)) if rank(&r) < rank(&cold) => FrameResult {
+                                iterations: r.iterations + cold.iterations,
+                                multistart: true,
+                                ..r
+                            },
+                            Some((r, _)) => FrameResult {
+                                iterations: r.iterations + cold.iterations,
+                                ..cold
+                            },
+                            None => cold,
+                        }
+                    }
+                    None => nan_result(w.iter().map(|v| v.iter().filter(|&&x| x != 0.0).count()).sum()),
+                },
+            };
+            let ok = res
+                .state
+                .position
+                .iter()
+                .chain(res.state.axis.iter())
+                .all(|v| v.is_finite());
+            prev = ok.then_some((res.state, res.rms));
+            out.push(res);
+        }
+        out
+    };
+    Ok(if chunks > 1 {
+        (0..chunks).into_par_iter().flat_map_iter(run).collect()
+    } else {
+        run(0)
+    })
+}
