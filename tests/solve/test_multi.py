@@ -266,6 +266,23 @@ def test_step_keeps_identities_through_glitches_and_crossings() -> None:
     assert not any(steps[i].fit_ok for i in bad)
 
 
+def test_cold_solve_matched_to_a_track_swaps_only_interchangeable_magnets() -> None:
+    from magrs.solve.multi import MultiStep
+
+    truth = _unit(TWO[0])
+    b = magrs.simulate(RIG, truth[None])[0]
+    for anchor in (truth, truth[::-1]):  # identical magnets: the order of the anchor
+        got = MultiStep(RIG, 2).solve_cold_matched(b, anchor)
+        assert np.linalg.norm(got["pose"][:, :3] - anchor[:, :3], axis=1).max() < 1e-3
+        j = np.linalg.norm(got["pose"][0, :3] - truth[:, :3], axis=1).argmin()
+        assert np.allclose(got["covariance"][0], got["covariance_joint"][:6, :6])
+        assert got["strength"].shape == (2,) and j == (0 if anchor is truth else 1)
+    two = dataclasses.replace(RIG, magnets=[magrs.Magnet(), magrs.Magnet(remanence_T=0.9)])
+    b2 = magrs.simulate(two, truth[None])[0]
+    got = MultiStep(two, 2).solve_cold_matched(b2, truth[::-1])  # different bodies: never swapped
+    assert np.linalg.norm(got["pose"][:, :3] - truth[:, :3], axis=1).max() < 1e-3
+
+
 def test_cli_magnets_k(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
     from magrs.cli.main import main
 
