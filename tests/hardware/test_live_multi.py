@@ -240,3 +240,21 @@ def test_live_status_line_and_pipeline_options_of_k_magnets():
     with pytest.raises(magrs.MagrsError, match=r"^tracker: .*n_magnets cannot act with it"):
         live_pipeline(RIG, Tracker(RIG), n_magnets=2)
     assert live_pipeline(RIG, n_magnets=3).n_magnets == 3
+
+
+def test_a_rig_of_two_different_magnets_is_emulated_and_tracked_in_its_order(tmp_path):
+    """A rig TOML of two magnets ([[magnets]], 1.35 T and 1.0 T): emulate and track take K from it; the
+    magnets differ, so even the first (cold) frame labels them in the rig's order: no permutation."""
+    rig = magrs.Rig(RIG.sensor_positions, magnets=[magrs.Magnet(), magrs.Magnet(remanence_T=1.0)])
+    path = tmp_path / "two.toml"
+    rig.save(path)
+    with emulator("--rig", str(path), "--rate", "200", "--frames", "300") as (_emu, port):
+        p = subprocess.run(magrs_cmd("track", port, "--rig", str(path), "--frames", "150", "--json"),
+                           capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    objs = [json.loads(x) for x in p.stdout.splitlines()]
+    est = np.array([o["pose"] for o in objs], dtype=np.float64)
+    ref = trajectory_poses(rig, "circle", np.array([o["seq"] for o in objs]) / 200.0, 2)
+    assert est.shape == (150, 2, 6)
+    err = np.linalg.norm(est[..., :3] - ref[..., :3], axis=-1)  # no permutation
+    assert np.median(err) < 0.5 and err.max() < 3.0

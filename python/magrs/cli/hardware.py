@@ -157,6 +157,8 @@ def cmd_track(args: argparse.Namespace) -> int:
 
     _check_outputs(args, args.out, args.rig, args.model, args.lut, args.pirnet)
     rig = _rig(args)
+    if args.magnets is None:
+        args.magnets = rig.n_magnets  # a rig of K magnets ([[magnets]]) tracks K by default
     tracker = build_tracker(rig, args)  # --model/--pirnet/--lut exactly as magrs localize reads them
     res = track(
         args.port,
@@ -258,8 +260,8 @@ def add_serial_commands(sub: Any) -> None:
     tr.add_argument("--json", action="store_true", help="one JSON object per frame on stdout")
     tr.add_argument("--view", action="store_true", help="live 3D view (matplotlib)")
     tr.add_argument("--no-display", action="store_true", help="no live status line on the terminal")
-    tr.add_argument("--magnets", type=int, default=1, metavar="K",
-                    help="K magnets at once (default 1; a source model only; docs/multi.md)")  # fmt: skip
+    tr.add_argument("--magnets", type=int, metavar="K",
+                    help="K magnets at once (default: the rig's count; source models only; docs/multi.md)")  # fmt: skip
     tr.set_defaults(func=cmd_track)
 
 
