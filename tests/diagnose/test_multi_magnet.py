@@ -227,3 +227,20 @@ def test_two_moving_magnets_time_lag_found():
     assert "time_lag" in fitted, list(fitted)
     assert abs(fitted["time_lag"]["lag_s"] - lag_s) < 5e-4
     assert rep["after"]["chi2_per_dof"] <= 1.3 and not rep["unexplained"]["significant"]
+
+
+def test_two_magnets_faulty_axis_found():
+    """The discrete detectors run on the summed nominal field: a sign-flipped axis is found by name."""
+    rig = two_magnet_rig()
+    rng = np.random.default_rng(8)
+    g, rep = 40, 15
+    poses = draw_poses(rig, g, rng)
+    clean = magpylib_fields(rig, poses) + np.array([12.0, -3.0, -45.0])
+    clean[:, 7, 1] *= -1.0
+    config = np.repeat(np.arange(g), rep)
+    b = np.clip(clean[config] + rng.normal(0.0, SIGMA_UT, (g * rep, rig.n_sensors, 3)), -800.0, 800.0)
+    rec = magrs.Recording(rig=rig, t=np.arange(g * rep) * 0.01, B=b, pose=poses[config], config=config)
+    rep_ = diagnose(rec).to_json()
+    faults = [e for e in rep_["effects"] if e["name"] == "faulty_sensor"]
+    assert [(f["params"]["sensor"], f["params"]["axis"], f["params"]["kind"]) for f in faults] == [(7, 1, "sign_flip")]
+    assert rep_["after"]["chi2_per_dof"] <= 1.3 and not rep_["unexplained"]["significant"]
