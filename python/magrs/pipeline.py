@@ -55,7 +55,7 @@ from .physics.simulation import multi_poses_array
 from .physics.sources import MODELS, source_kwargs
 from .rig import Rig
 from .solve.calibrated import localize_calibrated, refit_calibrated
-from .solve.detect import FrameTests, angles_axis, axis_angles, bounded_solve, in_box
+from .solve.detect import FrameTests, angles_axis, axis_angles, bounded_solve
 from .solve.frame import Answer, CalibratedStep, SourceStep, answer_of, frame_array
 from .solve.lut import LookupTable
 from .solve.result import TERMINATIONS, Localization
@@ -223,7 +223,7 @@ class Tracker:
             self._lean = None
             self._multi = MultiStep(rig, self.n_magnets, source, fit_strength=self.fit_strength,
                                     fit_background=self.fit_background)  # fmt: skip
-            self._box = rig.workspace.as_array()
+            self._box_lists = rig.workspace.as_array().tolist()
             self._init = None if init is None else multi_poses_array("init", init, self.n_magnets)[0]
             self.reset()
             return
@@ -741,7 +741,8 @@ class Tracker:
             self._lost_frames = 0
             self._prev = pose.copy() if ok else None
             self._prev_rms = rms if ok else math.nan
-        outside = bool(ok and not np.all(in_box(pose[:, :3], self._box)))
+        lo, hi = self._box_lists
+        outside = ok and not all(a <= v <= b for c in pose[:, :3].tolist() for v, a, b in zip(c, lo, hi))
         return StepResult(pose, rms, res["covariance"], bool(res["converged"]), bool(res["fit_ok"]), ok, outside,
                           res["covariance_joint"])  # fmt: skip
 

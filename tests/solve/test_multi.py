@@ -266,6 +266,16 @@ def test_step_keeps_identities_through_glitches_and_crossings() -> None:
     assert not any(steps[i].fit_ok for i in bad)
 
 
+def test_step_flags_a_magnet_outside_the_workspace() -> None:
+    hi = RIG.workspace.as_array()[1]
+    inside = _unit(TWO[0])
+    out = inside.copy()
+    out[1, 0] = hi[0] + 10.0  # the second magnet 10 mm beyond the box in x
+    for truth, flag in ((inside, False), (out, True)):
+        s = magrs.Tracker(RIG, n_magnets=2, init=truth).step(magrs.simulate(RIG, truth[None])[0])
+        assert s.outside == flag and s.present and s.fit_ok
+
+
 def test_cold_solve_matched_to_a_track_swaps_only_interchangeable_magnets() -> None:
     from magrs.solve.multi import MultiStep
 
