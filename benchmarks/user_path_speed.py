@@ -93,6 +93,26 @@ def _rust_only_us(rig: magrs.Rig, b: np.ndarray, model: Any, track: bool, cpu: b
     return (_clock(cpu) - t0) / len(b) * 1e6
 
 
+def _rust_only_model_us(rig: magrs.Rig, b: np.ndarray, model: Any, track: bool, cpu: bool) -> float:
+    """The calibrated model's core calls alone (one thread), us per frame: tracking with
+    the model (``ModelSolver.track``, the nominal cold solve of a frame as its fallback),
+    or cold: the nominal multi-start of every frame, then the model's LM from it."""
+    if not track:
+        return _rust_only_us(rig, b, model, False, cpu)
+    kw = {"sigma_uT": axes_or_float(rig.noise_uT_axes), "range_uT": axes_or_float(rig.range_uT_axes),
+          "rotations": rig.rotations, "workspace": rig.workspace.as_array(), "threads": 1}  # fmt: skip
+    src = source_kwargs(rig, "dipole")
+    w = model.weights(b)
+
+    def fallback(k: int) -> Any:
+        pose = _core.localize(rig.sensor_positions, b[k : k + 1], **src, fit_background=True, **kw)["pose"][0]
+        return pose if np.all(np.isfinite(pose)) else None
+
+    t0 = _clock(cpu)
+    _core.ModelSolver(model.spec_json).track(np.nan_to_num(b), w, np.zeros(len(b)), fallback, threads=1)
+    return (_clock(cpu) - t0) / len(b) * 1e6
+
+
 def _model_stage_us(rig: magrs.Rig, b: np.ndarray, model: Any, cpu: bool) -> dict[str, float]:
     """The calibrated model's LM alone (from the nominal warm poses, one thread), us per
     frame, with the analytic and with the finite-difference pose Jacobian."""
@@ -167,7 +187,8 @@ def main() -> int:
                     cmd = [*base, "localize", str(rec), "--out", str(tmp / "p.h5"), "--threads", str(a.threads)]
                     per.append(_run(cmd + flags + (["--track"] if track else []), a.repeat, not a.wall))
                 us = (per[0] - per[1]) / (n - SHORT) * 1e6
-                rust = _rust_only_us(rig, long_b[: min(n, 2000)], rust_model, track, not a.wall)
+                rust_of = _rust_only_us if isinstance(rust_model, str) else _rust_only_model_us
+                rust = rust_of(rig, long_b[: min(n, 2000)], rust_model, track, not a.wall)
                 rows.append({"model": name, "track": track, "frames": n, "us": us, "rust_us": rust,
                              "startup_s": per[1]})  # fmt: skip
         stage = _model_stage_us(rig, _recording(tmp / "stage.h5", rig, 2000, terms, "exact"), model, not a.wall)

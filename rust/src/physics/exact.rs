@@ -630,13 +630,29 @@ fn ring_multipole<T: Zr>(a1: f64, a2: f64, b: f64, rho: f64, z: T) -> Resp<T> {
     let s = T::c(rho) / r;
     let t = T::c(rsrc) / r;
     let moments = ring_moments(a1, a2, b);
-    // Legendre P_n, P'_n, n = 0..LMAX+2
+    // Orders kept: the terms l whose size (|m_l| <= 1) t^l (l + 2)² stays
+    // above 1e-17 of the leading one (all 13 at the series' inner edge
+    // r = FAR_RATIO r_src, 9 at twice that distance): the far sensors of a
+    // rig cost less, to the same relative precision.
+    let t2v = (rsrc / r.v()) * (rsrc / r.v());
+    let mut kept = moments.len();
+    let mut tlv = 1.0;
+    for i in 0..moments.len() {
+        let l2 = (2 * i) as f64 + 2.0;
+        if tlv * l2 * l2 < 1e-17 {
+            kept = i.max(1);
+            break;
+        }
+        tlv *= t2v;
+    }
+    let moments = &moments[..kept];
+    // Legendre P_n, P'_n, n = 0..2 kept (at most LMAX + 2)
     let mut p = [T::c(0.0); LMAX + 3];
     let mut dp = [T::c(0.0); LMAX + 3];
     p[0] = T::c(1.0);
     p[1] = c;
     dp[1] = T::c(1.0);
-    for n in 1..LMAX + 2 {
+    for n in 1..2 * kept {
         let nf = n as f64;
         p[n + 1] = (c * (2.0 * nf + 1.0) * p[n] - p[n - 1] * nf) / (nf + 1.0);
         dp[n + 1] = p[n] * (nf + 1.0) + c * dp[n];
