@@ -225,8 +225,10 @@ class CalibratedStep:
 
     def solve(self, b: np.ndarray, w: np.ndarray, prev: np.ndarray, t: Optional[np.ndarray]) -> Localization:
         """One frame ``b`` (N, 3) with weights ``w``, warm-started from ``prev`` (1, 6) in the model's frame."""
+        # with the full weights every component is finite (nothing to zero); else NaN -> 0 (weight 0)
+        bb = b if w is self.weights_full else np.where(np.isnan(b), 0.0, b)
         d = self.solver.localize(
-            np.nan_to_num(b)[None],
+            bb[None],
             w[None],
             prev,
             self.zero_t if t is None else t,
