@@ -526,8 +526,8 @@ def test_malformed_checkpoints_give_a_format_error_or_a_model(data, damage):
     paths = _checkpoint_paths()
     values = st.one_of(st.just(_DELETE), _json_values(), _tensors())
     for p, v in data.draw(st.lists(st.tuples(st.sampled_from(paths), values), max_size=4)):
-        with contextlib.suppress(KeyError, IndexError, TypeError), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # a path into a tensor put there by an earlier edit
+        with contextlib.suppress(KeyError, IndexError, TypeError, ValueError, RuntimeError), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a path into a tensor put there by an earlier edit: torch may refuse
             _set_path(d, p, v)
     if data.draw(st.booleans()):
         d = data.draw(_json_values())  # not a dict at all

@@ -55,11 +55,9 @@ def _one_line_raw(e: BaseException) -> str:
     return f"{type(e).__name__}: {(lines[0] if lines else '')[:200]}"
 
 
-def read_checkpoint(path: Union[str, Path]) -> Any:
-    """``torch.load(path, weights_only=True)`` on the CPU, or a one-line :class:`FormatError`."""
-    from .pirnet import require_torch
-
-    torch = require_torch()
+def read_checkpoint(path: Union[str, Path], torch: Any) -> Any:
+    """``torch.load(path, weights_only=True)`` on the CPU (``torch``: the module), or a
+    one-line :class:`FormatError`."""
     p = Path(path)
     if not p.exists():
         raise FormatError(f"{path}: no such PIRNet model file")
@@ -97,9 +95,12 @@ class CheckpointItems:
         What :func:`read_checkpoint` returned.
     path : str or Path
         The file (named in every error).
+    torch : module
+        torch (imported by the caller: this module never imports the PIRNet code).
     """
 
-    def __init__(self, doc: Any, path: Union[str, Path]) -> None:
+    def __init__(self, doc: Any, path: Union[str, Path], torch: Any) -> None:
+        self.torch = torch
         if not isinstance(doc, dict):
             raise FormatError(f"{path}: not a magrs PIRNet model (a {type(doc).__name__}, not a dict)")
         self.doc, self.path = doc, path
@@ -172,9 +173,7 @@ class CheckpointItems:
 
     def weights(self, name: str = "state_dict") -> dict[str, Any]:
         """The network weights: a dict of finite floating-point tensors."""
-        from .pirnet import require_torch
-
-        torch = require_torch()
+        torch = self.torch
         d = self.table(name)
         for k, t in d.items():
             if not isinstance(t, torch.Tensor):

@@ -705,7 +705,8 @@ def load_pirnet(path: Union[str, Path]) -> PIRNet:
     the item for a wrong type, shape, range, NaN weight or unknown key."""
     from .checkpoint import CheckpointItems, one_line, read_checkpoint
 
-    items = CheckpointItems(read_checkpoint(path), path)
+    torch = require_torch()
+    items = CheckpointItems(read_checkpoint(path, torch), path, torch)
     if not isinstance(items.get("format"), str) or items.get("format") != MODEL_FORMAT:
         raise FormatError(f"{path}: not a magrs PIRNet model (no format {MODEL_FORMAT!r})")
     version = items.get("version")
@@ -865,9 +866,17 @@ def localize_direct(
     sigma_uT: Optional[float] = None,
     batch: int = 4096,
     t: Any = None,
+    method: str = "auto",
 ) -> dict[str, np.ndarray]:
     """The direct variant: Levenberg–Marquardt on the PIRNet-corrected forward
-    model ``B_sim(pose) + ΔB(B_sim, pose)`` itself, batched over frames in torch.
+    model ``B_sim(pose) + ΔB(B_sim, pose)`` itself, batched over frames.
+
+    ``method="chord"`` (the default for a dipole base, ``"auto"``):
+    :func:`magrs.learn.direct.localize_direct_chord` — the dipole Jacobian
+    analytic, the network's taken once per frame (shared by neighbouring
+    frames) and kept, about one network evaluation per iteration; the same
+    poses as ``"lm"`` within 1e-4 mm (tests), several times faster.
+    ``method="lm"`` (the calibrated base's only one) is described next.
 
     Same parameterisation as the Rust localiser (centre + axis in its tangent
     plane, 5 unknowns); Jacobian by forward differences (0.01 mm, 1e-4 rad;
@@ -888,12 +897,14 @@ def localize_direct(
         Starting poses (e.g. the dipole LM's estimates; for a calibrated base
         the calibrated-model LM's, in its reference frame).
     iterations : int
-        LM iterations (fixed count, all frames together).
+        LM iterations (``"lm"``: fixed count, all frames together; ``"chord"``: at most).
     sigma_uT : float, optional
         Noise sigma for the covariance (default: the rig's; a calibrated base
         uses its own per-sensor noise).
     t : array_like, shape (T,), optional
         Frame times, s (calibrated base only: its time-dependent terms; default 0).
+    method : {"auto", "chord", "lm"}
+        The solver (above); ``"auto"``: ``"chord"`` for a dipole base, ``"lm"`` for a calibrated one.
 
     Returns
     -------
@@ -906,8 +917,16 @@ def localize_direct(
     x0 = np.asarray(init, dtype=np.float64).reshape(-1, 6)
     if len(b) != len(x0):
         raise MagrsError(f"init: expected {len(b)} starting poses, got {len(x0)}")
+    if method not in ("auto", "chord", "lm"):
+        raise MagrsError(f"method: expected 'auto', 'chord' or 'lm', got {method!r}")
     if model.base is not None:
+        if method == "chord":
+            raise MagrsError("method: 'chord' needs a dipole-base PIRNet (a calibrated base: 'lm' or 'auto')")
         return _localize_direct_calibrated(model, b, x0, iterations=iterations, batch=batch, t=t)
+    if method != "lm":
+        from .direct import localize_direct_chord
+
+        return localize_direct_chord(model, b, x0, iterations=iterations, sigma_uT=sigma_uT, batch=batch)
     sig = model.rig.sensor.noise_uT if sigma_uT is None else float(sigma_uT)
     model.net.eval()
     sensors = torch.tensor(model.rig.sensor_positions, dtype=torch.float64)
