@@ -3,6 +3,8 @@ Jacobian against the finite-difference path on noiseless frames of every catalog
 term (the same poses within 1e-6 mm), and the same answers as ``localize_model``
 (batch) and as its own batch call (one frame)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -104,6 +106,10 @@ def test_bad_arguments_are_named() -> None:
         _core.ModelSolver(spec, jacobian="numeric")
     with pytest.raises(magrs.MagrsError, match="max_iterations"):
         _core.ModelSolver(spec, max_iterations=0)
+    two = json.loads(spec)
+    two["more_magnets"] = [two["source"]]
+    with pytest.raises(magrs.MagrsError, match="2 magnets"):
+        _core.ModelSolver(json.dumps(two))
     s = _core.ModelSolver(spec)
     assert s.n_sensors == RIG.n_sensors
     with pytest.raises(magrs.MagrsError, match="frame"):

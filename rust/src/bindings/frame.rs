@@ -262,6 +262,16 @@ impl ModelSolver {
     #[pyo3(signature = (model_json, *, max_iterations = 100, jacobian = "analytic"))]
     fn new(model_json: &str, max_iterations: usize, jacobian: &str) -> PyResult<Self> {
         let model = ForwardModel::from_json(model_json)?;
+        if model.n_magnets() > 1 {
+            return Err(Error::Invalid {
+                arg: "model_json",
+                message: format!(
+                    "a model of {} magnets (more_magnets): the calibrated localiser solves one magnet's pose",
+                    model.n_magnets()
+                ),
+            }
+            .into());
+        }
         if max_iterations == 0 {
             return Err(Error::Invalid {
                 arg: "max_iterations",

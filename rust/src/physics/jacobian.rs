@@ -34,6 +34,10 @@
 //!   negated row, a swap exchanges rows; `saturation`: a clipped component
 //!   has a zero row.
 //!
+//! One magnet: a model of K > 1 magnets (`more_magnets`) is predicted per
+//! frame for its first magnet only here, as by
+//! [`ForwardModel::predict_frame_oriented`].
+//!
 //! `time_lag` and `sensor_time_skew` act along a sequence of frames; a single
 //! frame sees its own pose ([`ForwardModel::predict_frame`]), so in the
 //! per-frame pose problem they contribute nothing to the Jacobian (their
