@@ -234,9 +234,11 @@ def test_the_candidates_are_the_catalogue_minus_what_the_data_cannot_show(tmp_pa
     fitted = {n for n, c in fx.CATALOGUE.items() if c.candidate}
     static = {c.name for c in candidate_pool(rig, "dipole", data, blind=False)}
     assert not data.dynamic and data.time_span_s >= 1.0
-    assert static == fitted - {"time_lag"}  # static configurations: a lag cannot show
+    assert static == fitted - {"time_lag", "sensor_time_skew"}  # static configurations: no lag, no skew shows
     short = dataclasses.replace(data, time_span_s=0.5)
     assert {c.name for c in candidate_pool(rig, "dipole", short, blind=False)} == static - {"offset_drift"}
     blind = {c.name for c in candidate_pool(rig, "dipole", data, blind=True)}
     assert blind == static - {"array_pose", "marker_offset", "magnetization_tilt"}
+    moving = {c.name for c in candidate_pool(rig, "dipole", dataclasses.replace(data, dynamic=True), blind=False)}
+    assert moving == fitted
     assert "finite_magnet_size" not in {c.name for c in candidate_pool(rig, "exact", data, blind=False)}

@@ -13,6 +13,7 @@ def test_every_catalogue_name_of_the_format_is_a_term():
         "background_field", "field_gradient", "sensor_offset", "sensor_gain", "sensor_misalignment",
         "sensor_position", "array_pose", "moment_scale", "finite_magnet_size", "magnetization_tilt",
         "marker_offset", "soft_iron_image", "saturation", "faulty_sensor", "time_lag", "offset_drift",
+        "sensor_orientation", "local_iron", "sensor_time_skew",
     }  # fmt: skip
     assert set(fx.CATALOGUE) == names
 
@@ -97,15 +98,16 @@ CANDIDATES = sorted(n for n, c in fx.CATALOGUE.items() if c.start_params(magrs.R
 
 def test_the_catalogue_says_which_effects_the_diagnosis_fits(rig):
     # discrete terms have detectors of their own; everything else is a candidate (finite size: the ring has a body)
-    assert set(fx.CATALOGUE) - set(CANDIDATES) == {"saturation", "faulty_sensor"}
+    assert set(fx.CATALOGUE) - set(CANDIDATES) == {"saturation", "faulty_sensor", "sensor_orientation"}
     assert fx.FiniteMagnetSize.start_params(rig, nominal="exact") is None  # nothing left out by an exact nominal
     assert {n for n, c in fx.CATALOGUE.items() if c.needs_reference} == {
         "array_pose",
         "marker_offset",
         "magnetization_tilt",
         "time_lag",
+        "sensor_time_skew",
     }
-    assert {n for n, c in fx.CATALOGUE.items() if c.dynamic_only()} == {"time_lag", "offset_drift"}
+    assert {n for n, c in fx.CATALOGUE.items() if c.dynamic_only()} == {"time_lag", "offset_drift", "sensor_time_skew"}
     for name, c in fx.CATALOGUE.items():
         for other in c.confounded_with + tuple(n for cheap in c.simpler for n in cheap):
             assert other in fx.CATALOGUE and other != name

@@ -11,11 +11,12 @@ axes show in their correlation with the nominal prediction.
 
 from __future__ import annotations
 
-from typing import Any
+import math
+from typing import Any, Optional
 
 import numpy as np
 
-from ..physics.effects import FaultySensor
+from ..physics.effects import FaultySensor, SensorOrientation
 from .data import Data
 from .model import Term
 
@@ -137,3 +138,63 @@ def find_faults(data: Data, pred: np.ndarray) -> list[Term]:
     the prediction ``pred`` (G, N, 3) across configurations."""
     swapped: set[tuple[int, int]] = set()
     return [f for i in range(data.rig.n_sensors) for a in range(3) for f in _axis_faults(data, pred, i, a, swapped)]
+
+
+#: A turn smaller than this is a misalignment (``sensor_misalignment``), not a turned sensor, deg.
+MIN_TURN_DEG = 20.0
+
+
+def _procrustes(p: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The orthogonal ``M`` minimising sum |x_k - M p_k|^2 over O(3) ((K, 3)
+    centred rows), and whether it is proper (det +1, a rotation)."""
+    u, _, vt = np.linalg.svd(p.T @ x)
+    m = vt.T @ u.T
+    return m, bool(np.linalg.det(m) > 0)
+
+
+def _turn_of_sensor(data: Data, pred: np.ndarray, i: int) -> Optional[Term]:
+    """A ``sensor_orientation`` start for sensor ``i`` when the readings are
+    the prediction turned: the best orthogonal map between the centred
+    prediction and readings (offsets and a background drop out) is a proper
+    rotation of at least :data:`MIN_TURN_DEG` that explains most (75 %) of the
+    centred residual. An improper optimum (one axis inverted, two swapped)
+    is left to :func:`find_faults`."""
+    ok = np.all(data.w[:, i, :] > 0, axis=1)
+    if ok.sum() < 10:
+        return None
+    x, p = data.mean[ok, i, :], pred[ok, i, :]
+    s_mean = 1.0 / float(np.median(data.w[ok, i, :]))
+    if float(np.std(p, axis=0).max()) < 20 * s_mean:
+        return None
+    xc, pc = x - x.mean(axis=0), p - p.mean(axis=0)
+    m, proper = _procrustes(pc, xc)
+    angle = math.degrees(math.acos(float(np.clip((np.trace(m) - 1.0) / 2.0, -1.0, 1.0))))
+    before, after = float(((xc - pc) ** 2).sum()), float(((xc - pc @ m.T) ** 2).sum())
+    if not proper or angle < MIN_TURN_DEG or after > 0.25 * before:
+        return None
+    q = m.T  # reading = Q^T (prediction in the sensor's nominal axes)
+    rv = _rotvec_deg(q)
+    return Term(SensorOrientation, {"sensor": i, "rotation_deg": rv}, SensorOrientation.free(data.rig), sensors=[i])
+
+
+def _rotvec_deg(q: np.ndarray) -> list[float]:
+    """Rotation vector (degrees) of the rotation matrix ``q``."""
+    c = float(np.clip((np.trace(q) - 1.0) / 2.0, -1.0, 1.0))
+    th = math.acos(c)
+    if th < 1e-9:
+        return [0.0, 0.0, 0.0]
+    if math.pi - th < 1e-6:
+        # 180 deg: the axis from the symmetric part q = 2 a a^T - I
+        a = np.sqrt(np.clip((np.diag(q) + 1.0) / 2.0, 0.0, None))
+        k = int(np.argmax(a))
+        a = (q[k] + np.eye(3)[k]) / (2.0 * a[k])
+        return (np.degrees(th) * a / np.linalg.norm(a)).tolist()
+    w = np.array([q[2, 1] - q[1, 2], q[0, 2] - q[2, 0], q[1, 0] - q[0, 1]]) / (2.0 * math.sin(th))
+    return (math.degrees(th) * w).tolist()
+
+
+def find_turns(data: Data, pred: np.ndarray) -> list[Term]:
+    """Sensors mounted turned by a proper rotation (``sensor_orientation``
+    starts; the diagnosis fits and keeps each one only by its evidence)."""
+    out = [_turn_of_sensor(data, pred, i) for i in range(data.rig.n_sensors)]
+    return [t for t in out if t is not None]

@@ -34,11 +34,11 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from ..errors import MagrsError
-from ..physics.effects import CATALOGUE, Effect, FaultySensor, Saturation
+from ..physics.effects import CATALOGUE, Effect, FaultySensor, LocalIron, Saturation, SensorOrientation
 from ..rig import Rig
 from .blind import resolve_poses
 from .data import Data
-from .locate import find_faults
+from .locate import find_faults, find_turns
 from .model import Model, Term, copy_terms, new_term, param_at, set_params, set_uncertainties
 
 SIMPLER: tuple[tuple[tuple[str, ...], str], ...] = tuple(
@@ -60,7 +60,8 @@ class Settings:
     max_groups: int = 2000
     beam: int = 3  # unexpanded models kept (the frontier)
     branch: int = 2  # children per expanded model
-    fits_per_model: int = 3  # screened candidates fitted at most per expanded model
+    fits_per_model: int = 3  # screened candidates fitted per expanded model
+    fits_when_stuck: int = 6  # ... and at most, while none of them has passed
     max_expansions: int = 10  # models expanded at most
 
 
@@ -212,9 +213,10 @@ def add_faults(ctx: Context, st: State, pred: np.ndarray, *, again: bool) -> Non
     """Accept the faulty axes of ``pred`` whose ΔBIC exceeds ``bic_min``
     (``again``: a later look, skipping axes already found)."""
     have = {(e.params["sensor"], e.params["axis"]) for e in st.accepted if e.effect is FaultySensor}
+    turned = {e.params["sensor"] for e in st.accepted if e.effect is SensorOrientation}
     for f in find_faults(st.model.data, pred):
         key = (f.params["sensor"], f.params["axis"])
-        if again and key in have:
+        if (again and key in have) or key[0] in turned:
             continue
         c2 = st.model.chi2(st.accepted + [f])
         if st.chi2 - c2 - ctx.ln_m > ctx.settings.bic_min:
@@ -237,7 +239,35 @@ def add_discrete_terms(ctx: Context, st: State, nominal_pred: np.ndarray) -> Non
             Term(Saturation, {"range_uT": data.clip_uT, "sensors": sensors}, [], evidence=evidence, sensors=sensors)
         )
         st.chi2 = st.model.chi2(st.accepted)  # the saturation term changes the baseline
+    if add_turns(ctx, st, nominal_pred):
+        nominal_pred = st.model.predict(st.accepted)
     add_faults(ctx, st, nominal_pred, again=False)
+
+
+def add_turns(ctx: Context, st: State, pred: np.ndarray) -> bool:
+    """Accept the turned sensors of ``pred`` (``sensor_orientation``, one
+    rotation each, refined by a fit of its three angles) whose ΔBIC exceeds
+    ``bic_min``, before the faulty axes: a sensor turned by 180 deg about its
+    normal is one turn, not two inverted axes. Whether any was accepted."""
+    found = False
+    for turn in find_turns(st.model.data, pred):
+        trial = copy_terms(st.accepted) + [turn]
+        try:
+            c2, _theta, _jtj, _poses = st.model.fit(trial)
+        except MagrsError as err:
+            ctx.say(f"  cannot fit sensor_orientation of sensor {turn.params['sensor']}: {err}")
+            continue
+        dbic = st.chi2 - c2 - len(turn.free) * ctx.ln_m
+        if dbic > ctx.settings.bic_min:
+            turn = trial[-1]
+            turn.evidence = {"delta_bic": dbic, "rms_drop_uT": 0.0}
+            st.accepted = trial
+            st.chi2 = c2
+            st.n_par += len(turn.free)
+            found = True
+            rv = np.round(turn.params["rotation_deg"], 1)
+            ctx.say(f"  accepted sensor_orientation of sensor {turn.params['sensor']}: {rv} deg")
+    return found
 
 
 # ------------------------------------------------------------------ screening
@@ -286,6 +316,39 @@ def _stepped(st: State, trial: list[Term], d: np.ndarray) -> tuple[float, list[T
     return (c2, moved) if c2 < c2_start else (c2_start, trial)
 
 
+#: Starts screened at most per candidate when its grid is ranked by its amplitude (:attr:`Effect.amplitude`).
+RANKED_STARTS = 4
+
+
+def _ranked_starts(ctx: Context, st: State, effect: type[Effect]) -> list[dict[str, Any]]:
+    """The starts of ``effect`` (:meth:`~magrs.effects.Effect.starts`); a long
+    grid of a term with an :attr:`~magrs.effects.Effect.amplitude` is ranked by
+    the chi2 drop of the closed-form least-squares amplitude alone at each
+    start (the term is linear in it from zero: one prediction per start) and
+    cut to the best :data:`RANKED_STARTS`."""
+    starts = effect.starts(ctx.rig, ctx.nominal)
+    key = effect.amplitude
+    if key is None or len(starts) <= RANKED_STARTS:
+        return starts
+    r = st.model.wres(st.accepted).ravel()  # (pred - mean) w
+    scored = []
+    for start in starts:
+        term = _fresh(ctx, effect)
+        term.params.update(json.loads(json.dumps(start)))
+        try:
+            f = (st.model.wres(copy_terms(st.accepted) + [term]).ravel() - r) / float(start[key])
+        except MagrsError:
+            continue
+        ff = float(f @ f)
+        if ff > 0:
+            # the least-squares amplitude -(r.f)/(f.f) made plausible, and the chi2 drop it gives
+            start = effect.clamp(dict(start, **{key: -float(r @ f) / ff}))
+            amp = float(start[key])
+            scored.append((-(2.0 * amp * float(r @ f) + amp * amp * ff), start))
+    scored.sort(key=lambda g: -g[0])
+    return [start for _, start in scored[:RANKED_STARTS]]
+
+
 def _screen_effect(ctx: Context, st: State, effect: type[Effect]) -> Optional[_Screened]:
     """The screening ΔBIC of one candidate from its best start, with the trial
     the joint fit starts from. A term with a grid of starts
@@ -293,7 +356,7 @@ def _screen_effect(ctx: Context, st: State, effect: type[Effect]) -> Optional[_S
     neutral value) is scored at each start by the chi2 it reaches after one
     Gauss-Newton step made plausible, evaluated (a step that the plausible
     range cannot reach must not rank the term first)."""
-    starts: list[Optional[dict[str, Any]]] = [*effect.starts(ctx.rig, ctx.nominal)] or [None]
+    starts: list[Optional[dict[str, Any]]] = [*_ranked_starts(ctx, st, effect)] or [None]
     best: Optional[tuple[float, list[Term]]] = None
     new_poses = None
     for start in starts:
@@ -389,9 +452,10 @@ def _why_not(
     chi2 drop, and the weighted residuals and Jacobian of the fitted trial."""
     if dbic < ctx.settings.bic_min:
         return f"not significant after the joint fit (dBIC {dbic:.1f})", 0.0, None
-    why = cand.term.effect.implausible(cand.term.params)
-    if why:
-        return f"implausible parameters: {why}", 0.0, None
+    for t in cand.trial[len(st.accepted) :]:
+        why = t.effect.implausible(t.params)
+        if why:
+            return f"implausible parameters{'' if t is cand.term else ' of ' + t.name}: {why}", 0.0, None
     # held-out configurations (grouped K-fold, one Gauss-Newton refit per fold)
     r_new, j_new = trial_model.jacobian(cand.trial)
     ho_new = gn_heldout(r_new, j_new, ctx.rows_group, ctx.fold_ids)
@@ -404,14 +468,43 @@ def _why_not(
     # a partial fit concentrated at a few sensors that stay inconsistent with noise is not an explanation
     top = _concentrated_at(ctx, st, r_old, r_new, cand.term.effect)
     if top is not None:
-        return f"partial fit concentrated at sensors {top} that stay significant", 0.0, None
+        return f"{CONCENTRATED} {top} that stay significant", 0.0, None
     return None, ho_old - ho_new, (r_new, j_new)
 
 
-def try_accept(ctx: Context, st: State, cand: _Screened) -> Optional[State]:
-    """Fit a screened candidate jointly with the terms of ``st``; the model
-    with it (a new state, ``st`` unchanged) if it passes every test, else None."""
-    name, k = cand.term.name, len(cand.term.free)
+CONCENTRATED = "partial fit concentrated at sensors"
+
+
+def _with_local_object(ctx: Context, st: State, cand: _Screened, fitted: State) -> Optional[State]:
+    """A candidate rejected as a partial fit concentrated at a few sensors,
+    tried again together with a small object near them (``local_iron``,
+    started from the best of its grid against the residual the candidate
+    leaves): something local there may be what made its fit partial. The
+    model with both if the pair passes every test, else None."""
+    if LocalIron.start_params(ctx.rig, ctx.nominal) is None or any(t.effect is LocalIron for t in fitted.accepted):
+        return None
+    iron = _screen_effect(ctx, fitted, LocalIron)
+    if iron is None or iron.score < ctx.settings.bic_min:
+        return None
+    ctx.say(f"  ... {cand.term.name} again, with a local object near those sensors")
+    return try_accept(ctx, st, _Screened(cand.score, iron.trial, cand.new_poses), pair=False)
+
+
+def _reject(ctx: Context, st: State, cand: _Screened, why: str, pair: bool) -> None:
+    """Log a rejection (the retry of a pair only says so: the candidate's own rejection follows)."""
+    if pair:
+        ctx.reject(st, cand.term.name, why)
+    else:
+        ctx.say(f"  ... not with it either: {why}")
+
+
+def try_accept(ctx: Context, st: State, cand: _Screened, *, pair: bool = True) -> Optional[State]:
+    """Fit a screened candidate (the new terms of ``cand.trial``) jointly with
+    the terms of ``st``; the model with it (a new state, ``st`` unchanged) if
+    it passes every test, else None (``pair``: a partial fit concentrated at a
+    few sensors is tried again with a local object there, :func:`_with_local_object`)."""
+    new_terms = cand.trial[len(st.accepted) :]
+    name, k = "+".join(t.name for t in new_terms), sum(len(t.free) for t in new_terms)
     ctx.say(f"  fitting {name} (screening dBIC {cand.score:.0f})")
     trial = copy_terms(cand.trial)
     cand = _Screened(cand.score, trial, cand.new_poses)
@@ -419,28 +512,32 @@ def try_accept(ctx: Context, st: State, cand: _Screened) -> Optional[State]:
     try:
         c2, _theta, jtj, fitted_poses = trial_model.fit(trial)
     except MagrsError as err:
-        ctx.reject(st, name, f"fit failed: {err}")
+        _reject(ctx, st, cand, f"fit failed: {err}", pair)
         return None
     trial_model = trial_model.at_poses(fitted_poses)
     dbic = st.chi2 - c2 - k * ctx.ln_m
     why, ho_drop, rj = _why_not(ctx, st, cand, dbic, trial_model)
     if why:
-        ctx.reject(st, name, why)
+        if pair and why.startswith(CONCENTRATED):
+            child = _with_local_object(ctx, st, cand, State(trial_model, trial, c2, st.n_par + k))
+            if child is not None:
+                return child
+        _reject(ctx, st, cand, why, pair)
         return None
     set_uncertainties(trial, jtj)
-    new = trial[-1]
-    new.evidence = {
-        "delta_bic": float(dbic),
-        "rms_drop_uT": 0.0,
-        "delta_chi2": float(st.chi2 - c2),
-        "heldout_chi2_drop": float(ho_drop),
-    }
     child = State(trial_model, trial, c2, st.n_par + k, jac=rj)
     if rj is not None:
         child.heldout = (st.heldout[0] - ho_drop if st.heldout else np.nan, rj[0])
-    new.evidence["rms_drop_uT"] = rms_uT(st.model.data, st.model.predict(st.accepted)) - rms_uT(
+    drop = rms_uT(st.model.data, st.model.predict(st.accepted)) - rms_uT(
         child.model.data, child.model.predict(child.accepted)
     )
+    for new in trial[len(st.accepted) :]:
+        new.evidence = {
+            "delta_bic": float(dbic),
+            "rms_drop_uT": drop,
+            "delta_chi2": float(st.chi2 - c2),
+            "heldout_chi2_drop": float(ho_drop),
+        }
     ctx.say(f"  accepted {name}: dBIC {dbic:.0f}, chi2/dof now {child.chi2 / ctx.dof(child.n_par):.2f}")
     return child
 
@@ -546,11 +643,13 @@ def _expand(ctx: Context, st: State, pool: list[type[Effect]]) -> list[State]:
     cands = [c for c in pool if c.name not in st.tried and c.name not in {t.name for t in st.accepted}]
     ctx.say(f"  expanding [{', '.join(_key(st)) or 'nominal'}]: chi2/dof {st.chi2 / ctx.dof(st.n_par):.2f}")
     scores = screen(ctx, st, cands)
-    ctx.say("  screening dBIC: " + ", ".join(f"{s.term.name} {s.score:.3g}" for s in scores[:6]))
+    ctx.say("  screening dBIC: " + ", ".join(f"{s.term.name} {s.score:.3g}" for s in scores[:20]))
     kids: list[State] = []
-    for cand in scores[: ctx.settings.fits_per_model]:
+    for n_fit, cand in enumerate(scores[: ctx.settings.fits_when_stuck]):
         if cand.score < ctx.settings.bic_min or len(kids) >= ctx.settings.branch:
             break
+        if n_fit >= ctx.settings.fits_per_model and kids:
+            break  # further down the screening list only while no candidate has passed
         if not ctx.worth_fitting(cand.term.name, st):
             continue
         child = try_accept(ctx, st, cand)

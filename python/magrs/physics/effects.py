@@ -162,6 +162,15 @@ class Effect:
     simpler: ClassVar[tuple[tuple[str, ...], ...]] = ()
     """Cheaper sets of effects that may explain the data as well as this costly one
     (after selection they replace it when they do by BIC)."""
+    amplitude: ClassVar[Optional[str]] = None
+    """A scalar parameter the term is linear in from zero (its size; chi V of
+    ``local_iron``, the plane strength of ``soft_iron_image``): the diagnosis
+    ranks a long grid of :meth:`starts` by the closed-form fit of this
+    parameter alone and screens only the best few."""
+    in_default_draw: ClassVar[bool] = True
+    """Drawn by :func:`random_effects` when no ``names`` are given (the terms
+    added with the real-array catalogue of FORMAT section 3 are drawn only by
+    name, so that the seeded draws of earlier releases repeat)."""
 
     @classmethod
     def what_was_left_out(cls) -> str:
@@ -852,6 +861,173 @@ class OffsetDrift(Effect):
         return OffsetDrift(rng.normal(0.0, 0.05, 3))
 
 
+def _turn_angle_deg(rv: Any) -> float:
+    return float(np.linalg.norm(np.asarray(rv, dtype=float)))
+
+
+@dataclass
+class SensorOrientation(Effect):
+    """One sensor mounted turned by a proper rotation (rotation vector ``rotation_deg``, degrees, in its own axes)."""
+
+    sensor: int
+    rotation_deg: ArrayLike
+    name: ClassVar[str] = "sensor_orientation"
+    left_out: ClassVar[str] = (
+        "every sensor was taken to sit the way the rig file says; one is mounted turned (by 90 or 180 deg, as on "
+        "hand-assembled boards and flexible patches), so its axes read other components of the field"
+    )
+    fit: ClassVar[tuple[Param, ...]] = (Param("rotation_deg", "deg", 0.0, 1e-3, (3,)),)
+    candidate: ClassVar[bool] = False  # found by an orthogonal Procrustes fit per sensor (diagnose.locate.find_turns)
+    concentrated_by_nature: ClassVar[bool] = True
+    in_default_draw: ClassVar[bool] = False
+
+    def params(self) -> dict[str, Any]:
+        return {"sensor": int(self.sensor), "rotation_deg": [float(v) for v in np.asarray(self.rotation_deg)]}
+
+    def confined_to(self) -> list[int]:
+        return [int(self.sensor)]
+
+    def check(self, n_sensors: int) -> None:
+        if not 0 <= int(self.sensor) < n_sensors:
+            raise MagrsError(f"sensor_orientation.sensor: {self.sensor} out of range (N = {n_sensors})")
+        if np.shape(self.rotation_deg) != (3,):
+            raise MagrsError(
+                f"sensor_orientation.rotation_deg: expected 3 values, got shape {np.shape(self.rotation_deg)}"
+            )
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        a = _rotation(np.radians(np.asarray(fitted["rotation_deg"], dtype=float)))
+        b = _rotation(np.radians(np.asarray(truth["rotation_deg"], dtype=float)))
+        c = float(np.clip((np.trace(a.T @ b) - 1.0) / 2.0, -1.0, 1.0))
+        return {cls.name + "_deg": math.degrees(math.acos(c))}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        """A sensor turned 90, 180 or 270 deg about its normal, or 180 deg about an in-plane axis (upside down)."""
+        sensor = int(rng.integers(rig.n_sensors))
+        k = int(rng.integers(4))
+        rv = [0.0, 0.0, 90.0 * (k + 1) if k < 3 else 0.0]
+        if k == 3:
+            phi = float(rng.uniform(0, 2 * np.pi))
+            rv = [180.0 * math.cos(phi), 180.0 * math.sin(phi), 0.0]
+        if rv[2] == 270.0:
+            rv[2] = -90.0  # the same turn, the shorter rotation vector
+        return SensorOrientation(sensor, rv)
+
+
+@dataclass
+class LocalIron(Effect):
+    """A small ferromagnetic object (screw, motor, robot flange) at ``position_mm`` near the array."""
+
+    position_mm: ArrayLike
+    chi_volume_mm3: float
+    name: ClassVar[str] = "local_iron"
+    left_out: ClassVar[str] = (
+        "the surroundings were taken as empty; a small piece of iron near the array (a screw, a motor, a robot "
+        "flange) is magnetised by the magnet and the ambient field and adds its own dipole field"
+    )
+    fit: ClassVar[tuple[Param, ...]] = (
+        Param("position_mm", "mm", 0.0, 1e-3, (3,)),
+        Param("chi_volume_mm3", "mm3", 0.0, 1e-2),
+    )
+    concentrated_by_nature: ClassVar[bool] = True  # a small object near a few sensors
+    amplitude: ClassVar[Optional[str]] = "chi_volume_mm3"
+    in_default_draw: ClassVar[bool] = False
+
+    #: Heights of the starting points above and below every sensor, mm.
+    START_HEIGHTS_MM: ClassVar[tuple[float, ...]] = (-30.0, -12.0, 12.0, 30.0)
+    #: chi V of a start, mm3 (nonzero: at zero the object's position has no gradient).
+    START_CHI_MM3: ClassVar[float] = 300.0
+
+    @classmethod
+    def starts(cls, rig: Rig, nominal: str = "dipole") -> list[dict[str, Any]]:
+        """Points above and below every sensor and the array's centre (the
+        object's position has no gradient at zero chi V; the diagnosis ranks
+        these by the closed-form fit of chi V alone, :attr:`Effect.amplitude`)."""
+        if cls.start_params(rig, nominal) is None:
+            return []
+        c = rig.sensor_positions.mean(axis=0)
+        out = [cls._start(c + [0.0, 0.0, h]) for h in (-60.0, 60.0)]
+        for p in rig.sensor_positions:
+            out += [cls._start(p + [0.0, 0.0, h]) for h in cls.START_HEIGHTS_MM]
+        return out
+
+    @classmethod
+    def start_params(cls, rig: Rig, nominal: str = "dipole") -> Optional[dict[str, Any]]:
+        """No object (chi V 0), placed 60 mm under the array's centre (never at a sensor)."""
+        c = rig.sensor_positions.mean(axis=0)
+        return {"position_mm": [float(c[0]), float(c[1]), float(c[2] - 60.0)], "chi_volume_mm3": 0.0}
+
+    @classmethod
+    def _start(cls, p: np.ndarray) -> dict[str, Any]:
+        return {"position_mm": [float(v) for v in p], "chi_volume_mm3": cls.START_CHI_MM3}
+
+    @classmethod
+    def clamp(cls, params: dict[str, Any]) -> dict[str, Any]:
+        return dict(params, chi_volume_mm3=float(np.clip(params["chi_volume_mm3"], 0.0, 1e6)))
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        chi = float(params["chi_volume_mm3"])
+        if not 0.0 <= chi <= 1e6:
+            return "susceptibility-volume outside [0, 1e6] mm3 (not a ferromagnetic object of plausible size)"
+        return None
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        return {cls.name + "_mm": float(_norm(np.subtract(fitted["position_mm"], truth["position_mm"])))}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        """An object 20 to 150 mm from the nearest sensor, above or below the array, chi V 500-20,000 mm3."""
+        pos = rig.sensor_positions
+        for _ in range(1000):
+            d = rng.normal(size=3)
+            p = pos[int(rng.integers(len(pos)))] + d / np.linalg.norm(d) * rng.uniform(20.0, 150.0)
+            if 20.0 <= float(np.linalg.norm(pos - p, axis=1).min()) <= 150.0:
+                break
+        return LocalIron([float(v) for v in p], float(np.exp(rng.uniform(np.log(500.0), np.log(20000.0)))))
+
+
+@dataclass
+class SensorTimeSkew(Effect):
+    """Each sensor sampled at its own time within a frame (a sequentially read bus), ``skew_s`` per sensor."""
+
+    skew_s: ArrayLike
+    name: ClassVar[str] = "sensor_time_skew"
+    left_out: ClassVar[str] = (
+        "all sensors of a frame were taken as read at the same instant; a sequentially read bus samples each at "
+        "its own time, so a moving magnet is seen at a slightly different place by each"
+    )
+    fit: ClassVar[tuple[Param, ...]] = (Param("skew_s", "s", 0.0, 1e-5, per_sensor=True),)
+    needs_reference: ClassVar[bool] = True
+    needs_motion: ClassVar[bool] = True
+    # a skew common to every sensor is a lag of the whole frame
+    confounded_with: ClassVar[tuple[str, ...]] = ("time_lag",)
+    simpler: ClassVar[tuple[tuple[str, ...], ...]] = (("time_lag",),)
+    in_default_draw: ClassVar[bool] = False
+
+    def check(self, n_sensors: int) -> None:
+        if np.shape(self.skew_s) != (n_sensors,):
+            raise MagrsError(f"sensor_time_skew.skew_s: expected {n_sensors} values, got shape {np.shape(self.skew_s)}")
+
+    @classmethod
+    def implausible(cls, params: dict[str, Any]) -> Optional[str]:
+        return "skew above 0.1 s" if float(np.max(np.abs(params["skew_s"]))) > 0.1 else None
+
+    @classmethod
+    def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+        d = np.subtract(fitted["skew_s"], truth["skew_s"])
+        return {cls.name + "_ms": float(np.median(np.abs(d - d.mean())) * 1e3)}
+
+    @classmethod
+    def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:
+        """Sensors read one after another over a frame time of 5 to 20 ms."""
+        frame_s = float(rng.uniform(0.005, 0.02))
+        return SensorTimeSkew((np.arange(rig.n_sensors) * frame_s / rig.n_sensors).tolist())
+
+
 CATALOGUE: dict[str, type[Effect]] = {
     c.name: c
     for c in (
@@ -871,6 +1047,9 @@ CATALOGUE: dict[str, type[Effect]] = {
         FaultySensor,
         TimeLag,
         OffsetDrift,
+        SensorOrientation,
+        LocalIron,
+        SensorTimeSkew,
     )
 }
 """Every catalogue name (docs/formats.md section 3) and its class: the registry
@@ -953,7 +1132,11 @@ def random_effects(
     ``time_lag``, ``offset_drift``) are only drawn when ``dynamic``.
     """
     rng = _rng(seed)
-    pool = list(names) if names is not None else [n for n, c in CATALOGUE.items() if dynamic or not c.dynamic_only()]
+    pool = (
+        list(names)
+        if names is not None
+        else [n for n, c in CATALOGUE.items() if c.in_default_draw and (dynamic or not c.dynamic_only())]
+    )
     for n in pool:
         if n not in CATALOGUE:
             raise MagrsError(f"names: unknown effect {n!r}")
@@ -981,6 +1164,7 @@ __all__ = [
     "FaultySensor",
     "FieldGradient",
     "FiniteMagnetSize",
+    "LocalIron",
     "MagnetizationTilt",
     "MarkerOffset",
     "MomentScale",
@@ -990,7 +1174,9 @@ __all__ = [
     "SensorGain",
     "SensorMisalignment",
     "SensorOffset",
+    "SensorOrientation",
     "SensorPosition",
+    "SensorTimeSkew",
     "SoftIronImage",
     "TimeLag",
     "draw_effect",

@@ -5,11 +5,14 @@ told about, and a truth to score it against.
 The hard cases come in a fixed cycle over the seed (``seed % 10``):
 0 the exact ring and nothing else (only finite size is missing); 1 several
 catalogue effects at once; 2 a saturated near field (clipping below the
-nominal range); 3 one faulty sensor axis; 4-6 an effect outside the
-catalogue (4 a cubic non-linearity of two sensors, 5 an induced dipole of a
-steel screw near the array, 6 cross-talk between two neighbouring sensors),
-which must come out as ``unexplained`` at the right sensors; 7-9 a random
-set of 1-4 catalogue effects.
+nominal range); 3 one faulty sensor axis; 4 and 6 an effect outside the
+catalogue (4 a cubic non-linearity of two sensors, 6 cross-talk between two
+neighbouring sensors), which must come out as ``unexplained`` at the right
+sensors; 5 a steel screw near the array (outside the catalogue in earlier
+releases, now its ``local_iron``; ``induced_dipole`` of :func:`apply_outside`
+is the same physics by an independent formula); 7-9 a random set of 1-4
+catalogue effects. An outside effect acts on the field before noise,
+quantisation and clipping.
 """
 
 from __future__ import annotations
@@ -66,6 +69,13 @@ def _outside(kind: str, rig: Rig, rng: np.random.Generator) -> dict[str, Any]:
     raise ValueError(kind)
 
 
+def _screw(rig: Rig, rng: np.random.Generator) -> fx.LocalIron:
+    """A steel screw (a highly permeable sphere of radius 6 mm: chi V = 4 pi a^3) 12-18 mm above a sensor."""
+    i = int(rng.integers(0, rig.n_sensors))
+    centre = rig.sensor_positions[i] + np.array([rng.uniform(-8, 8), rng.uniform(-8, 8), rng.uniform(12, 18)])
+    return fx.LocalIron(centre.tolist(), 4.0 * np.pi * 6.0**3)
+
+
 def apply_outside(o: dict[str, Any], rig: Rig, poses: np.ndarray, clean: np.ndarray) -> np.ndarray:
     """The extra readings (T, N, 3) an outside-catalogue effect adds."""
     extra = np.zeros_like(clean)
@@ -111,7 +121,12 @@ def make_scenario(seed: int, rig: Optional[Rig] = None, *, n_configs: int = 288,
             effects += fx.random_effects(
                 rig, rng, n_effects=1, names=["background_field", "sensor_offset", "moment_scale"]
             )
-    elif kind_id in (4, 5, 6):
+    elif kind_id == 5:
+        # a steel screw near the array: outside the catalogue until FORMAT section 3 took in local_iron
+        kind = "a steel screw near the array (local_iron)"
+        effects = fx.random_effects(rig, rng, n_effects=1, names=["background_field", "moment_scale", "sensor_gain"])
+        effects.append(_screw(rig, rng))
+    elif kind_id in (4, 6):
         okind = OUTSIDE[kind_id - 4]
         kind = f"outside the catalogue: {okind}"
         effects = fx.random_effects(rig, rng, n_effects=1, names=["background_field", "moment_scale", "sensor_gain"])
@@ -123,8 +138,10 @@ def make_scenario(seed: int, rig: Optional[Rig] = None, *, n_configs: int = 288,
     if outside is not None:
         for rec in (data.recording, data.test):
             assert rec.pose is not None  # measured_like always writes reference poses
+            # the outside effect acts on the field the sensor sees, before noise, quantisation and the rail
             clean = simulate(rig, rec.pose, model="exact", effects=effects, t=rec.t)
-            b = rec.B + apply_outside(outside, rig, rec.pose, clean)
+            b = clean + apply_outside(outside, rig, rec.pose, clean)
+            b = b + rng.normal(0.0, 1.0, b.shape) * rig.noise_uT_axes
             lsb, r = rig.sensor.lsb_uT, rig.sensor.range_uT
             rec.B = np.clip(np.round(b / lsb) * lsb, -r, r)
         data.truth["outside"] = outside
