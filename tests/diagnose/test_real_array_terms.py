@@ -82,3 +82,58 @@ def test_a_screw_near_the_array_is_local_iron_at_its_place(tmp_path):
     assert abs(found["local_iron"]["chi_volume_mm3"] / screw.chi_volume_mm3 - 1) < 0.15, found
     assert "sensor_gain" not in found and d.after["chi2_per_dof"] < 1.5
     assert "small piece of iron" in fx.LocalIron.what_was_left_out()
+
+
+def _quat_mul(a, b):
+    w1, x1, y1, z1 = np.moveaxis(a, -1, 0)
+    w2, x2, y2, z2 = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        -1,
+    )
+
+
+def _quat_matrix(q):
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def test_a_marker_offset_is_found_in_the_body_frame_the_recording_gives(tmp_path):
+    """FORMAT 1a: with /frames/orientation the magnet frame of marker_offset is
+    the recorded body orientation (here turned about the axis by a random
+    angle per configuration, which the shortest-arc frame cannot know)."""
+    rig = magrs.Rig.default()
+    m = measured_like(rig, [], seed=8, n_configs=100, repeats=6, n_test=5)
+    rec = m.recording
+    rng = np.random.default_rng(1)
+    g = int(rec.config.max()) + 1
+    u = rec.pose[:, 3:]
+    q_arc = np.column_stack([1 + u[:, 2], -u[:, 1], u[:, 0], np.zeros(len(u))])  # z -> u, shortest arc
+    q_arc /= np.linalg.norm(q_arc, axis=1, keepdims=True)
+    phi = rng.uniform(-np.pi, np.pi, g)[rec.config]
+    q_spin = np.column_stack([np.cos(phi / 2), 0 * phi, 0 * phi, np.sin(phi / 2)])  # about the body's own axis
+    q = _quat_mul(q_arc, q_spin)
+    offset_body = np.array([6.0, -3.0, 2.0])
+    centre = rec.pose[:, :3] - np.einsum("tij,j->ti", np.array([_quat_matrix(x) for x in q]), offset_body)
+    rec.B = magrs.simulate(rig, np.hstack([centre, u]), noise=True, quantize=True, clip=True, seed=4)
+    rec.orientation = q
+    path = tmp_path / "rec.h5"
+    magrs.write_recording(path, rec)
+    back = magrs.read_recording(path)
+    assert back.orientation is not None
+    d = diagnose(back)
+    found = {e["name"]: e["params"] for e in d.effects}
+    assert "marker_offset" in found, (d.effects, d.rejected)
+    assert np.linalg.norm(np.subtract(found["marker_offset"]["offset_mm"], offset_body)) < 0.3, found
+    assert d.after["chi2_per_dof"] < 1.5

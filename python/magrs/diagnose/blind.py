@@ -60,7 +60,9 @@ def start_poses(rec: Recording, rig: Rig, nominal: str, say: Callable[[str], Non
 def _solve_poses(model: Model, terms: list[Term]) -> np.ndarray:
     d = model.data
     spec = json.dumps(model.spec(terms))
-    return _core.localize_model(spec, np.nan_to_num(d.mean), d.w, d.poses, d.t, init_in_array_frame=False)["pose"]
+    return _core.localize_model(
+        spec, np.nan_to_num(d.mean), d.w, d.poses, d.t, init_in_array_frame=False, orientations=d.orientations
+    )["pose"]
 
 
 def refine_nominal_poses(model: Model) -> Model:

@@ -40,11 +40,16 @@ class Data:
     group_of_frame: np.ndarray  # (T,) configuration index of each frame
     dynamic: bool
     time_span_s: float
+    #: (G, 4) reference orientation of the magnet body per configuration (FORMAT 1a
+    #: ``/frames/orientation``: the magnet frame of marker_offset and magnetization_tilt),
+    #: NaN rows where unknown; None: the shortest-arc frame of the axis everywhere.
+    orientations: Optional[np.ndarray] = None
 
     def subset(self, idx: np.ndarray) -> Data:
         """The configurations ``idx`` (every per-frame item unchanged)."""
         return dataclasses.replace(
             self,
+            orientations=None if self.orientations is None else self.orientations[idx],
             poses=self.poses[idx],
             t=self.t[idx],
             mean=self.mean[idx],
@@ -238,7 +243,16 @@ def prepare(rec: Recording, rig: Rig, max_groups: int) -> Data:
         group_of_frame=inv,
         dynamic=rec.config is None and float(np.median(step)) > 1e-3,
         time_span_s=float(rec.t.max() - rec.t.min()) if len(rec.t) else 0.0,
+        orientations=_orientations(rec, first[order]),
     )
+
+
+def _orientations(rec: Recording, frames: np.ndarray) -> Optional[np.ndarray]:
+    """The reference orientation (G, 4) of one magnet at the first frame of each configuration, or None."""
+    q = rec.orientation
+    if q is None or q.ndim != 2:
+        return None  # K > 1 magnets: the core takes no per-frame orientation for a sum of magnets
+    return np.ascontiguousarray(q[frames], dtype=np.float64)
 
 
 def group_means(rec: Recording) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -117,7 +117,9 @@ class Model:
 
     def predict(self, terms: list[Term]) -> np.ndarray:
         """Predicted readings (G, N, 3), uT."""
-        return _core.simulate_model(json.dumps(self.spec(terms)), self.core_poses, self.data.t)
+        return _core.simulate_model(
+            json.dumps(self.spec(terms)), self.core_poses, self.data.t, orientations=self.data.orientations
+        )
 
     def wres(self, terms: list[Term]) -> np.ndarray:
         """Weighted residuals (G, N, 3), noise sigmas (0 where masked)."""
@@ -132,7 +134,12 @@ class Model:
         """Weighted residuals (M,) and Jacobian (M, k); in blind mode with the poses profiled out."""
         paths, steps = self.paths(terms, only)
         return _core.model_jacobian(
-            json.dumps(self.spec(terms)), paths, steps, *self._args(), profile_poses=self.free_poses
+            json.dumps(self.spec(terms)),
+            paths,
+            steps,
+            *self._args(),
+            profile_poses=self.free_poses,
+            orientations=self.data.orientations,
         )
 
     def fit(
@@ -152,6 +159,7 @@ class Model:
             *self._args(),
             max_iterations=max_iterations,
             fit_poses=self.free_poses,
+            orientations=self.data.orientations,
         )
         theta = np.asarray(out["theta"])
         set_params(terms, paths, theta)
