@@ -271,3 +271,83 @@ impl ForwardModel {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{exp_map, magnet_frame, shortest_arc};
+
+    fn axes() -> Vec<Vector3<f64>> {
+        [
+            [0.3, 0.2, 0.9],
+            [1.0, 0.0, 0.0],
+            [0.1, -0.6, -0.8],
+            [0.0, 0.0, 1.0],
+            [-0.5, 0.5, -0.2],
+        ]
+        .iter()
+        .map(|v| Vector3::from(*v).normalize())
+        .collect()
+    }
+
+    /// Central difference of `f(exp_map(u, h e))` in `h`.
+    fn central(f: impl Fn(&Vector3<f64>) -> Matrix3<f64>, u: &Vector3<f64>, e: &Vector3<f64>) -> Matrix3<f64> {
+        let h = 1e-6;
+        (f(&exp_map(u, &(e * h))) - f(&exp_map(u, &(e * -h)))) / (2.0 * h)
+    }
+
+    #[test]
+    fn frame_derivatives_match_central_differences() {
+        let r0 = *UnitQuaternion::from_scaled_axis(Vector3::new(0.4, -0.2, 0.9))
+            .to_rotation_matrix()
+            .matrix();
+        let a = r0.column(2).into_owned();
+        for u in axes() {
+            let (e1, e2) = tangent_basis(&u);
+            for e in [e1, e2] {
+                let d = magnet_frame_derivative(&u, &e);
+                let fd = central(magnet_frame, &u, &e);
+                assert!((d - fd).amax() < 1e-8, "magnet frame at {u}: {d} vs {fd}");
+                let d = shortest_arc_derivative(&a, &u, &e);
+                let fd = central(|v| shortest_arc(&a, v), &u, &e);
+                assert!((d - fd).amax() < 1e-8, "shortest arc at {u}: {d} vs {fd}");
+                // a rotation's derivative is [ω]ₓ R: ω recovers it whole
+                let r = magnet_frame(&u);
+                let dr = magnet_frame_derivative(&u, &e);
+                let w = angular_velocity(&r, &dr);
+                assert!((skew(&w) * r - dr).amax() < 1e-12, "ω at {u}");
+            }
+        }
+    }
+
+    #[test]
+    fn body_rotation_derivative_matches_a_turned_body() {
+        // ∂B/∂ω of a body turned about ω, for the dipole and for the exact ring
+        let ring = ForwardModel::from_json(
+            r#"{"sensor_positions_mm": [[0.0, 0.0, 0.0]], "source": {"model": "exact", "shape": "ring",
+                "inner_radius_mm": 3.0, "outer_radius_mm": 8.0, "length_mm": 6.0, "strength_uT_mm3": 2.5e8}}"#,
+        )
+        .unwrap();
+        let dipole = ForwardModel::from_json(
+            r#"{"sensor_positions_mm": [[0.0, 0.0, 0.0]], "source": {"model": "dipole", "shape": "ring",
+                "strength_uT_mm3": 2.5e8}}"#,
+        )
+        .unwrap();
+        let rot = magnet_frame(&Vector3::new(0.3, -0.4, 0.8).normalize());
+        let r = Vector3::new(20.0, -35.0, -60.0);
+        for m in [&ring, &dipole] {
+            let f = m.body_terms(&r, &rot, 2.5e8);
+            for c in 0..3 {
+                let mut w = Vector3::zeros();
+                w[c] = 1e-6;
+                let turn = |s: f64| {
+                    let q = *UnitQuaternion::from_scaled_axis(w * s).to_rotation_matrix().matrix();
+                    m.body_terms(&r, &(q * rot), 2.5e8).b
+                };
+                let fd = (turn(1.0) - turn(-1.0)) / 2e-6;
+                let got = f.om.column(c).into_owned();
+                assert!((got - fd).amax() < 1e-6 * f.b.amax(), "{got} vs {fd}");
+            }
+        }
+    }
+}
