@@ -120,3 +120,11 @@ def test_rig_save_is_atomic(tmp_path, rig):
         rig.save(tmp_path)
     with pytest.raises(magrs.MagrsError, match="cannot write there"):
         rig.save(tmp_path / "missing" / "rig.toml")
+
+
+def test_an_infinite_grid_shape_is_a_magrs_error(tmp_path):
+    path = tmp_path / "rig.toml"
+    magrs.Rig.default().save(path)
+    path.write_text(path.read_text().replace("grid_shape = [", "grid_shape = [inf, "))  # TOML has inf
+    with pytest.raises(magrs.MagrsError, match="grid_shape"):
+        magrs.Rig.load(path)

@@ -348,7 +348,7 @@ class Rig:
         if self.grid_shape is not None:
             try:
                 self.grid_shape = (int(self.grid_shape[0]), int(self.grid_shape[1]))
-            except (TypeError, ValueError, IndexError):
+            except (TypeError, ValueError, IndexError, OverflowError):  # OverflowError: inf
                 raise MagrsError(f"grid_shape: expected [rows, cols], got {self.grid_shape!r}") from None
             if self.grid_shape[0] * self.grid_shape[1] != n or min(self.grid_shape) < 1:
                 raise MagrsError(f"grid_shape: {self.grid_shape} does not match {n} sensors")

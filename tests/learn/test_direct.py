@@ -100,9 +100,12 @@ def test_noiseless_frames_of_the_corrected_model_give_the_truth_with_both_solver
     e_new = np.linalg.norm(new["pose"][:, :3] - truth[:, :3], axis=1)
     e_start = np.linalg.norm(start[:, :3] - truth[:, :3], axis=1)
     assert e_start.mean() > 0.05  # the dipole start is off
-    assert e_old.max() < 1e-5 and e_new.max() < 1e-5, (e_old.max(), e_new.max())
-    np.testing.assert_allclose(new["pose"][:, 3:], truth[:, 3:], atol=1e-7)
-    assert new["network_evaluations"] < 6 * len(b)  # the old solver: 49 per frame
+    assert e_old.max() < 1e-5 and e_new.max() < 1e-4, (e_old.max(), e_new.max())  # default tol: 0.01 mm steps
+    tight = localize_direct_chord(model, b, start, tol_mm=1e-4)  # every step checked down to 1e-4 mm
+    e_tight = np.linalg.norm(tight["pose"][:, :3] - truth[:, :3], axis=1)
+    assert e_tight.max() < 1e-6, e_tight.max()
+    np.testing.assert_allclose(tight["pose"][:, 3:], truth[:, 3:], atol=1e-8)
+    assert new["network_evaluations"] < 5 * len(b)  # the old solver: 49 per frame
 
 
 def test_noisy_frames_give_the_old_solvers_poses_and_accuracy():
@@ -144,7 +147,7 @@ def test_scattered_frames_take_their_own_network_jacobian():
     truth = _trajectory(200)[rng.permutation(200)]  # neighbours in the batch are far apart
     b = model.corrected_field(truth)
     new = localize_direct_chord(model, b, magrs.localize(b, rig).pose)
-    assert np.linalg.norm(new["pose"][:, :3] - truth[:, :3], axis=1).max() < 1e-5
+    assert np.linalg.norm(new["pose"][:, :3] - truth[:, :3], axis=1).max() < 1e-4
     assert new["network_evaluations"] >= 6 * len(b)  # the Jacobian per frame, shared by none
 
 

@@ -337,9 +337,25 @@ def _pirnet_rows(rig: Rig, truth: np.ndarray, pirnet: Any, seed: int) -> list[di
     n = len(b)
     dip = Tracker(rig, threads=1)
     d = _per_frame_us(lambda: dip.localize(b, track=True), n)
-    tr = Tracker(rig, pirnet=pirnet)
-    p = _per_frame_us(lambda: tr.localize(b, track=True), n, 1)
-    return [_row("PIRNet direct (LM on the corrected model), warm", p, d, ">= 3000 FPS on 2 threads")]
+    from ..learn.pirnet import load_pirnet, localize_direct, require_torch
+
+    torch = require_torch()
+    model = pirnet if hasattr(pirnet, "delta_lm_t") else load_pirnet(pirnet)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # the target's figure: 2 threads
+    try:
+        tr = Tracker(rig, pirnet=model)
+        p = _per_frame_us(lambda: tr.localize(b, track=True), n, 1)
+        m = min(n, 500)  # the old solver: 49 network evaluations per frame
+        start = Tracker(rig, threads=1).localize(b[:m], track=True).pose
+        new = _per_frame_us(lambda: localize_direct(model, b[:m], start), m, 1)
+        old = _per_frame_us(lambda: localize_direct(model, b[:m], start, method="lm"), m, 1)
+    finally:
+        torch.set_num_threads(threads)
+    return [
+        _row(f"PIRNet direct, warm, 2 threads ({1e6 / p:.0f} FPS)", p, d, ">= 3000 FPS on 2 threads"),
+        _row(f"PIRNet direct solver alone, chord ({1e6 / new:.0f} FPS) vs old LM ({1e6 / old:.0f} FPS)", new, old),
+    ]
 
 
 def _serial_rows(stats: dict[str, float], rows: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -258,8 +258,11 @@ def _iterate(fm: _Model, st: _State, tol_mm: float) -> None:
     pn = st.p[idx] + delta[:, :3]
     un = exp_map(st.u[idx], np.einsum("mk,mkc->mc", delta[:, 3:], basis))
     small = (np.linalg.norm(delta[:, :3], axis=1) < tol_mm) & (np.linalg.norm(delta[:, 3:], axis=1) < tol_mm * 1e-2)
+    small &= st.mu[idx] <= 1e-2  # a Gauss-Newton step, not one shrunk by damping
     done = idx[small]
     st.p[done], st.u[done] = pn[small], un[small]
+    st.r[done] += np.einsum("mki,mi->mk", jac[small], delta[small])  # the residual the step predicts
+    st.cost[done] = np.einsum("nm,nm->n", st.r[done], st.r[done])
     st.active[done] = False
     go, trial = idx[~small], ~small
     if len(go) == 0:
@@ -294,7 +297,7 @@ def localize_direct_chord(
     iterations: int = 8,
     sigma_uT: Optional[float] = None,
     batch: int = 4096,
-    tol_mm: float = 1e-4,
+    tol_mm: float = 1e-2,
 ) -> dict[str, Any]:
     """The direct variant (dipole base) with the kept, shared network Jacobian (see the module).
 
