@@ -89,7 +89,8 @@ def test_track_two_magnets_in_process_keeps_identities(tmp_path):
     emu = Emulator(RIG, trajectory="circle", magnets=2, rate_hz=400, seed=3, period_s=2.0)
     truth: dict[int, np.ndarray] = {}
     keep = lambda f, _ok: truth.__setitem__(f.seq, f.pose)  # noqa: E731
-    th = threading.Thread(target=emu.stream, args=(writer(master),), kwargs={"frames": 300, "on_frame": keep})
+    th = threading.Thread(target=emu.stream, args=(writer(master),), kwargs={"frames": 300, "on_frame": keep},
+                          daemon=True)  # fmt: skip
     th.start()
     csv = tmp_path / "poses.csv"
     seen: list[TrackedPose] = []
