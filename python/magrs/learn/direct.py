@@ -127,6 +127,7 @@ class _Model:
         self.sensors = np.ascontiguousarray(model.rig.sensor_positions, dtype=np.float64)
         self.k = model.rig.magnet.strength_uT_mm3
         self.rot = None if model._rot is None else model._rot.numpy()  # (N, 3, 3) sensor -> array
+        self.rot_t = None if self.rot is None else np.ascontiguousarray(self.rot.transpose(0, 2, 1))
         self.n_evals = 0
 
     def field(self, p: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -151,7 +152,7 @@ class _Model:
             return b
         if b.ndim == 3:
             return np.einsum("sji,nsj->nsi", self.rot, b)
-        return np.einsum("sji,nsjc->nsic", self.rot, b)
+        return self.rot_t @ b  # (N, 3, 3) @ (n, N, 3, C)
 
     def network_jacobian(self, p: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``ΔB`` at the poses, its forward-difference derivative (m, N, 3, 5) in their
@@ -238,7 +239,7 @@ def _jacobian(fm: _Model, st: _State, idx: np.ndarray) -> tuple[np.ndarray, np.n
     jd = st.jd[idx]
     j: np.ndarray = np.empty((*db_dp.shape[:-1], 5))
     j[..., :3] = db_dp + jd[..., :3]
-    j[..., 3:] = np.einsum("mnac,mkc->mnak", db_du, basis) + np.einsum("mnai,mik->mnak", jd[..., 3:], t)
+    j[..., 3:] = db_du @ basis.transpose(0, 2, 1)[:, None] + jd[..., 3:] @ t[:, None]  # matmul: faster than einsum
     js = fm.to_sensor(j).reshape(len(idx), -1, 5)
     return js * st.w[idx][:, :, None], basis
 
@@ -249,8 +250,9 @@ def _iterate(fm: _Model, st: _State, tol_mm: float) -> None:
     residual at the trial poses (one network call) decides acceptance."""
     idx = np.flatnonzero(st.active)
     jac, basis = _jacobian(fm, st, idx)
-    jtj = np.einsum("mki,mkj->mij", jac, jac)
-    jtr = np.einsum("mki,mk->mi", jac, st.r[idx])
+    jac_t = jac.transpose(0, 2, 1)
+    jtj = jac_t @ jac
+    jtr = (jac_t @ st.r[idx][:, :, None])[:, :, 0]
     st.jtj[idx] = jtj
     diag = np.maximum(np.diagonal(jtj, axis1=1, axis2=2), 1e-12)
     damped = jtj + st.mu[idx][:, None, None] * (diag[:, :, None] * np.eye(5))
@@ -261,7 +263,7 @@ def _iterate(fm: _Model, st: _State, tol_mm: float) -> None:
     small &= st.mu[idx] <= 1e-2  # a Gauss-Newton step, not one shrunk by damping
     done = idx[small]
     st.p[done], st.u[done] = pn[small], un[small]
-    st.r[done] += np.einsum("mki,mi->mk", jac[small], delta[small])  # the residual the step predicts
+    st.r[done] += (jac[small] @ delta[small][:, :, None])[:, :, 0]  # the residual the step predicts
     st.cost[done] = np.einsum("nm,nm->n", st.r[done], st.r[done])
     st.active[done] = False
     go, trial = idx[~small], ~small
