@@ -161,3 +161,21 @@ def test_the_pipeline_uses_the_fast_solver_and_the_method_is_checked():
     np.testing.assert_allclose(got.pose, want["pose"], atol=1e-9)
     with pytest.raises(magrs.MagrsError, match="method"):
         localize_direct(model, b, truth, method="newton")
+
+
+def test_worker_threads_give_the_same_poses():
+    rig = magrs.Rig.default()
+    model = _model(rig, seed=9)
+    truth = _trajectory(600)
+    b = model.corrected_field(truth) + np.random.default_rng(10).normal(0.0, rig.sensor.noise_uT, (600, 25, 3))
+    start = magrs.localize(b, rig).pose
+    one = localize_direct_chord(model, b, start)
+    torch.set_num_threads(2)
+    try:
+        two = localize_direct_chord(model, b, start)  # two slices, one worker thread each
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(1)
+    np.testing.assert_allclose(two["pose"][:, :3], one["pose"][:, :3], atol=1e-4)
+    np.testing.assert_allclose(two["residual_uT"], one["residual_uT"], rtol=1e-4)
+    assert abs(two["network_evaluations"] - one["network_evaluations"]) <= 12  # a sharing group cut at the slice

@@ -22,6 +22,9 @@ flops), so this solver spends it only where it matters:
   cost; the kept network Jacobian only steers. The fixed point differs from a
   fresh Jacobian's by ``(∂ΔB_kept − ∂ΔB(x*))ᵀ r*``: second order, zero on
   noiseless frames and far below the noise otherwise (tests compare both paths);
+* with ``n`` torch threads the frames are cut into ``n`` slices solved on ``n``
+  worker threads, one torch thread each (torch's own threads split each small
+  convolution, which scales worse);
 * a frame stops once its step is below ``tol_mm`` (angles ``tol_mm / 100``
   rad): that last step is applied without another network call. A frame that
   moved more than :data:`RELINEARIZE_MM` from where its network Jacobian was
@@ -51,6 +54,9 @@ network Jacobian takes that one instead of its own."""
 RELINEARIZE_MM = 3.0
 """A frame that moved more than this (mm, or this / 100 rad) from where its
 network Jacobian was taken gets a fresh one."""
+MIN_FRAMES_PER_WORKER = 256
+"""With several torch threads, the frames are split into slices of at least this many,
+one worker thread each (one torch thread per worker)."""
 _EYE_IDX = np.arange(3)
 
 
@@ -333,24 +339,80 @@ def localize_direct_chord(
         raise MagrsError("localize_direct_chord: needs a dipole-base PIRNet (a calibrated base: method='lm')")
     sig = model.rig.sensor.noise_uT if sigma_uT is None else float(sigma_uT)
     model.net.eval()
-    fm = _Model(model)
-    r_max = model.rig.range_uT_axes.reshape(-1)
-    out_pose, out_rms, out_std = np.full_like(x0, np.nan), np.full(len(b), np.nan), np.full(len(b), np.nan)
+    out = {
+        "pose": np.full_like(x0, np.nan),
+        "residual_uT": np.full(len(b), np.nan),
+        "position_std_mm": np.full(len(b), np.nan),
+    }
+    workers = min(torch.get_num_threads(), len(b) // MIN_FRAMES_PER_WORKER)
+    if workers < 2:
+        fm = _Model(model)
+        _solve_range(fm, b, x0, out, 0, len(b), batch=batch, iterations=iterations, tol_mm=tol_mm, sigma_uT=sig)
+        return {**out, "network_evaluations": fm.n_evals}
+    # torch's own threads split each small convolution; whole slices of frames on worker
+    # threads with one torch thread each scale better (torch and numpy release the GIL)
+    from concurrent.futures import ThreadPoolExecutor
+
+    edges = np.linspace(0, len(b), workers + 1).astype(int)
+    models = [_Model(model) for _ in range(workers)]
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(workers) as ex:
+            jobs = [
+                ex.submit(
+                    _solve_range,
+                    fm,
+                    b,
+                    x0,
+                    out,
+                    int(lo),
+                    int(hi),
+                    batch=batch,
+                    iterations=iterations,
+                    tol_mm=tol_mm,
+                    sigma_uT=sig,
+                )
+                for fm, lo, hi in zip(models, edges[:-1], edges[1:])
+            ]
+            for j in jobs:
+                j.result()
+    finally:
+        torch.set_num_threads(before)
+    return {**out, "network_evaluations": sum(fm.n_evals for fm in models)}
+
+
+def _solve_range(
+    fm: _Model,
+    b: np.ndarray,
+    x0: np.ndarray,
+    out: dict[str, np.ndarray],
+    lo: int,
+    hi: int,
+    *,
+    batch: int,
+    iterations: int,
+    tol_mm: float,
+    sigma_uT: float,
+) -> None:
+    """Frames ``lo:hi`` of :func:`localize_direct_chord`, written into ``out`` in place."""
+    import torch
+
+    r_max = fm.model.rig.range_uT_axes.reshape(-1)
     with torch.no_grad():
-        for s0 in range(0, len(b), batch):
-            meas = b[s0 : s0 + batch].reshape(-1, r_max.size)
+        for s0 in range(lo, hi, batch):
+            s1 = min(hi, s0 + batch)
+            meas = b[s0:s1].reshape(-1, r_max.size)
             w = (np.isfinite(meas) & (np.abs(meas) < r_max)).astype(np.float64)
-            st = _State(fm, np.nan_to_num(meas), w, x0[s0 : s0 + batch])
+            st = _State(fm, np.nan_to_num(meas), w, x0[s0:s1])
             for _ in range(max(1, iterations)):
                 if not st.active.any():
                     break
                 _iterate(fm, st, tol_mm)
-            sl = slice(s0, s0 + len(st.p))
-            cov = np.linalg.pinv(st.jtj) * sig**2
-            out_pose[sl] = np.hstack([st.p, st.u])
-            out_rms[sl] = np.sqrt(st.cost / np.maximum(w.sum(1), 1.0))
-            out_std[sl] = np.sqrt(np.maximum(np.trace(cov[:, :3, :3], axis1=1, axis2=2), 0.0))
-    return {"pose": out_pose, "residual_uT": out_rms, "position_std_mm": out_std, "network_evaluations": fm.n_evals}
+            cov = np.linalg.pinv(st.jtj) * sigma_uT**2
+            out["pose"][s0:s1] = np.hstack([st.p, st.u])
+            out["residual_uT"][s0:s1] = np.sqrt(st.cost / np.maximum(w.sum(1), 1.0))
+            out["position_std_mm"][s0:s1] = np.sqrt(np.maximum(np.trace(cov[:, :3, :3], axis1=1, axis2=2), 0.0))
 
 
 __all__ = [
