@@ -59,7 +59,11 @@
 //! * **Far away** (`r > 6 √(a2² + (L/2)²)`) the ± differences cancel; there
 //!   the exact multipole series of `Φ` is used, `Φ = Σ_{l even} I_l P_l(cos θ)
 //!   / r^{l+1}`, `I_l = ∫_V r'^l P_l(cos θ') dV'` (closed form for a ring),
-//!   through `l = 24` (truncation ≲ 1e−16), with the Hessian of the irregular
+//!   through `l = 24` at most, truncated by distance where the size bound of
+//!   the remaining terms falls below 1e−17 of the leading one (13 orders at
+//!   the switch radius, ~7 at 20 r_src); the per-geometry moments and
+//!   coefficients are cached per thread and the Legendre recursion runs with
+//!   precomputed coefficients (one division per point), with the Hessian of the irregular
 //!   solid harmonics `F_l = P_l(c)/r^{l+1}`:
 //!   `∂_zz F_l = (l+1)(l+2) P_{l+2}/r^{l+3}`,
 //!   `∂_iz F_l = x_i (l+1) P'_{l+2}/r^{l+4}`,
@@ -199,6 +203,18 @@ trait Zr:
     fn hypot_of(self, rho: f64) -> Self;
 }
 
+/// `x.hypot(y)` as `√(x² + y²)` where the squares neither overflow nor
+/// underflow (≤ 1 ulp more error than libm's `hypot`, no call), else `hypot`.
+#[inline]
+fn fast_hypot(x: f64, y: f64) -> f64 {
+    let s = x * x + y * y;
+    if s.is_finite() && s >= 1e-290 {
+        s.sqrt()
+    } else {
+        x.hypot(y)
+    }
+}
+
 impl Zr for f64 {
     #[inline]
     fn c(x: f64) -> f64 {
@@ -214,7 +230,7 @@ impl Zr for f64 {
     }
     #[inline]
     fn hypot_of(self, rho: f64) -> f64 {
-        rho.hypot(self)
+        fast_hypot(rho, self)
     }
 }
 
@@ -333,7 +349,7 @@ impl Zr for Dz {
     }
     #[inline]
     fn hypot_of(self, rho: f64) -> Dz {
-        let h = rho.hypot(self.v);
+        let h = fast_hypot(rho, self.v);
         Dz {
             v: h,
             d: self.d * (self.v / h),
@@ -441,7 +457,8 @@ impl Resp<f64> {
     #[inline]
     fn apply(self, x: f64, y: f64, rho: f64, j: &Vector3<f64>) -> Vector3<f64> {
         let (ux, uy) = if rho > 0.0 {
-            (x / rho, y / rho)
+            let inv = 1.0 / rho;
+            (x * inv, y * inv)
         } else {
             (1.0, 0.0) // Bρ = T = 0 on the axis
         };
@@ -567,25 +584,103 @@ fn cyl_resp<T: Zr>(a: f64, b: f64, rho: f64, z: T) -> Resp<T> {
     }
 }
 
-/// The normalised even moments `m_l = I_l / (V rsrc^l)`, `l = 0, 2, .., LMAX`,
-/// of a ring (they depend on the geometry only: computed once per geometry
-/// and thread, the last one kept).
-fn ring_moments(a1: f64, a2: f64, b: f64) -> [f64; LMAX / 2 + 1] {
-    thread_local! {
-        static LAST: std::cell::Cell<([f64; 3], [f64; LMAX / 2 + 1])> =
-            const { std::cell::Cell::new(([f64::NAN; 3], [0.0; LMAX / 2 + 1])) };
-    }
-    let key = [a1, a2, b];
-    let (k, m) = LAST.with(|c| c.get());
-    if k == key {
-        return m;
-    }
-    let m = ring_moments_uncached(a1, a2, b);
-    LAST.with(|c| c.set((key, m)));
-    m
+/// Number of even multipole orders kept at most (`l = 0, 2, .., LMAX`).
+const NMOM: usize = LMAX / 2 + 1;
+
+/// Relative size below which a multipole term (and the tail after it) is
+/// dropped: about 1/10 of the f64 rounding unit.
+const TERM_TOL: f64 = 1e-17;
+
+/// Per-geometry constants of the multipole series (computed once per
+/// geometry and thread, the last one kept).
+#[derive(Clone, Copy, Debug)]
+struct RingConsts {
+    /// `[a1, a2, b]` these are for.
+    key: [f64; 3],
+    /// `√(a2² + b²)`, mm.
+    rsrc: f64,
+    /// `V/(4π)`, mm³.
+    kvol: f64,
+    /// `m_l (l+1)(l+2)`, the coefficient of `P_{l+2}` in `A`.
+    ma: [f64; NMOM],
+    /// `m_l (l+1)`, the coefficient of `P'_{l+2}` in `Bρ/ρ̂`.
+    mb: [f64; NMOM],
+    /// `m_l`, the coefficient of `−P'_{l+1}` in `C`.
+    mc: [f64; NMOM],
+    /// `max_{l' ≥ l} |m_l'| · (l + 2)²`: the series stops before the first
+    /// `l ≥ 2` with `t^l · tail < TERM_TOL` (`t = r_src/r ≤ 1/6`, so the
+    /// terms after it, `|m_l'| t^l' (l'+2)²`, fall by ≥ 1.8x per order).
+    tail: [f64; NMOM],
 }
 
-fn ring_moments_uncached(a1: f64, a2: f64, b: f64) -> [f64; LMAX / 2 + 1] {
+const NAN_CONSTS: RingConsts = RingConsts {
+    key: [f64::NAN; 3],
+    rsrc: f64::NAN,
+    kvol: f64::NAN,
+    ma: [0.0; NMOM],
+    mb: [0.0; NMOM],
+    mc: [0.0; NMOM],
+    tail: [0.0; NMOM],
+};
+
+impl RingConsts {
+    fn new(a1: f64, a2: f64, b: f64) -> RingConsts {
+        let m = ring_moments_uncached(a1, a2, b);
+        let mut c = RingConsts {
+            key: [a1, a2, b],
+            rsrc: (a2 * a2 + b * b).sqrt(),
+            kvol: (a2 - a1) * (a2 + a1) * 2.0 * b / 4.0,
+            ..NAN_CONSTS
+        };
+        let mut mx: f64 = 0.0;
+        for i in (0..NMOM).rev() {
+            let lf = (2 * i) as f64;
+            c.ma[i] = m[i] * (lf + 1.0) * (lf + 2.0);
+            c.mb[i] = m[i] * (lf + 1.0);
+            c.mc[i] = m[i];
+            mx = mx.max(m[i].abs());
+            c.tail[i] = mx * (lf + 2.0) * (lf + 2.0);
+        }
+        c
+    }
+}
+
+/// Runs `f` with the constants of geometry `(a1, a2, b)` (thread-local cache
+/// of the last geometry).
+#[inline]
+fn with_ring_consts<R>(a1: f64, a2: f64, b: f64, f: impl FnOnce(&RingConsts) -> R) -> R {
+    thread_local! {
+        static LAST: std::cell::RefCell<RingConsts> = const { std::cell::RefCell::new(NAN_CONSTS) };
+    }
+    LAST.with(|cell| {
+        if cell.borrow().key != [a1, a2, b] {
+            *cell.borrow_mut() = RingConsts::new(a1, a2, b);
+        }
+        f(&cell.borrow())
+    })
+}
+
+/// `(2n+1)/(n+1)` and `n/(n+1)`, the Legendre recursion's coefficients
+/// (no division per step).
+const LEG_A: [f64; LMAX + 3] = leg_coef(true);
+const LEG_B: [f64; LMAX + 3] = leg_coef(false);
+
+const fn leg_coef(a: bool) -> [f64; LMAX + 3] {
+    let mut out = [0.0; LMAX + 3];
+    let mut n = 0;
+    while n < LMAX + 3 {
+        let nf = n as f64;
+        out[n] = if a {
+            (2.0 * nf + 1.0) / (nf + 1.0)
+        } else {
+            nf / (nf + 1.0)
+        };
+        n += 1;
+    }
+    out
+}
+
+fn ring_moments_uncached(a1: f64, a2: f64, b: f64) -> [f64; NMOM] {
     let rsrc = (a2 * a2 + b * b).sqrt();
     let beta = b / rsrc;
     let u = (a2 / rsrc) * (a2 / rsrc);
@@ -622,29 +717,70 @@ fn ring_moments_uncached(a1: f64, a2: f64, b: f64) -> [f64; LMAX / 2 + 1] {
 }
 
 /// Multipole series of the ring (valid for `r` well outside the enclosing
-/// sphere; used for `r > FAR_RATIO · r_src`).
+/// sphere; used for `r > FAR_RATIO · r_src`), truncated by distance: the
+/// orders whose size bound `|m_l| t^l (l + 2)²` (tail maximum of the actual
+/// moments) stays above `TERM_TOL` of the leading one (13 at the series'
+/// inner edge, fewer further out). One pass of the Legendre recursion with
+/// precomputed coefficients; one division.
+#[inline]
 fn ring_multipole<T: Zr>(a1: f64, a2: f64, b: f64, rho: f64, z: T) -> Resp<T> {
+    with_ring_consts(a1, a2, b, |k| ring_multipole_with(k, rho, z))
+}
+
+#[inline]
+fn ring_multipole_with<T: Zr>(k: &RingConsts, rho: f64, z: T) -> Resp<T> {
+    let r = z.hypot_of(rho);
+    let inv_r = T::c(1.0) / r;
+    let c = z * inv_r;
+    let t = inv_r * k.rsrc;
+    let t2 = t * t;
+    // P_{2i}, P_{2i+1}, P'_{2i+1} at the start of step i
+    let (mut p0, mut p1, mut dp1) = (T::c(1.0), c, T::c(1.0));
+    let (mut sa, mut sb, mut sc) = (T::c(0.0), T::c(0.0), T::c(0.0));
+    let mut tl = T::c(1.0); // t^l
+    for i in 0..NMOM {
+        if i > 0 && tl.v() * k.tail[i] < TERM_TOL {
+            break;
+        }
+        let n = 2 * i + 1;
+        // P_{l+2}, P'_{l+2}; the products grouped so that the recursion's
+        // dependency chain is one multiply and one subtract per order
+        let p2 = (c * LEG_A[n]) * p1 - p0 * LEG_B[n];
+        let dp2 = c * dp1 + p1 * (n as f64 + 1.0);
+        sa = sa + p2 * (tl * k.ma[i]);
+        sb = sb + dp2 * (tl * k.mb[i]);
+        sc = sc - dp1 * (tl * k.mc[i]);
+        // P_{l+3}, P'_{l+3}
+        let p3 = (c * LEG_A[n + 1]) * p2 - p1 * LEG_B[n + 1];
+        dp1 = c * dp2 + p2 * (n as f64 + 2.0);
+        p0 = p2;
+        p1 = p3;
+        tl = tl * t2;
+    }
+    let pref = inv_r * inv_r * inv_r * k.kvol;
+    let a_ = pref * sa;
+    let c_ = pref * sc;
+    Resp {
+        a: a_,
+        br: pref * inv_r * rho * sb,
+        c: c_,
+        t: -a_ - c_ * 2.0,
+    }
+}
+
+/// The full multipole series (all orders through `LMAX`, the original
+/// division-based recursion): the reference of the fast path in the tests.
+/// Multipole series of the ring (valid for `r` well outside the enclosing
+/// sphere; used for `r > FAR_RATIO · r_src`).
+#[cfg(test)]
+fn ring_multipole_full<T: Zr>(a1: f64, a2: f64, b: f64, rho: f64, z: T) -> Resp<T> {
     let rsrc = (a2 * a2 + b * b).sqrt();
     let r = z.hypot_of(rho);
     let c = z / r;
     let s = T::c(rho) / r;
     let t = T::c(rsrc) / r;
-    let moments = ring_moments(a1, a2, b);
-    // Orders kept: the terms l whose size (|m_l| <= 1) t^l (l + 2)² stays
-    // above 1e-17 of the leading one (all 13 at the series' inner edge
-    // r = FAR_RATIO r_src, 9 at twice that distance): the far sensors of a
-    // rig cost less, to the same relative precision.
-    let t2v = (rsrc / r.v()) * (rsrc / r.v());
-    let mut kept = moments.len();
-    let mut tlv = 1.0;
-    for i in 0..moments.len() {
-        let l2 = (2 * i) as f64 + 2.0;
-        if tlv * l2 * l2 < 1e-17 {
-            kept = i.max(1);
-            break;
-        }
-        tlv *= t2v;
-    }
+    let moments = ring_moments_uncached(a1, a2, b);
+    let kept = moments.len();
     let moments = &moments[..kept];
     // Legendre P_n, P'_n, n = 0..2 kept (at most LMAX + 2)
     let mut p = [T::c(0.0); LMAX + 3];
@@ -749,16 +885,19 @@ fn in_material(a1: f64, a2: f64, b: f64, rho: f64, z: f64) -> bool {
     z.abs() <= b * (1.0 + SURFACE_RTOL) && rho <= a2 * (1.0 + SURFACE_RTOL) && rho >= a1 * (1.0 - SURFACE_RTOL)
 }
 
-fn checked(r: &Vector3<f64>, a1: f64, a2: f64, length: f64, j: &Vector3<f64>) -> Result<()> {
+/// The argument checks; `ρ` of the point.
+#[inline]
+fn checked(r: &Vector3<f64>, a1: f64, a2: f64, length: f64, j: &Vector3<f64>) -> Result<f64> {
     check_ring(a1, a2, length)?;
     check_vec(r, "r_mm", "position")?;
     check_vec(j, "polarization_uT", "polarization")?;
-    if in_material(a1, a2, 0.5 * length, rho_of(r.x, r.y), r.z) {
+    let rho = rho_of(r.x, r.y);
+    if in_material(a1, a2, 0.5 * length, rho, r.z) {
         return Err(Error::InsideMagnet {
             point_mm: [r.x, r.y, r.z],
         });
     }
-    Ok(())
+    Ok(rho)
 }
 
 /// Field (µT) of a uniformly polarised solid cylinder (axis z, centred at the
@@ -787,14 +926,9 @@ pub fn ring_field(
     length_mm: f64,
     polarization_uT: Vector3<f64>,
 ) -> Result<Vector3<f64>> {
-    checked(&r_mm, inner_radius_mm, outer_radius_mm, length_mm, &polarization_uT)?;
-    Ok(ring_field_unchecked(
-        &r_mm,
-        inner_radius_mm,
-        outer_radius_mm,
-        0.5 * length_mm,
-        &polarization_uT,
-    ))
+    let (a1, a2, b) = (inner_radius_mm, outer_radius_mm, 0.5 * length_mm);
+    let rho = checked(&r_mm, a1, a2, length_mm, &polarization_uT)?;
+    Ok(ring_resp(a1, a2, b, rho, r_mm.z).apply(r_mm.x, r_mm.y, rho, &polarization_uT))
 }
 
 /// Raw fourth-order central-difference gradient `G[i][j] = ∂B_i/∂r_j`
@@ -1716,5 +1850,120 @@ mod tests {
                 dt / n * 1e9
             );
         }
+    }
+
+    /// The truncated far-field series (the fast path) against the full
+    /// series through `LMAX` (the original division-based recursion, all
+    /// orders): the field for a tilted `J` and its `z`-derivatives agree
+    /// within 1e−10 relative over distances from just inside the switch
+    /// radius to 10⁴ r_src and polar angles including the axis and the
+    /// equator, for every test geometry and the paper rig's ring; and
+    /// `ring_resp` switches to the series exactly beyond the switch radius.
+    #[test]
+    fn fast_far_series_matches_full_series() {
+        let j = Vector3::new(0.3, -0.4, 1.0);
+        let mut geoms = GEOMS.to_vec();
+        geoms.push((5.0, 10.0, 10.0));
+        let mut worst: f64 = 0.0;
+        for &(a1, a2, l) in &geoms {
+            let b = 0.5 * l;
+            let rs = (a2 * a2 + b * b).sqrt();
+            let mut ratios = vec![FAR_RATIO * (1.0 - 1e-9), FAR_RATIO, FAR_RATIO * (1.0 + 1e-12)];
+            ratios.extend((0..=60).map(|i| FAR_RATIO * 10f64.powf(i as f64 / 20.0)));
+            for &q in &ratios {
+                for it in 0..=36 {
+                    let th = PI * it as f64 / 36.0;
+                    for phi in [0.0, 0.7, 2.5] {
+                        let r = q * rs;
+                        let (rho, z) = (r * th.sin().abs(), r * th.cos());
+                        let (x, y) = (rho * f64::cos(phi), rho * f64::sin(phi));
+                        let fast = ring_multipole(a1, a2, b, rho, z).apply(x, y, rho, &j);
+                        let full = ring_multipole_full(a1, a2, b, rho, z).apply(x, y, rho, &j);
+                        let e = rel(&fast, &full);
+                        worst = worst.max(e);
+                        assert!(e < 1e-10, "field {e:e} at r/rs {q} θ {th} ({a1}, {a2}, {l})");
+                        let zd = Dz { v: z, d: 1.0 };
+                        let (fd, gd) = (
+                            ring_multipole(a1, a2, b, rho, zd),
+                            ring_multipole_full(a1, a2, b, rho, zd),
+                        );
+                        let dv = |q: Resp<Dz>| Vector3::new(q.a.d, q.br.d, q.c.d);
+                        let scale = dv(gd).norm().max(Vector3::new(gd.a.v, gd.br.v, gd.c.v).norm() / r);
+                        let ed = (dv(fd) - dv(gd)).norm() / scale;
+                        assert!(ed < 1e-10, "z-derivative {ed:e} at r/rs {q} θ {th} ({a1}, {a2}, {l})");
+                        // the dispatch: the series exactly outside the switch radius
+                        let via = ring_resp(a1, a2, b, rho, z).apply(x, y, rho, &j);
+                        if z * z + rho * rho > FAR_RATIO * FAR_RATIO * (a2 * a2 + b * b) {
+                            assert_eq!(via, fast);
+                        }
+                    }
+                }
+            }
+        }
+        println!("worst relative difference fast vs full series: {worst:e}");
+    }
+
+    /// Seconds since `wall` (the timings take the best of many short runs,
+    /// which a loaded machine leaves about uninterrupted).
+    fn thread_cpu_s(wall: std::time::Instant) -> f64 {
+        wall.elapsed().as_secs_f64()
+    }
+
+    /// Best-of-40 time per sensor evaluation of the paper rig's batch path (5 x 5
+    /// array at 40 mm pitch, 5/10/10 mm ring at 76-225 mm: the far series)
+    /// and of the far series alone; run with
+    /// `cargo test --release --lib timing_far_series -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn timing_far_series() {
+        use crate::physics::fields::{Body, BodySource, Source};
+        let wall = std::time::Instant::now();
+        let sensors: Vec<Vector3<f64>> = (0..25)
+            .map(|i| Vector3::new(-80.0 + 40.0 * (i % 5) as f64, -80.0 + 40.0 * (i / 5) as f64, 0.0))
+            .collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let poses: Vec<(Vector3<f64>, Vector3<f64>)> = (0..800)
+            .map(|_| {
+                let p = Vector3::new(
+                    rng.gen_range(-60.0..60.0),
+                    rng.gen_range(-60.0..60.0),
+                    rng.gen_range(70.0..130.0),
+                );
+                let u = Vector3::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), 1.5).normalize();
+                (p, u)
+            })
+            .collect();
+        let src = BodySource::axial(Body::Ring {
+            inner_radius_mm: 5.0,
+            outer_radius_mm: 10.0,
+            length_mm: 10.0,
+        });
+        let mut best = [f64::INFINITY; 2];
+        let mut acc = 0.0;
+        for _ in 0..40 {
+            let t0 = thread_cpu_s(wall);
+            for (p, u) in &poses {
+                for s in &sensors {
+                    acc += src.field(std::hint::black_box(&(s - p)), u, 2.5e8).x;
+                }
+            }
+            best[0] = best[0].min(thread_cpu_s(wall) - t0);
+            let t0 = thread_cpu_s(wall);
+            for (p, _) in &poses {
+                for s in &sensors {
+                    let d = s - p;
+                    let rho = d.x.hypot(d.y);
+                    acc += ring_multipole(5.0, 10.0, 5.0, std::hint::black_box(rho), d.z).a;
+                }
+            }
+            best[1] = best[1].min(thread_cpu_s(wall) - t0);
+        }
+        let n = (poses.len() * sensors.len()) as f64;
+        println!(
+            "batch path {:.1} ns/eval ({:.2} M/s), far series alone {:.1} ns [{acc:e}]",
+            best[0] / n * 1e9,
+            n / best[0] / 1e6,
+            best[1] / n * 1e9
+        );
     }
 }
