@@ -61,7 +61,7 @@
 //!   / r^{l+1}`, `I_l = ∫_V r'^l P_l(cos θ') dV'` (closed form for a ring),
 //!   through `l = 24` at most, truncated by distance where the size bound of
 //!   the remaining terms falls below 1e−17 of the leading one (13 orders at
-//!   the switch radius, ~7 at 20 r_src); the per-geometry moments and
+//!   the switch radius, ≤ 8 at 20 r_src); the per-geometry moments and
 //!   coefficients are cached per thread and the Legendre recursion runs with
 //!   precomputed coefficients (one division per point), with the Hessian of the irregular
 //!   solid harmonics `F_l = P_l(c)/r^{l+1}`:
