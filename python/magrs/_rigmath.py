@@ -7,6 +7,7 @@ own axes into the array axes: ``v_array = R(q) v_sensor``.
 
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 import numpy as np
@@ -63,6 +64,26 @@ def quat_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
     half = 0.5 * angle
     scale = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
     return np.concatenate([np.cos(half), v * scale], axis=-1)
+
+
+def rotation_angle_deg(m: np.ndarray) -> float:
+    """Angle (degrees) of the rotation matrix ``m`` (3, 3)."""
+    return math.degrees(math.acos(float(np.clip((np.trace(m) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def rotvec_deg_from_matrix(q: np.ndarray) -> list[float]:
+    """Rotation vector (degrees, axis * angle) of the rotation matrix ``q`` (3, 3); at 180
+    deg the axis comes from the symmetric part ``q = 2 a a^T - I``."""
+    th = math.radians(rotation_angle_deg(q))
+    if th < 1e-9:
+        return [0.0, 0.0, 0.0]
+    if math.pi - th < 1e-6:
+        a = np.sqrt(np.clip((np.diag(q) + 1.0) / 2.0, 0.0, None))
+        k = int(np.argmax(a))
+        a = (q[k] + np.eye(3)[k]) / (2.0 * a[k])
+        return (math.degrees(th) * a / np.linalg.norm(a)).tolist()
+    w = np.array([q[2, 1] - q[1, 2], q[0, 2] - q[2, 0], q[1, 0] - q[0, 1]]) / (2.0 * math.sin(th))
+    return (math.degrees(th) * w).tolist()
 
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:

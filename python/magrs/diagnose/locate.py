@@ -11,11 +11,11 @@ axes show in their correlation with the nominal prediction.
 
 from __future__ import annotations
 
-import math
 from typing import Any, Optional
 
 import numpy as np
 
+from .._rigmath import rotation_angle_deg, rotvec_deg_from_matrix
 from ..physics.effects import FaultySensor, SensorOrientation
 from .data import Data
 from .model import Term
@@ -168,29 +168,13 @@ def _turn_of_sensor(data: Data, pred: np.ndarray, i: int) -> Optional[Term]:
         return None
     xc, pc = x - x.mean(axis=0), p - p.mean(axis=0)
     m, proper = _procrustes(pc, xc)
-    angle = math.degrees(math.acos(float(np.clip((np.trace(m) - 1.0) / 2.0, -1.0, 1.0))))
+    angle = rotation_angle_deg(m)
     before, after = float(((xc - pc) ** 2).sum()), float(((xc - pc @ m.T) ** 2).sum())
     if not proper or angle < MIN_TURN_DEG or after > 0.25 * before:
         return None
     q = m.T  # reading = Q^T (prediction in the sensor's nominal axes)
-    rv = _rotvec_deg(q)
+    rv = rotvec_deg_from_matrix(q)
     return Term(SensorOrientation, {"sensor": i, "rotation_deg": rv}, SensorOrientation.free(data.rig), sensors=[i])
-
-
-def _rotvec_deg(q: np.ndarray) -> list[float]:
-    """Rotation vector (degrees) of the rotation matrix ``q``."""
-    c = float(np.clip((np.trace(q) - 1.0) / 2.0, -1.0, 1.0))
-    th = math.acos(c)
-    if th < 1e-9:
-        return [0.0, 0.0, 0.0]
-    if math.pi - th < 1e-6:
-        # 180 deg: the axis from the symmetric part q = 2 a a^T - I
-        a = np.sqrt(np.clip((np.diag(q) + 1.0) / 2.0, 0.0, None))
-        k = int(np.argmax(a))
-        a = (q[k] + np.eye(3)[k]) / (2.0 * a[k])
-        return (np.degrees(th) * a / np.linalg.norm(a)).tolist()
-    w = np.array([q[2, 1] - q[1, 2], q[0, 2] - q[2, 0], q[1, 0] - q[0, 1]]) / (2.0 * math.sin(th))
-    return (math.degrees(th) * w).tolist()
 
 
 def find_turns(data: Data, pred: np.ndarray) -> list[Term]:

@@ -49,6 +49,7 @@ from typing import Any, ClassVar, Optional, Union
 
 import numpy as np
 
+from .._rigmath import rotation_angle_deg
 from ..errors import MagrsError
 from ..rig import Rig
 
@@ -861,10 +862,6 @@ class OffsetDrift(Effect):
         return OffsetDrift(rng.normal(0.0, 0.05, 3))
 
 
-def _turn_angle_deg(rv: Any) -> float:
-    return float(np.linalg.norm(np.asarray(rv, dtype=float)))
-
-
 @dataclass
 class SensorOrientation(Effect):
     """One sensor mounted turned by a proper rotation (rotation vector ``rotation_deg``, degrees, in its own axes)."""
@@ -899,8 +896,7 @@ class SensorOrientation(Effect):
     def param_errors(cls, fitted: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
         a = _rotation(np.radians(np.asarray(fitted["rotation_deg"], dtype=float)))
         b = _rotation(np.radians(np.asarray(truth["rotation_deg"], dtype=float)))
-        c = float(np.clip((np.trace(a.T @ b) - 1.0) / 2.0, -1.0, 1.0))
-        return {cls.name + "_deg": math.degrees(math.acos(c))}
+        return {cls.name + "_deg": rotation_angle_deg(a.T @ b)}
 
     @classmethod
     def draw(cls, rig: Rig, rng: np.random.Generator, sign: float) -> Effect:

@@ -71,9 +71,8 @@ def _outside(kind: str, rig: Rig, rng: np.random.Generator) -> dict[str, Any]:
 
 def _screw(rig: Rig, rng: np.random.Generator) -> fx.LocalIron:
     """A steel screw (a highly permeable sphere of radius 6 mm: chi V = 4 pi a^3) 12-18 mm above a sensor."""
-    i = int(rng.integers(0, rig.n_sensors))
-    centre = rig.sensor_positions[i] + np.array([rng.uniform(-8, 8), rng.uniform(-8, 8), rng.uniform(12, 18)])
-    return fx.LocalIron(centre.tolist(), 4.0 * np.pi * 6.0**3)
+    o = _outside("induced_dipole", rig, rng)
+    return fx.LocalIron(o["centre_mm"], 4.0 * np.pi * o["radius_mm"] ** 3)
 
 
 def apply_outside(o: dict[str, Any], rig: Rig, poses: np.ndarray, clean: np.ndarray) -> np.ndarray:
