@@ -165,3 +165,30 @@ def test_emulate_fault_log_lines(tmp_path):
         p.wait(timeout=20)
     lines = [json.loads(x) for x in log.read_text().splitlines()]
     assert "summary" in lines[-1] and lines[-1]["summary"]["packets"] + lines[-1]["summary"]["unheard"] == 50
+
+
+def test_emulate_stops_on_sigterm_while_its_reader_holds_the_port_without_reading():
+    # a tracker that falls behind (or hangs) fills the pseudo-terminal's buffer; the emulator
+    # must still stop on SIGTERM instead of blocking in its write for ever
+    with emulator("--rate", "2000") as (p, port):
+        fd = os.open(port, os.O_RDONLY | os.O_NOCTTY)  # open, never read
+        try:
+            t_end = time.monotonic() + 20
+            while time.monotonic() < t_end and not _pty_full(fd):
+                time.sleep(0.1)
+            assert _pty_full(fd), "the emulator never filled the reader's buffer"
+            time.sleep(0.3)  # now it waits on a full buffer
+            p.terminate()
+            assert p.wait(timeout=5) == 0
+            assert "packets" in p.stderr.read()
+        finally:
+            os.close(fd)
+
+
+def _pty_full(fd: int) -> bool:
+    import fcntl
+    import struct
+    import termios
+
+    n = struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+    return n >= 4000  # Linux holds 4 KiB or more unread before the writer has to wait

@@ -629,15 +629,21 @@ class PtyPort:
 
     The slave is put in raw mode and closed here, so :meth:`connected` tells
     whether a reader holds it open (the master sees ``POLLHUP`` otherwise).
+    The master is non-blocking: :meth:`write` waits for room in slices of
+    50 ms and gives up once ``stop`` is set or the reader has gone.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, stop: Optional[threading.Event] = None) -> None:
         self.master, slave = os.openpty()
         tty.setraw(slave)
         self.name = os.ttyname(slave)
         os.close(slave)
+        os.set_blocking(self.master, False)  # a reader that stops reading must not hang :meth:`write`
+        self.stop = stop
         self._poll = select.poll()
         self._poll.register(self.master, select.POLLHUP)
+        self._out = select.poll()
+        self._out.register(self.master, select.POLLOUT)
 
     def connected(self) -> bool:
         """A reader has the slave open."""
@@ -654,13 +660,17 @@ class PtyPort:
         return False
 
     def write(self, data: bytes) -> None:
+        """Write all of ``data``, waiting while the reader's buffer is full; gives up (the rest
+        is dropped) once :attr:`stop` is set or the reader closes the port, so a reader that
+        holds the port open without reading cannot keep the emulator from stopping."""
         view = memoryview(data)
         while view:
             try:
-                n = os.write(self.master, view)
-            except BlockingIOError:  # pragma: no cover - the master is blocking
-                continue
-            view = view[n:]
+                view = view[os.write(self.master, view) :]
+            except BlockingIOError:
+                if (self.stop is not None and self.stop.is_set()) or not self.connected():
+                    return
+                self._out.poll(50)  # ms
 
     def close(self) -> None:
         with contextlib.suppress(OSError):
@@ -754,7 +764,7 @@ def run_emulator(
     _warn_baud(emulator, baudrate, err)
     stop = threading.Event()
     log_cm = open(fault_log, "w") if fault_log else contextlib.nullcontext(None)
-    with _stop_on_signals(stop), log_cm as log, _Output(port, baudrate) as dest:
+    with _stop_on_signals(stop), log_cm as log, _Output(port, baudrate, stop) as dest:
         print(f"PORT {dest.name}", file=out, flush=True)
         if dest.pty is not None and wait and not dest.pty.wait_connected(stop):
             return 0
@@ -812,7 +822,7 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
 class _Output:
     """Where :func:`run_emulator` writes: a pyserial URL or device, or a new :class:`PtyPort`."""
 
-    def __init__(self, port: Optional[str], baudrate: int) -> None:
+    def __init__(self, port: Optional[str], baudrate: int, stop: Optional[threading.Event] = None) -> None:
         self.pty: Optional[PtyPort] = None
         self.port: Any = None
         self.connected: Optional[Callable[[], bool]] = None
@@ -826,7 +836,7 @@ class _Output:
             self.name: str = port
             self.write: Callable[[bytes], Any] = self.port.write
         else:
-            self.pty = PtyPort()
+            self.pty = PtyPort(stop)
             self.name = self.pty.name
             self.write = self.pty.write
             self.connected = self.pty.connected
