@@ -32,6 +32,7 @@ magnetisation tilt, marker offset) are not tried and the report says so
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Optional, Union
@@ -90,6 +91,9 @@ class Diagnosis:
     n_magnets: int = 1
     #: Catalogue terms the diagnosis did not try (``{"name", "reason"}``): the magnet-dependent ones with K > 1.
     not_tried: list[dict[str, str]] = field(default_factory=list)
+    #: The selection search's account (``expansions``, ``fits``, ``seconds``, ``stopped``: why it
+    #: stopped, e.g. its time or fit budget, :attr:`.select.Settings.time_budget_s`).
+    search: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -109,6 +113,8 @@ class Diagnosis:
         d["noise_source"] = self.noise_source
         d["locate"] = {k: v for k, v in self.locate.items() if not k.startswith("_")}
         d["rejected"] = self.rejected
+        if self.search:
+            d["search"] = self.search
         if self.gauge:
             d["gauge"] = self.gauge
         if self.n_magnets > 1:
@@ -141,6 +147,8 @@ def diagnose(
     holdout_fraction: float = 0.2,
     max_groups: int = 2000,
     progress: Optional[Callable[[str], None]] = None,
+    time_budget_s: float = Settings.time_budget_s,
+    max_fits: int = Settings.max_fits,
 ) -> Diagnosis:
     """Diagnose a recording against the nominal model (see the module docs).
 
@@ -171,17 +179,20 @@ def diagnose(
         before and after (not in blind mode).
     progress : callable, optional
         Called with one line of text per step.
+    time_budget_s, max_fits : the search's budget (:class:`.select.Settings`): once spent, the best
+        model so far is simplified and reported (``search.stopped`` in report.json says so).
     """
     say = progress or (lambda s: None)
     rig = rig or rec.rig
     if rig.n_sensors != rec.rig.n_sensors:
         raise MagrsError(f"rig: {rig.n_sensors} sensors but the recording has {rec.rig.n_sensors}")
     _check_diagnosable(rec, blind)
-    settings = Settings(bic_min, chi2_target, max_effects, folds, holdout_fraction, max_groups)
+    budget = {"time_budget_s": float(time_budget_s), "max_fits": int(max_fits)}
+    settings = Settings(bic_min, chi2_target, max_effects, folds, holdout_fraction, max_groups, **budget)
     if blind or rec.pose is None:
         rec = _blind.start_poses(rec, rig, nominal, say)
         settings = Settings(
-            bic_min, chi2_target, max_effects, folds, 0.0, min(int(max_groups), _blind.BLIND_MAX_GROUPS)
+            bic_min, chi2_target, max_effects, folds, 0.0, min(int(max_groups), _blind.BLIND_MAX_GROUPS), **budget
         )
         return _diagnose(rec, rig, nominal, sim, settings, blind=True, say=say)
     return _diagnose(rec, rig, nominal, sim, settings, blind=False, say=say)
@@ -256,11 +267,12 @@ def _before_prediction(
     s = np.asarray(sim, dtype=float)
     if s.shape != rec.B.shape:
         raise MagrsError(f"sim: expected shape {rec.B.shape} like the recording, got {s.shape}")
-    g_all = len(data_all.poses)
-    gs = np.zeros((g_all, data_all.rig.n_sensors, 3))
+    # the recording's configurations (a dynamic recording: every frame) of which data_all keeps a subset
+    g_rec = int(data_all.group_of_frame.max()) + 1
+    gs = np.zeros((g_rec, data_all.rig.n_sensors, 3))
     np.add.at(gs, data_all.group_of_frame, s)
-    gs /= np.maximum(np.bincount(data_all.group_of_frame, minlength=g_all), 1)[:, None, None]
-    return gs[fit_idx]
+    gs /= np.maximum(np.bincount(data_all.group_of_frame, minlength=g_rec), 1)[:, None, None]
+    return gs[data_all.ids()[fit_idx]]
 
 
 def _diagnose(
@@ -294,6 +306,7 @@ def _diagnose(
     for skip in magnet_terms_not_tried(k):
         say(f"  not tried ({k} magnets): {skip['name']}")
     st = forward_selection(ctx, st, pool)
+    ctx.search["seconds"] = round(time.perf_counter() - ctx.t0, 3)
     simplify(ctx, st)
     st = validate_final(ctx, st)
     return _report(ctx, st, rec, data_all, hold, loc, before, nominal_pred)
@@ -342,6 +355,7 @@ def _report(
         gauge=_blind.gauge_notes(st.accepted) if ctx.blind else [],
         n_magnets=data.n_magnets,
         not_tried=magnet_terms_not_tried(data.n_magnets),
+        search=dict(ctx.search),
         figures={
             "before_z": loc,
             "after_map": np.sqrt((z * z).sum(axis=0) / np.maximum((data.w > 0).sum(axis=0), 1)),

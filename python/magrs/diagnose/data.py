@@ -44,12 +44,17 @@ class Data:
     #: ``/frames/orientation``: the magnet frame of marker_offset and magnetization_tilt),
     #: NaN rows where unknown; None: the shortest-arc frame of the axis everywhere.
     orientations: Optional[np.ndarray] = None
+    #: (G,) the recording's configuration index of each configuration here (the
+    #: values of ``group_of_frame``; kept configurations are a subset of the
+    #: recording's, reordered by time). None: ``arange(G)``.
+    group_ids: Optional[np.ndarray] = None
 
     def subset(self, idx: np.ndarray) -> Data:
         """The configurations ``idx`` (every per-frame item unchanged)."""
         return dataclasses.replace(
             self,
             orientations=None if self.orientations is None else self.orientations[idx],
+            group_ids=self.ids()[idx],
             poses=self.poses[idx],
             t=self.t[idx],
             mean=self.mean[idx],
@@ -57,6 +62,10 @@ class Data:
             ss_within=self.ss_within[idx],
             n_rep=self.n_rep[idx],
         )
+
+    def ids(self) -> np.ndarray:
+        """(G,) the recording's configuration index (``group_of_frame`` value) of each configuration."""
+        return np.arange(len(self.poses)) if self.group_ids is None else self.group_ids
 
     @property
     def n_magnets(self) -> int:
@@ -244,6 +253,7 @@ def prepare(rec: Recording, rig: Rig, max_groups: int) -> Data:
         dynamic=rec.config is None and float(np.median(step)) > 1e-3,
         time_span_s=float(rec.t.max() - rec.t.min()) if len(rec.t) else 0.0,
         orientations=_orientations(rec, first[order]),
+        group_ids=order,
     )
 
 

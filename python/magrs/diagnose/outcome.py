@@ -113,6 +113,44 @@ def calibrated_model(model: Model, accepted: list[Term]) -> CalibratedModel:
     )
 
 
+def time_shift_s(model_doc: CalibratedModel) -> float:
+    """When the readings of a frame saw the magnet, relative to the frame's
+    reference pose, s, by the calibrated model's time terms: ``−lag_s``
+    (``time_lag``) plus the mean ``skew_s`` (``sensor_time_skew``); 0 without them."""
+    shift = 0.0
+    for e in model_doc.spec.get("effects", []):
+        if e["name"] == "time_lag":
+            shift -= float(e["params"]["lag_s"])
+        elif e["name"] == "sensor_time_skew":
+            shift += float(np.mean(e["params"]["skew_s"]))
+    return shift
+
+
+def pose_at_times(rec: Recording, frames: np.ndarray, dt_s: float) -> np.ndarray:
+    """Reference poses (F, 6) at ``t[frames] + dt_s`` along the recording's
+    frames: the cubic Lagrange interpolant of the four frames around each
+    time (position; the axis componentwise, renormalised), clamped at the
+    ends; ``rec.pose[frames]`` for ``dt_s`` = 0 or a static recording."""
+    if rec.pose is None:
+        raise MagrsError("held-out localisation needs reference poses")
+    pose = np.asarray(rec.pose, dtype=float).reshape(len(rec.pose), -1)
+    if dt_s == 0.0 or rec.config is not None or len(rec.t) < 4:
+        return pose[frames]
+    t = np.asarray(rec.t, dtype=float)
+    tq = np.clip(t[frames] + dt_s, t[0], t[-1])
+    j = np.clip(np.searchsorted(t, tq, side="right"), 2, len(t) - 2)  # t[j-1] <= tq < t[j]
+    stencil = j[:, None] + np.arange(-2, 2)[None]  # (F, 4)
+    ts = t[stencil]
+    c = np.ones_like(ts)
+    for k in range(4):
+        for m in range(4):
+            if m != k:
+                c[:, k] *= (tq - ts[:, m]) / (ts[:, k] - ts[:, m])
+    out = np.einsum("fk,fkd->fd", c, pose[stencil])
+    out[:, 3:] /= np.linalg.norm(out[:, 3:], axis=1, keepdims=True)
+    return out
+
+
 def heldout_localization(
     rec: Recording,
     rig: Rig,
@@ -123,23 +161,44 @@ def heldout_localization(
     per_config: int = 3,
 ) -> dict[str, Any]:
     """Mean localisation errors before (``nominal``) and after (``model_doc``)
-    on a few repeats of each held-out configuration ``hold``."""
-    frames = np.flatnonzero(np.isin(data.group_of_frame, hold))
+    on a few repeats of each held-out configuration ``hold`` (indices into
+    ``data``), and the mean Cramér–Rao bound of the calibrated model.
+
+    A single-frame localiser finds the magnet where the readings saw it: with
+    a fitted lag or time skew that is the reference pose at ``t`` plus
+    :func:`time_shift_s` (``compared_at_s``), interpolated along the frames,
+    against which the calibrated localisation is compared (the nominal one
+    at ``t``, as it assumes). Frames without a finite error or bound are left
+    out of the means (``n_frames`` counts those in them)."""
+    ids = data.ids()[hold]
+    frames = np.flatnonzero(np.isin(data.group_of_frame, ids))
     _, first = np.unique(data.group_of_frame[frames], return_index=True)
     pick = np.concatenate([frames[first + k] for k in range(per_config) if np.all(first + k < len(frames))])
-    pick = pick[np.isin(data.group_of_frame[pick], hold)]
+    pick = pick[np.isin(data.group_of_frame[pick], ids)]
     b = rec.B[pick]
-    if rec.pose is None:
-        raise MagrsError("held-out localisation needs reference poses")
-    truth = rec.pose[pick]
+    truth = pose_at_times(rec, pick, 0.0)
     res_b = localize(b, rig, model=nominal)
     pe0, oe0 = pose_errors(res_b.pose, truth)
     res_a = localize_calibrated(model_doc, b, rec.t[pick], init=res_b.pose)
-    pe1, oe1 = pose_errors(res_a.pose, truth)
+    shift = time_shift_s(model_doc)
+    pe1, oe1 = pose_errors(res_a.pose, pose_at_times(rec, pick, shift))
+    crb = res_a.position_std_mm
+    ok = np.isfinite(pe0) & np.isfinite(pe1) & np.isfinite(crb)
+    if not ok.any():
+        nan = float("nan")
+        return {
+            "before": {"pos_mm": nan, "ori_deg": nan},
+            "after": {"pos_mm": nan, "ori_deg": nan},
+            "crb_pos_mm": nan,
+            "n_frames": 0,
+            "n_configs": len(hold),
+            "compared_at_s": shift,
+        }
     return {
-        "before": {"pos_mm": float(np.mean(pe0)), "ori_deg": float(np.mean(oe0))},
-        "after": {"pos_mm": float(np.mean(pe1)), "ori_deg": float(np.mean(oe1))},
-        "crb_pos_mm": float(np.mean(res_a.position_std_mm)),
-        "n_frames": len(pick),
+        "before": {"pos_mm": float(np.mean(pe0[ok])), "ori_deg": float(np.mean(oe0[ok]))},
+        "after": {"pos_mm": float(np.mean(pe1[ok])), "ori_deg": float(np.mean(oe1[ok]))},
+        "crb_pos_mm": float(np.mean(crb[ok])),
+        "n_frames": int(ok.sum()),
         "n_configs": len(hold),
+        "compared_at_s": shift,
     }

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional
 
@@ -63,6 +64,13 @@ class Settings:
     fits_per_model: int = 3  # screened candidates fitted per expanded model
     fits_when_stuck: int = 6  # ... and at most, while none of them has passed
     max_expansions: int = 10  # models expanded at most
+    #: Budget of the search for a recording that cannot reach the noise floor
+    #: (an effect outside the catalogue): no new expansion, nor a further
+    #: joint fit within one, starts once the search has run ``time_budget_s``
+    #: seconds (wall clock) or made ``max_fits`` joint fits; the best model so
+    #: far is then simplified and reported, with ``search.stopped`` saying why.
+    time_budget_s: float = 120.0
+    max_fits: int = 40
 
 
 @dataclass
@@ -82,6 +90,9 @@ class Context:
     fold_ids: list[np.ndarray]  # configurations of each held-out fold
     rejected: list[dict[str, Any]] = field(default_factory=list)
     rejected_in: dict[str, list[frozenset[str]]] = field(default_factory=dict)  # models each was rejected in
+    #: The search's own account: expansions, joint fits, seconds, and why it stopped (the report's ``search``).
+    search: dict[str, Any] = field(default_factory=lambda: {"expansions": 0, "fits": 0, "stopped": ""})
+    t0: float = field(default_factory=time.perf_counter)
 
     @classmethod
     def of(
@@ -102,6 +113,16 @@ class Context:
             rows_group=np.repeat(np.arange(g), rig.n_sensors * 3),
             fold_ids=[np.sort(f) for f in folds],
         )
+
+    def over_budget(self) -> Optional[str]:
+        """Why the search must stop now (:attr:`Settings.time_budget_s`,
+        :attr:`Settings.max_fits`), or None while within its budget."""
+        dt = time.perf_counter() - self.t0
+        if dt > self.settings.time_budget_s:
+            return f"time budget: {dt:.0f} s of {self.settings.time_budget_s:.0f} s spent"
+        if self.search["fits"] >= self.settings.max_fits:
+            return f"fit budget: {self.search['fits']} joint fits of {self.settings.max_fits}"
+        return None
 
     def dof(self, n_par: int) -> int:
         """Degrees of freedom left after ``n_par`` parameters (and the nuisance unknowns)."""
@@ -509,6 +530,7 @@ def try_accept(ctx: Context, st: State, cand: _Screened, *, pair: bool = True) -
     trial = copy_terms(cand.trial)
     cand = _Screened(cand.score, trial, cand.new_poses)
     trial_model = st.model.at_poses(cand.new_poses)
+    ctx.search["fits"] += 1
     try:
         c2, _theta, jtj, fitted_poses = trial_model.fit(trial)
     except MagrsError as err:
@@ -652,6 +674,8 @@ def _expand(ctx: Context, st: State, pool: list[type[Effect]]) -> list[State]:
             break  # further down the screening list only while no candidate has passed
         if not ctx.worth_fitting(cand.term.name, st):
             continue
+        if ctx.over_budget():
+            break
         child = try_accept(ctx, st, cand)
         if child is None:
             continue
@@ -675,9 +699,13 @@ def search(ctx: Context, st: State, pool: list[type[Effect]]) -> State:
     taken up. Returns the model of lowest BIC."""
     best, frontier, seen = st, [st], {_key(st)}
     stale = 0
+    ctx.search["stopped"] = f"expansion limit ({ctx.settings.max_expansions})"
     for n_exp in range(ctx.settings.max_expansions):
-        if best.chi2 / ctx.dof(best.n_par) <= ctx.settings.chi2_target or not frontier or stale >= ctx.settings.beam:
+        stop = _stop_reason(ctx, best, frontier, stale)
+        if stop:
+            ctx.search["stopped"] = stop
             break
+        ctx.search["expansions"] = n_exp + 1
         node = frontier.pop(0)
         ctx.say(
             f"expansion {n_exp + 1}: best chi2/dof {best.chi2 / ctx.dof(best.n_par):.2f}, frontier {len(frontier) + 1}"
@@ -695,6 +723,20 @@ def search(ctx: Context, st: State, pool: list[type[Effect]]) -> State:
                 best = kid
         frontier = sorted(frontier, key=lambda s: bic(ctx, s))[: ctx.settings.beam]
     return best
+
+
+def _stop_reason(ctx: Context, best: State, frontier: list[State], stale: int) -> str:
+    """Why the search stops before its next expansion ("" to go on)."""
+    if best.chi2 / ctx.dof(best.n_par) <= ctx.settings.chi2_target:
+        return "chi2_target reached"
+    if not frontier:
+        return "no model left to expand"
+    if stale >= ctx.settings.beam:
+        return f"no progress in the last {stale} expansions"
+    budget = ctx.over_budget()
+    if budget:
+        ctx.say(f"  stopping the search: {budget}")
+    return budget or ""
 
 
 def forward_selection(ctx: Context, st: State, pool: list[type[Effect]]) -> State:

@@ -1,0 +1,90 @@
+"""The diagnosis of moving (trajectory) recordings: the subsampled frames keep
+the recording's frame index, the held-out localisation compares the
+calibrated model where the readings saw the magnet, and the search keeps to
+its budget."""
+
+import numpy as np
+
+import magrs
+from magrs.diagnose import diagnose
+from magrs.diagnose.data import prepare
+from magrs.diagnose.model import Model, new_term
+from magrs.diagnose.outcome import calibrated_model, heldout_localization, pose_at_times, time_shift_s
+from magrs.physics import effects as fx
+from magrs.physics.effects import model_spec
+
+RATE_HZ = 50.0
+
+
+def smooth_path(rig, t):
+    """A smooth trajectory (T, 6) inside the workspace: sums of sines, the axis precessing."""
+    lo, hi = rig.workspace.as_array()
+    c, a = (lo + hi) / 2, (hi - lo) / 2 * 0.4
+    tt = np.asarray(t, dtype=float)[:, None]
+    pos = c + a * np.sin(np.array([1.9, 2.7, 1.3]) * tt + np.array([0.3, 1.1, 2.0]))
+    tilt, az = 0.5 + 0.2 * np.sin(0.9 * tt[:, 0]), 2.1 * tt[:, 0]
+    u = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], -1)
+    return np.concatenate([pos, u], axis=-1)
+
+
+def lagged_recording(rig, n_frames, lag_s, seed=0):
+    """Readings of the nominal dipole at the pose ``lag_s`` before each frame's reference pose (exact, not
+    interpolated), with the rig's noise."""
+    t = np.arange(n_frames) / RATE_HZ
+    b = magrs.simulate(rig, smooth_path(rig, t - lag_s), noise=True, seed=seed)
+    return magrs.Recording(rig=rig, t=t, B=b, pose=smooth_path(rig, t), source="simulated")
+
+
+def test_subsampled_frames_keep_the_recordings_frame_index():
+    rig = magrs.Rig.default()
+    rec = lagged_recording(rig, 3000, 0.0)
+    data = prepare(rec, rig, max_groups=800)
+    assert len(data.poses) == 800
+    ids = data.ids()
+    # each kept configuration is one frame of the recording: its pose, time and readings
+    np.testing.assert_array_equal(data.poses, rec.pose[ids])
+    np.testing.assert_allclose(data.t, rec.t[ids])
+    assert ids.max() > 2000  # frames from the whole recording, not only its first 800
+    sub = data.subset(np.arange(10, 20))
+    np.testing.assert_array_equal(sub.ids(), ids[10:20])
+
+
+def test_pose_at_times_interpolates_the_reference_stream():
+    rig = magrs.Rig.default()
+    rec = lagged_recording(rig, 400, 0.0)
+    frames = np.arange(20, 380, 7)
+    got = pose_at_times(rec, frames, -0.0123)
+    want = smooth_path(rig, rec.t[frames] - 0.0123)
+    assert np.max(np.abs(got[:, :3] - want[:, :3])) < 1e-3  # mm; a linear interpolation is off by ~0.05 mm
+    np.testing.assert_array_equal(pose_at_times(rec, frames, 0.0), rec.pose[frames])
+
+
+def test_heldout_localisation_of_a_lagged_trajectory_is_compared_where_the_readings_saw_the_magnet():
+    rig = magrs.Rig.default()
+    lag_s = 0.03
+    rec = lagged_recording(rig, 1500, lag_s, seed=3)
+    data = prepare(rec, rig, max_groups=600)
+    lag = new_term(fx.TimeLag, rig, "dipole")
+    lag.params["lag_s"] = lag_s
+    doc = calibrated_model(Model(rig, "dipole", data), [lag])
+    assert time_shift_s(doc) == -lag_s
+    hold = np.arange(0, 600, 5)
+    loc = heldout_localization(rec, rig, "dipole", data, hold, doc)
+    assert loc["compared_at_s"] == -lag_s
+    assert loc["n_frames"] == len(hold)
+    # the magnet moves ~2 mm in 30 ms: against the frame's own reference pose the error is ~20x the bound
+    assert loc["before"]["pos_mm"] > 5.0 * loc["crb_pos_mm"]
+    assert loc["after"]["pos_mm"] < 1.6 * loc["crb_pos_mm"]
+
+
+def test_the_search_keeps_to_its_fit_budget_and_says_so():
+    rig = magrs.Rig.default()
+    rec = lagged_recording(rig, 600, 0.0, seed=4)
+    # an effect outside the catalogue the search cannot explain: a quadratic response of every sensor
+    rec.B[:] = rec.B * (1.0 + 2e-4 * np.abs(rec.B))
+    rep = diagnose(rec, max_fits=2, max_groups=300).to_json()
+    search = rep["search"]
+    assert search["fits"] <= 2
+    assert search["stopped"].startswith("fit budget")
+    assert rep["unexplained"]["significant"]
+    assert model_spec(rig, "dipole", [])  # the nominal spec still builds (the rig is untouched)
