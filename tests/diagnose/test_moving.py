@@ -3,6 +3,8 @@ the recording's frame index, the held-out localisation compares the
 calibrated model where the readings saw the magnet, and the search keeps to
 its budget."""
 
+import dataclasses
+
 import numpy as np
 
 import magrs
@@ -88,3 +90,18 @@ def test_the_search_keeps_to_its_fit_budget_and_says_so():
     assert search["stopped"].startswith("fit budget")
     assert rep["unexplained"]["significant"]
     assert model_spec(rig, "dipole", [])  # the nominal spec still builds (the rig is untouched)
+
+
+def test_the_held_out_frames_of_a_trajectory_stay_in_the_fit_as_neighbours_with_weight_zero():
+    from magrs.diagnose.core import _fit_data, _fitted, _split
+
+    rig = magrs.Rig.default()
+    data = prepare(lagged_recording(rig, 500, 0.0), rig, max_groups=2000)
+    assert data.dynamic
+    hold, fit_idx = _split(len(data.poses), 0.2, blind=False)
+    idx = _fitted(data, hold, fit_idx)
+    fit = _fit_data(data, hold, idx)
+    assert len(fit.poses) == len(data.poses)  # no gap in the sequence of frames a lag interpolates along
+    assert np.all(fit.w[hold] == 0) and np.all(fit.w[fit_idx] == data.w[fit_idx])
+    static = dataclasses.replace(data, dynamic=False)
+    assert len(_fit_data(static, hold, _fitted(static, hold, fit_idx)).poses) == len(fit_idx)

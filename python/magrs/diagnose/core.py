@@ -31,6 +31,7 @@ magnetisation tilt, marker offset) are not tried and the report says so
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -46,6 +47,7 @@ from ..physics.effects import CATALOGUE
 from ..physics.model import CalibratedModel
 from ..rig import Rig
 from . import blind as _blind
+from ._blas import one_blas_thread
 from .data import Data, prepare
 from .locate import locate
 from .model import Model
@@ -149,6 +151,7 @@ def diagnose(
     progress: Optional[Callable[[str], None]] = None,
     time_budget_s: float = Settings.time_budget_s,
     max_fits: int = Settings.max_fits,
+    max_frames_moving: int = Settings.max_frames_moving,
 ) -> Diagnosis:
     """Diagnose a recording against the nominal model (see the module docs).
 
@@ -174,6 +177,8 @@ def diagnose(
     max_groups : int
         Configurations (or frames of a dynamic recording) used at most,
         evenly spread; blind mode uses at most ``BLIND_MAX_GROUPS``.
+    max_frames_moving : int
+        Frames of a moving recording used at most (in blocks of consecutive frames).
     holdout_fraction : float
         Share of configurations kept out of the fit to measure localisation
         before and after (not in blind mode).
@@ -187,15 +192,21 @@ def diagnose(
     if rig.n_sensors != rec.rig.n_sensors:
         raise MagrsError(f"rig: {rig.n_sensors} sensors but the recording has {rec.rig.n_sensors}")
     _check_diagnosable(rec, blind)
-    budget = {"time_budget_s": float(time_budget_s), "max_fits": int(max_fits)}
+    budget = {
+        "time_budget_s": float(time_budget_s),
+        "max_fits": int(max_fits),
+        "max_frames_moving": int(max_frames_moving),
+    }
     settings = Settings(bic_min, chi2_target, max_effects, folds, holdout_fraction, max_groups, **budget)
     if blind or rec.pose is None:
         rec = _blind.start_poses(rec, rig, nominal, say)
         settings = Settings(
             bic_min, chi2_target, max_effects, folds, 0.0, min(int(max_groups), _blind.BLIND_MAX_GROUPS), **budget
         )
-        return _diagnose(rec, rig, nominal, sim, settings, blind=True, say=say)
-    return _diagnose(rec, rig, nominal, sim, settings, blind=False, say=say)
+        with one_blas_thread():
+            return _diagnose(rec, rig, nominal, sim, settings, blind=True, say=say)
+    with one_blas_thread():
+        return _diagnose(rec, rig, nominal, sim, settings, blind=False, say=say)
 
 
 def _check_diagnosable(rec: Recording, blind: bool) -> None:
@@ -258,6 +269,24 @@ def _split(n_groups: int, holdout_fraction: float, blind: bool) -> tuple[np.ndar
     return np.sort(perm[:n_hold]), np.sort(perm[n_hold:])
 
 
+def _fitted(data_all: Data, hold: np.ndarray, fit_idx: np.ndarray) -> np.ndarray:
+    """The configurations the fit's data hold: of a trajectory every frame (the held-out ones with
+    weight 0, :func:`_fit_data`), else the fitted ones."""
+    return np.arange(len(data_all.poses)) if data_all.dynamic and len(hold) else fit_idx
+
+
+def _fit_data(data_all: Data, hold: np.ndarray, fit_idx: np.ndarray) -> Data:
+    """The data of the fit: the configurations ``fit_idx``; of a trajectory the held-out frames stay in
+    with weight 0, since a lag or a time skew interpolates each frame's pose between its neighbours
+    (taking them out would leave gaps the interpolation spans)."""
+    data = data_all.subset(fit_idx)
+    if data_all.dynamic and len(hold):
+        w = data.w.copy()
+        w[hold] = 0.0
+        data = dataclasses.replace(data, w=w)
+    return data
+
+
 def _before_prediction(
     sim: Optional[np.ndarray], rec: Recording, data_all: Data, fit_idx: np.ndarray, nominal_pred: np.ndarray
 ) -> np.ndarray:
@@ -286,10 +315,11 @@ def _diagnose(
     say: Callable[[str], None],
 ) -> Diagnosis:
     """The steps: noise floor and reduction, locate, select, simplify, report."""
-    data_all = prepare(rec, rig, settings.max_groups)
+    data_all = prepare(rec, rig, settings.max_groups, settings.max_frames_moving)
     # K magnets: no held-out localisation (one magnet only), every configuration is fitted
     hold, fit_idx = _split(len(data_all.poses), settings.holdout_fraction, blind or data_all.n_magnets > 1)
-    model = Model(rig, nominal, data_all.subset(fit_idx), free_poses=blind)
+    fit_idx = _fitted(data_all, hold, fit_idx)
+    model = Model(rig, nominal, _fit_data(data_all, hold, fit_idx), free_poses=blind)
     if blind:
         model = _blind.refine_nominal_poses(model)
     ctx = Context.of(model.data, rig, nominal, settings, blind, say)

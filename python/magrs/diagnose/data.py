@@ -207,9 +207,10 @@ def _spread(keep: np.ndarray, max_groups: int, frames_only: bool) -> tuple[np.nd
     return keep[idx], (np.arange(BLOCKS)[:, None] * size + edge_in_block[None]).ravel()
 
 
-def prepare(rec: Recording, rig: Rig, max_groups: int) -> Data:
+def prepare(rec: Recording, rig: Rig, max_groups: int, max_frames_moving: Optional[int] = None) -> Data:
     """Reduce ``rec`` to configuration means (at most ``max_groups``, evenly
-    spread, in time order) weighted by the noise floor."""
+    spread, in time order; of a moving recording at most ``max_frames_moving``
+    frames, in blocks of consecutive frames) weighted by the noise floor."""
     b = rec.B
     if rec.pose is None:
         raise MagrsError("diagnose: the recording has no reference poses (/frames/pose); use blind=True")
@@ -229,13 +230,16 @@ def prepare(rec: Recording, rig: Rig, max_groups: int) -> Data:
     tg = np.bincount(inv, weights=rec.t, minlength=g) / np.maximum(st.n_frames, 1)
     keep = np.flatnonzero(known[first])
     edges = np.zeros(0, dtype=int)
+    positions = rec.pose[known][..., :3].reshape(int(known.sum()), -1)  # (T_known, 3K)
+    step = np.linalg.norm(np.diff(positions, axis=0), axis=1) if known.sum() > 1 else np.zeros(1)
+    dynamic = rec.config is None and float(np.median(step)) > 1e-3
+    if dynamic and max_frames_moving is not None:
+        max_groups = min(max_groups, int(max_frames_moving))
     if len(keep) > max_groups:
         keep, edges = _spread(keep, max_groups, frames_only=rec.config is None)
     order = keep[np.argsort(tg[keep], kind="stable")]
     if len(edges):  # the ends of each block of consecutive frames: no neighbour to interpolate a lag from
         w[order[np.isin(order, keep[edges])]] = 0.0
-    positions = rec.pose[known][..., :3].reshape(int(known.sum()), -1)  # (T_known, 3K)
-    step = np.linalg.norm(np.diff(positions, axis=0), axis=1) if known.sum() > 1 else np.zeros(1)
     return Data(
         rig=rig,
         poses=rec.pose[first][order],
@@ -250,7 +254,7 @@ def prepare(rec: Recording, rig: Rig, max_groups: int) -> Data:
         n_clipped=int(clipped.sum()),
         clipped_per_sensor=clipped.sum(axis=(0, 2)).astype(np.int64),
         group_of_frame=inv,
-        dynamic=rec.config is None and float(np.median(step)) > 1e-3,
+        dynamic=dynamic,
         time_span_s=float(rec.t.max() - rec.t.min()) if len(rec.t) else 0.0,
         orientations=_orientations(rec, first[order]),
         group_ids=order,

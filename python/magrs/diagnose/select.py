@@ -59,6 +59,9 @@ class Settings:
     folds: int = 4
     holdout_fraction: float = 0.2
     max_groups: int = 2000
+    #: Frames of a moving recording fitted at most (each frame is its own
+    #: configuration, with no repeats to average; in blocks of consecutive frames).
+    max_frames_moving: int = 1000
     beam: int = 3  # unexpanded models kept (the frontier)
     branch: int = 2  # children per expanded model
     fits_per_model: int = 3  # screened candidates fitted per expanded model
@@ -818,11 +821,29 @@ def _apply_alternative(ctx: Context, st: State, alt: _Alternative) -> None:
     st.chi2 = alt.chi2
 
 
+def _promising_drops(ctx: Context, st: State) -> tuple[tuple[tuple[str, ...], str], ...]:
+    """The drops simplification fits: every term with free parameters whose
+    drop, the rest refit by one Gauss-Newton step from the selected model
+    (:func:`_drop_checks`), costs less than ``max(bic_min, 2 %)`` of its
+    chi2 in BIC; a term far more needed than that is not refitted without
+    (each such fit is a full joint fit of the model)."""
+    names = [e.name for e in st.accepted if e.free]
+    if not names:
+        return ()
+    st.jac = st.model.jacobian(st.accepted)
+    est = {c.name: c.est_dbic for c in _drop_checks(ctx, st, final=True)}
+    margin = max(ctx.settings.bic_min, 0.02 * st.chi2)
+    keep = [n for n in names if est.get(n, -math.inf) < margin]
+    if len(keep) < len(names):
+        ctx.say(f"  simplify: drops not refitted (clearly needed): {sorted(set(names) - set(keep))}")
+    return tuple(((), n) for n in keep)
+
+
 def simplify(ctx: Context, st: State) -> None:
     """Replace costly terms by cheaper equivalents and drop redundant ones (up to three passes)."""
     # backward elimination too: a term accepted early can become redundant once a later one is in
     # (sensor positions mimic part of the finite size, or a moment scale when the poses are free)
-    drops = tuple(((), e.name) for e in st.accepted if e.free)
+    drops = _promising_drops(ctx, st)
     for _pass in range(3):
         alt = _best_alternative(ctx, st, SIMPLER + drops)
         if alt is None:
