@@ -10,9 +10,10 @@ import numpy as np
 import magrs
 from magrs.diagnose import diagnose
 from magrs.diagnose.data import prepare
-from magrs.diagnose.model import Model, new_term
+from magrs.diagnose.model import Model, Term, new_term
 from magrs.diagnose.outcome import calibrated_model, heldout_localization, pose_at_times, time_shift_s
 from magrs.physics import effects as fx
+from magrs.physics.datasets import measured_like
 from magrs.physics.effects import model_spec
 
 RATE_HZ = 50.0
@@ -105,3 +106,27 @@ def test_the_held_out_frames_of_a_trajectory_stay_in_the_fit_as_neighbours_with_
     assert np.all(fit.w[hold] == 0) and np.all(fit.w[fit_idx] == data.w[fit_idx])
     static = dataclasses.replace(data, dynamic=False)
     assert len(_fit_data(static, hold, _fitted(static, hold, fit_idx)).poses) == len(fit_idx)
+
+
+def test_a_turned_sensor_is_not_dropped_for_a_misalignment_turned_as_far():
+    """Simplification does not take a drop whose refit leaves a term implausible: without the 90 deg
+    ``sensor_orientation`` a per-sensor misalignment refits to the same turn (fits as well, costs 3
+    parameters less), which is not a misalignment."""
+    from magrs.diagnose.select import Context, Settings, State, simplify
+
+    rig = magrs.Rig.default()
+    turn = fx.SensorOrientation(2, [0.0, 0.0, 90.0])
+    ml = measured_like(rig, [turn], n_configs=120, repeats=5, seed=2, model="dipole")
+    data = prepare(ml.recording, rig, 2000)
+    model = Model(rig, "dipole", data)
+    ori = Term(fx.SensorOrientation, {"sensor": 2, "rotation_deg": [0.0, 0.0, 90.0]}, fx.SensorOrientation.free(rig))
+    mis = new_term(fx.SensorMisalignment, rig, "dipole")
+    terms = [ori, mis]
+    c2, *_ = model.fit(terms)
+    st = State(model, terms, c2, n_par=len(ori.free) + len(mis.free))
+    ctx = Context.of(data, rig, "dipole", Settings(), False, lambda s: None)
+    simplify(ctx, st)
+    names = [t.name for t in st.accepted]
+    assert "sensor_orientation" in names
+    for t in st.accepted:
+        assert not t.effect.implausible(t.params), t.name

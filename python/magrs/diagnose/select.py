@@ -791,12 +791,26 @@ def _best_alternative(
             c2, _t, jtj, poses = st.model.fit(trial)
         except MagrsError:
             continue
+        if _implausible_refit(ctx, trial, costly):
+            continue
         k_old = next(len(e.free) for e in st.accepted if e.name == costly)
         k_new = sum(len(t.free) for t in new)
         bic_new = c2 + k_new * ctx.ln_m
         if bic_new < st.chi2 + k_old * ctx.ln_m and (best is None or bic_new < best.bic):
             best = _Alternative(bic_new, c2, trial, cheap, costly, k_old, k_new, poses, jtj)
     return best
+
+
+def _implausible_refit(ctx: Context, trial: list[Term], costly: str) -> bool:
+    """Whether a term of a refit without ``costly`` left its plausible range
+    (a misalignment matrix turned 90 deg to stand in for a dropped
+    ``sensor_orientation``): such a swap or drop is not taken."""
+    for t in trial:
+        why = t.effect.implausible({k: v for k, v in t.params.items() if not k.startswith("_")})
+        if why:
+            ctx.say(f"  not without {costly}: {t.name} would be implausible ({why})")
+            return True
+    return False
 
 
 def _apply_alternative(ctx: Context, st: State, alt: _Alternative) -> None:
