@@ -170,7 +170,11 @@ def num_threads() -> int: ...
 class FrameSolver:
     """A source-model localiser for one frame per call; the arguments of ``localize``
     (but the frame, the start and the restart threshold) are fixed when it is built.
-    ``null_map`` (K, 3N): the answer carries ``|C b|²`` of the frame."""
+    ``null_basis`` (3N, r) with ``null_inv_sigma`` (3N,): the answer carries the null
+    chi-square ``|w|² - |Uᵀw|²`` (``w = b / sigma``) of the frame. ``tests``: the frame
+    tests of ``FrameTests.whole_frame_args`` (n_unknowns, fit, reject and ratio
+    thresholds, far ceiling, workspace lo+hi (6,), range centre (3,), range radius² mm²)
+    that ``step`` applies."""
 
     def __new__(
         cls,
@@ -191,13 +195,22 @@ class FrameSolver:
         grid: tuple[int, int, int] = ...,
         n_starts: int = 3,
         max_iterations: int = 100,
-        null_map: Optional[npt.NDArray[np.float64]] = None,
+        null_basis: Optional[npt.NDArray[np.float64]] = None,
+        null_inv_sigma: Optional[npt.NDArray[np.float64]] = None,
+        tests: Optional[tuple[int, float, float, float, float, Sequence[float], Sequence[float], float]] = None,
     ) -> FrameSolver: ...
     def solve(
         self, frame: npt.NDArray[np.float64], init: Optional[npt.NDArray[np.float64]], restart_rms_uT: float
     ) -> tuple[npt.NDArray[np.float64], float, npt.NDArray[np.float64], bool, float, int, float]:
         """Frame (N, 3) uT, start (1, 6) or None (multi-start): pose (6,), residual_uT,
-        covariance (6, 6), converged, chi2, n_used, ``|C b|²`` (NaN without ``null_map``)."""
+        covariance (6, 6), converged, chi2, n_used, null chi-square (NaN without ``null_basis``)."""
+    def step(
+        self, frame: npt.NDArray[np.float64], prev: Optional[npt.NDArray[np.float64]], restart_rms_uT: float
+    ) -> Optional[tuple[npt.NDArray[np.float64], float, npt.NDArray[np.float64], bool, bool, bool, bool]]:
+        """Track a frame (N, 3) uT whose every component is finite and in range from ``prev``
+        (6,) or None (multi-start), with the ``tests``: pose (6,) as solved, residual_uT,
+        covariance (6, 6), converged, fit_ok, present, outside; None for any other frame,
+        or without ``tests``."""
 
 @final
 class ModelSolver:

@@ -212,7 +212,7 @@ class Tracker:
                 fit_strength=self.fit_strength,
                 fit_background=self.fit_background,
                 min_components=self.min_components,
-                null_map=self._tests.null.residual_map,
+                tests=self._tests,
             )
         self._cal: Optional[CalibratedStep] = None
         self._given_model = self.model  # what batch re-fits start from
@@ -620,9 +620,22 @@ class Tracker:
         return self._cal
 
     def _step_source(self, lean: SourceStep, b: np.ndarray) -> StepResult:
-        """:meth:`step` of a source model without a correction (``_core.FrameSolver``)."""
-        prev = None if self._prev is None else self._prev[None]
+        """:meth:`step` of a source model without a correction (``_core.FrameSolver``): a
+        complete frame solved and tested in one core call, any other by the general path."""
         rms0 = self._prev_rms
+        out = lean.solver.step(b, self._prev, lean.restart_uT(rms0))
+        if out is not None:
+            pose, rms, cov, converged, fit_ok, present, outside = out
+            if present and not (outside and self.bounded):
+                self._prev, self._prev_rms = pose.copy(), rms
+                return StepResult(pose, rms, cov, converged, fit_ok, True, outside)
+            if pose[0] != pose[0]:  # NaN: no solution
+                self._prev, self._prev_rms = None, math.nan
+                return StepResult(pose, rms, cov, converged)
+            if not present:
+                self._prev, self._prev_rms = pose, rms
+                return StepResult(np.full(6, np.nan), rms, np.full((6, 6), np.nan), converged, fit_ok, False, False)
+        prev = None if self._prev is None else self._prev[None]
         ans, used = lean.solve_checked(b, prev, rms0)
         if ans is None:  # too few usable components
             self._prev = None

@@ -107,3 +107,31 @@ def test_the_per_rig_work_is_done_once():
     first = kw["rotations"]
     tracker.step(magrs.simulate(rig, trajectory(1) * [0.3, 0.3, 0.4, 1, 1, 1])[0])
     assert tracker._lean.kwargs["rotations"] is first
+
+
+@pytest.mark.parametrize("options", [{}, {"bounded": True}, {"fit_background": True}])
+def test_one_core_call_per_frame_equals_the_general_path_for_absent_and_outside_magnets(options):
+    """The complete-frame path (solved and tested in one core call) gives what the general path
+    gives on frames where the magnet is inside, outside the workspace, or absent."""
+    rig = magrs.Rig.default()
+    inside = trajectory(12, seed=4)
+    outside = inside.copy()
+    outside[:, 2] = 150.0 + np.linspace(0.0, 40.0, 12)  # above the workspace (z <= 140 mm), in range
+    far = inside.copy()
+    far[:, 2] = 5000.0  # no magnet to speak of
+    truth = np.concatenate([inside, outside, far, inside])
+    b = magrs.simulate(rig, truth, noise=True, seed=9) + np.array([20.0, -5.0, 40.0])  # an ambient field
+    fast = magrs.Tracker(rig, **options)
+    general = magrs.Tracker(rig, **options)
+    general._lean = None
+    calls = [fast._lean.solver.step(f, None, 3.0) for f in b[:3]]
+    assert all(c is not None for c in calls)  # complete frames take the one-call path
+    pf, ff, rf = _answers([fast.step(f) for f in b])
+    pg, fg, rg = _answers([general.step(f) for f in b])
+    np.testing.assert_array_equal(ff, fg)
+    np.testing.assert_allclose(pf, pg, atol=1e-12, equal_nan=True)
+    np.testing.assert_allclose(rf, rg, rtol=1e-12, equal_nan=True)
+    present, fit_ok, outside_flag = ff[:, 0], ff[:, 1], ff[:, 2]
+    assert present[:24].all() and not present[24:36].any() and present[36:].all()
+    assert outside_flag[12:24].all() and not outside_flag[:12].any() and not outside_flag[24:].any()
+    assert fit_ok.all() == ("fit_background" in options)  # the ambient field fails the fit unless fitted

@@ -162,13 +162,29 @@ def test_emulate_then_track_two_magnets_over_a_pty(tmp_path):
 
 
 def _tracker_until(port: str, out, n_lines: int) -> tuple[subprocess.Popen, list[str]]:
-    """``magrs track --magnets 2 --json --out`` on ``port``, until it has printed ``n_lines`` poses."""
+    """``magrs track --magnets 2 --json --out`` on ``port``, until it has printed ``n_lines`` poses
+    (its stderr goes to ``out`` + ``.err``, read back by :func:`_rest`)."""
+    err = open(f"{out}.err", "w")  # a file: a full stderr pipe can never block the tracker
     tr = subprocess.Popen(magrs_cmd("track", port, "--magnets", "2", "--json", "--out", str(out)),
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+                          stdout=subprocess.PIPE, stderr=err, text=True)  # fmt: skip
+    err.close()
     assert tr.stdout is not None
     lines = [tr.stdout.readline() for _ in range(n_lines)]
     assert all(ln.startswith("{") for ln in lines), (lines[-1], tr.poll())
     return tr, lines
+
+
+def _rest(tr: subprocess.Popen, out, timeout_s: float = 30.0) -> tuple[str, str]:
+    """The tracker's remaining stdout (what ``readline`` buffered included: ``communicate`` reads the
+    pipe itself and would lose it) and its stderr, once it has exited."""
+    box: dict[str, str] = {}
+    assert tr.stdout is not None
+    reader = threading.Thread(target=lambda: box.update(out=tr.stdout.read()))  # type: ignore[union-attr]
+    reader.start()
+    tr.wait(timeout=timeout_s)
+    reader.join(timeout=timeout_s)
+    tr.stdout.close()
+    return box["out"], open(f"{out}.err").read()
 
 
 def test_track_two_magnets_ctrl_c_keeps_a_valid_poses_file(tmp_path):
@@ -176,7 +192,7 @@ def test_track_two_magnets_ctrl_c_keeps_a_valid_poses_file(tmp_path):
     with emulator("--magnets", "2", "--rate", "200") as (_emu, port):
         tr, lines = _tracker_until(port, out, 100)
         tr.send_signal(signal.SIGINT)
-        rest, err = tr.communicate(timeout=30)
+        rest, err = _rest(tr, out)
     assert tr.returncode == 130, err
     printed = [json.loads(x) for x in lines + rest.splitlines()]
     f = magrs.read_poses(out)
@@ -190,7 +206,7 @@ def test_track_two_magnets_port_death_keeps_a_valid_poses_file(tmp_path):
     with emulator("--magnets", "2", "--rate", "200") as (emu, port):
         tr, lines = _tracker_until(port, out, 100)
         emu.kill()  # the device vanishes mid-stream
-        rest, err = tr.communicate(timeout=30)
+        rest, err = _rest(tr, out)
     assert tr.returncode == 3, err
     assert "lost" in err
     printed = [json.loads(x) for x in lines + rest.splitlines()]
@@ -215,7 +231,7 @@ def test_track_two_magnets_sigkilled_leaves_a_readable_poses_file(tmp_path):
             tr, _lines = _tracker_until(port, out, 50)
             time.sleep(rng.uniform(0.1, 1.0))
             tr.send_signal(signal.SIGKILL)
-            tr.communicate(timeout=30)
+            _rest(tr, out)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", magrs.io.RecoveryWarning)
                 f = magrs.read_poses(out)

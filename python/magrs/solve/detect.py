@@ -304,6 +304,13 @@ class FrameTests:
             self.detect_threshold.one(max(1, self.n_unknowns - k0)),
         )
 
+    def whole_frame_args(self) -> tuple:
+        """The tests of a frame whose every component is used, for the core's
+        ``FrameSolver(tests=...)``: (n_unknowns, fit, reject and ratio thresholds,
+        far ceiling, workspace (lo, hi) flat, range centre (3,), range radius² mm²)."""
+        x0, y0, z0, x1, y1, z1, cx, cy, cz, r2 = self._geometry
+        return (self.n_unknowns, *self._full_thresholds, self.far_ceiling, (x0, y0, z0, x1, y1, z1), (cx, cy, cz), r2)
+
     def _far_ceiling(self, rig: Rig) -> float:
         """The largest null chi-square a magnet at the edge of the detection range can cause (noise included):
         the rig's magnet (a dipole of its strength) at ``RANGE_MAX_SPANS`` spans in 256 directions x 8 axes."""

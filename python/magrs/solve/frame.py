@@ -28,6 +28,7 @@ from ..errors import MagrsError
 from ..physics.model import CalibratedModel
 from ..physics.sources import source_kwargs
 from ..rig import Rig
+from .detect import FrameTests
 from .result import Localization
 from .source import axes_or_float
 
@@ -60,9 +61,10 @@ class SourceStep:
     min_components : int
         A frame with fewer usable components (finite, ``|b| < rig.sensor.range_uT``,
         as :meth:`magrs.Tracker.localize` counts them) gets no solution.
-    null_map : ndarray, shape (K, 3N), optional
-        The null model's residual map (:attr:`magrs.solve.detect.NullModel.residual_map`):
-        the core returns ``|C b|²``, the null chi-square of a complete frame.
+    tests : FrameTests, optional
+        The pipeline's frame tests (:class:`magrs.solve.detect.FrameTests`): the
+        core then returns the null chi-square of a complete frame, and
+        :meth:`step` tracks a complete frame with the tests in one call.
 
     Attributes
     ----------
@@ -78,7 +80,7 @@ class SourceStep:
         fit_strength: bool,
         fit_background: bool,
         min_components: int,
-        null_map: Optional[np.ndarray] = None,
+        tests: Optional[FrameTests] = None,
     ) -> None:
         n = rig.n_sensors
         self.n_sensors = n
@@ -105,7 +107,12 @@ class SourceStep:
             "n_starts": 3,
             "max_iterations": 100,
         }
-        self.solver = _core.FrameSolver(self.positions, **self.kwargs, null_map=null_map)
+        null: dict[str, Any] = {}
+        if tests is not None:
+            null = {"null_basis": tests.null.basis, "null_inv_sigma": tests.null.inv_sigma}
+            if self.whole_is_enough:  # a frame the core takes whole is then tracked in one call
+                null["tests"] = tests.whole_frame_args()
+        self.solver = _core.FrameSolver(self.positions, **self.kwargs, **null)
         self._abs = np.empty((n, 3))
 
     def check(self, b: np.ndarray) -> tuple[bool, Optional[np.ndarray]]:

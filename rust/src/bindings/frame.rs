@@ -38,6 +38,84 @@ type FrameAnswer<'py> = (
     f64,
 );
 
+/// One tracked frame's answer: pose (6,) as solved, RMS residual (uT),
+/// covariance (6, 6), converged, fit_ok, present, outside.
+type StepAnswer<'py> = (
+    Bound<'py, PyArray1<f64>>,
+    f64,
+    Bound<'py, PyArray2<f64>>,
+    bool,
+    bool,
+    bool,
+    bool,
+);
+
+/// The per-frame tests of `magrs.solve.detect.FrameTests` for a frame whose
+/// every component is used (thresholds fixed once, as `assess_one` does).
+#[derive(Debug, Clone, Copy)]
+struct WholeFrameTests {
+    /// Unknowns of the magnet model (5 + strength + 3 background).
+    n_unknowns: usize,
+    /// Chi-square above which the fit fails.
+    fit: f64,
+    /// Null chi-square up to which the background alone explains the frame.
+    reject: f64,
+    /// Chi-square improvement a magnet must bring over the null.
+    ratio: f64,
+    /// The largest null chi-square a magnet out of range can cause.
+    far_ceiling: f64,
+    /// The workspace box `[lo, hi]` (mm).
+    workspace: [[f64; 3]; 2],
+    /// Centre (mm) and squared radius (mm²) of the detection range.
+    centre: Vector3<f64>,
+    radius2: f64,
+}
+
+impl WholeFrameTests {
+    /// `(fit_ok, present, outside)` of a solved frame.
+    fn assess(&self, chi2: f64, n_used: usize, chi2_null: f64, c: &Vector3<f64>) -> (bool, bool, bool) {
+        let fit_ok = n_used <= self.n_unknowns || chi2 <= self.fit;
+        if chi2_null <= self.reject || (chi2_null - chi2 <= self.ratio && (fit_ok || chi2_null <= self.far_ceiling)) {
+            return (fit_ok, false, false);
+        }
+        let [lo, hi] = self.workspace;
+        let inside = (0..3).all(|k| lo[k] <= c[k] && c[k] <= hi[k]);
+        if !inside && (c - self.centre).norm_squared() > self.radius2 {
+            return (fit_ok, false, false);
+        }
+        (fit_ok, true, !inside)
+    }
+}
+
+/// `tests=` of `FrameSolver`: n_unknowns, fit, reject, ratio and far-ceiling
+/// thresholds, workspace (lo, hi), range centre, range radius² (mm²).
+type TestsArg = (usize, f64, f64, f64, f64, [f64; 6], [f64; 3], f64);
+
+fn whole_frame_tests(t: TestsArg) -> Result<WholeFrameTests, Error> {
+    let (n_unknowns, fit, reject, ratio, far_ceiling, w, c, radius2) = t;
+    let finite = [reject, ratio, far_ceiling, radius2]
+        .iter()
+        .chain(&w)
+        .chain(&c)
+        .all(|v| v.is_finite());
+    if !finite || fit.is_nan() {
+        return Err(Error::Invalid {
+            arg: "tests",
+            message: "thresholds, box and range must be finite (the fit threshold may be +inf)".into(),
+        });
+    }
+    Ok(WholeFrameTests {
+        n_unknowns,
+        fit,
+        reject,
+        ratio,
+        far_ceiling,
+        workspace: [[w[0], w[1], w[2]], [w[3], w[4], w[5]]],
+        centre: Vector3::new(c[0], c[1], c[2]),
+        radius2,
+    })
+}
+
 /// A source-model localiser for one frame per call (see `magrs._core.localize`
 /// for the arguments; they are fixed when it is built).
 #[pyclass(name = "FrameSolver", module = "magrs._core", frozen)]
@@ -50,8 +128,13 @@ pub(super) struct FrameSolver {
     opts: LocalizeOptions,
     /// `sigma_ref²`: the chi-square is `cost / sigma_ref²`.
     sigma_ref2: f64,
-    /// `C` (K, 3N) row-major, or empty: the answer's `|C b|²` (b the frame, sensor-major).
-    null_map: Vec<f64>,
+    /// The null model's orthonormal basis `U` (3N, r) row-major (weighted
+    /// readings), or empty: the answer's `|w|² − |Uᵀw|²`, `w = b / σ`.
+    null_basis: Vec<f64>,
+    /// `1 / σ` per component (3N,), sensor-major.
+    null_inv_sigma: Vec<f64>,
+    /// The tests of `step` (None: `step` declines every frame).
+    tests: Option<WholeFrameTests>,
 }
 
 #[pymethods]
@@ -62,7 +145,8 @@ impl FrameSolver {
         inner_radius_mm = 0.0, outer_radius_mm = 0.0, length_mm = 0.0,
         fit_strength = false, fit_background = false, sigma_uT = ScalarOrAxes::Scalar(0.3),
         range_uT = ScalarOrAxes::Scalar(f64::INFINITY), rotations = None,
-        workspace = None, grid = (5, 5, 3), n_starts = 3, max_iterations = 100, null_map = None
+        workspace = None, grid = (5, 5, 3), n_starts = 3, max_iterations = 100, null_basis = None,
+        null_inv_sigma = None, tests = None
     ))]
     fn new(
         sensor_positions: PyReadonlyArray2<'_, f64>,
@@ -81,7 +165,9 @@ impl FrameSolver {
         grid: (usize, usize, usize),
         n_starts: usize,
         max_iterations: usize,
-        null_map: Option<PyReadonlyArray2<'_, f64>>,
+        null_basis: Option<PyReadonlyArray2<'_, f64>>,
+        null_inv_sigma: Option<PyReadonlyArray1<'_, f64>>,
+        tests: Option<TestsArg>,
     ) -> PyResult<Self> {
         let source = AnySource::from_name(model, shape, inner_radius_mm, outer_radius_mm, length_mm)?;
         let sensors = vectors2("sensor_positions", &sensor_positions.as_array())?;
@@ -113,7 +199,7 @@ impl FrameSolver {
             ..SensorAxes::default()
         }
         .sigma_ref(sigma);
-        let solver = FrameSolver {
+        let mut solver = FrameSolver {
             source,
             sensors,
             rotations,
@@ -121,22 +207,33 @@ impl FrameSolver {
             range_axes,
             opts,
             sigma_ref2: sigma_ref * sigma_ref,
-            null_map: match null_map {
-                None => Vec::new(),
-                Some(c) => {
-                    let c = c.as_array();
-                    if c.ncols() != 3 * n {
-                        return Err(Error::Shape {
-                            arg: "null_map",
-                            expected: format!("(K, {})", 3 * n),
-                            got: format!("{:?}", c.shape()),
-                        }
-                        .into());
-                    }
-                    c.iter().copied().collect()
-                }
-            },
+            null_basis: Vec::new(),
+            null_inv_sigma: Vec::new(),
+            tests: tests.map(whole_frame_tests).transpose()?,
         };
+        match (null_basis, null_inv_sigma) {
+            (None, None) => {}
+            (Some(u), Some(inv)) => {
+                let (u, inv) = (u.as_array(), inv.as_array());
+                if u.nrows() != 3 * n || inv.len() != 3 * n {
+                    return Err(Error::Shape {
+                        arg: "null_basis",
+                        expected: format!("({}, r) and null_inv_sigma ({},)", 3 * n, 3 * n),
+                        got: format!("{:?} and {:?}", u.shape(), inv.shape()),
+                    }
+                    .into());
+                }
+                solver.null_basis = u.iter().copied().collect();
+                solver.null_inv_sigma = inv.iter().copied().collect();
+            }
+            _ => {
+                return Err(Error::Invalid {
+                    arg: "null_basis",
+                    message: "null_basis and null_inv_sigma go together".into(),
+                }
+                .into())
+            }
+        }
         // everything but the frame checked now (a frame of zeros: enough readings)
         let zeros = vec![Vector3::zeros(); n];
         crate::solve::localize::validate(&solver.batch(&zeros), &solver.opts)?;
@@ -147,7 +244,7 @@ impl FrameSolver {
     /// (1, 6) (else multi-start); a warm solve whose RMS exceeds
     /// `restart_rms_uT` (or that fails) is retried by multi-start. Returns
     /// `(pose (6,), residual_uT, covariance (6, 6), converged, chi2, n_used,
-    /// null_chi2)` with `null_chi2 = |C b|²` of the frame (`null_map` C, the
+    /// null_chi2)` with `null_chi2 = |w|² − |Uᵀw|²` of the frame (`null_basis` U, the
     /// background-only chi-square of `magrs.solve.detect`; NaN without a map,
     /// not finite when a component is not).
     #[pyo3(signature = (frame, init, restart_rms_uT))]
@@ -158,67 +255,153 @@ impl FrameSolver {
         init: Option<PyReadonlyArray2<'py, f64>>,
         restart_rms_uT: f64,
     ) -> PyResult<FrameAnswer<'py>> {
-        let readings = vectors2("frame", &frame.as_array())?;
-        if readings.len() != self.sensors.len() {
-            return Err(Error::Shape {
-                arg: "frame",
-                expected: format!("({}, 3)", self.sensors.len()),
-                got: format!("{:?}", frame.as_array().shape()),
-            }
-            .into());
-        }
+        let readings = self.readings(&frame)?;
         let init = init
             .map(|a| poses("init", &a.as_array(), self.opts.strength))
             .transpose()?;
-        let mut opts = self.opts;
-        opts.restart_rms = restart_rms_uT;
-        let res = py.allow_threads(|| {
-            guarded("FrameSolver.solve", || {
-                let batch = self.batch(&readings);
-                let run = |s: &AnySource| match s {
-                    AnySource::Dipole(d) => localize_batch(d, &batch, init.as_deref(), false, false, &opts),
-                    AnySource::Body(b) => localize_batch(b, &batch, init.as_deref(), false, false, &opts),
-                };
-                run(&self.source)
-            })
-        })?;
-        let fr = &res[0];
-        let pose = Array1::from_iter((0..6).map(|k| {
-            if k < 3 {
-                fr.state.position[k]
-            } else {
-                fr.state.axis[k - 3]
-            }
-        }));
-        let c6 = fr.covariance6();
-        let cov = Array2::from_shape_fn((6, 6), |(i, j)| c6[(i, j)]);
+        let fr = self.solve_one(py, &readings, init.as_deref(), restart_rms_uT)?;
+        let (pose, cov) = pose_and_covariance(py, &fr);
         Ok((
-            pose.into_pyarray(py),
+            pose,
             fr.rms,
-            cov.into_pyarray(py),
+            cov,
             fr.converged(),
             fr.cost / self.sigma_ref2,
             fr.n_used,
             self.quadratic(&readings),
         ))
     }
+
+    /// Track one frame (N, 3) uT (sensor axes) whose every component is
+    /// finite and in range, from `prev` (6,) (else multi-start), with the
+    /// frame tests of `tests=` (see `solve` for `restart_rms_uT`). Returns
+    /// `(pose (6,) as solved, residual_uT, covariance (6, 6), converged,
+    /// fit_ok, present, outside)`, or None, when the frame has a missing or
+    /// saturated component or the solver was built without `tests`: the
+    /// caller then takes the general path.
+    #[pyo3(signature = (frame, prev, restart_rms_uT))]
+    fn step<'py>(
+        &self,
+        py: Python<'py>,
+        frame: PyReadonlyArray2<'py, f64>,
+        prev: Option<PyReadonlyArray1<'py, f64>>,
+        restart_rms_uT: f64,
+    ) -> PyResult<Option<StepAnswer<'py>>> {
+        let Some(tests) = self.tests else {
+            return Ok(None);
+        };
+        let readings = self.readings(&frame)?;
+        let axes = self.batch(&readings).axes;
+        let whole = readings
+            .iter()
+            .enumerate()
+            .all(|(i, b)| (0..3).all(|a| axes.usable(self.opts.range, i, a, b[a])));
+        if !whole {
+            return Ok(None);
+        }
+        let init = match prev {
+            None => None,
+            Some(p) => {
+                let p = p.as_array();
+                let row = p.view().into_shape_with_order((1, p.len())).map_err(|_| Error::Shape {
+                    arg: "prev",
+                    expected: "(6,)".into(),
+                    got: format!("{:?}", p.shape()),
+                })?;
+                Some(poses("prev", &row, self.opts.strength)?)
+            }
+        };
+        let fr = self.solve_one(py, &readings, init.as_deref(), restart_rms_uT)?;
+        let (pose, cov) = pose_and_covariance(py, &fr);
+        let c = fr.state.position;
+        if !(c.iter().chain(fr.state.axis.iter()).all(|v| v.is_finite())) {
+            return Ok(Some((pose, fr.rms, cov, fr.converged(), false, false, false)));
+        }
+        let (fit_ok, present, outside) =
+            tests.assess(fr.cost / self.sigma_ref2, fr.n_used, self.quadratic(&readings), &c);
+        Ok(Some((pose, fr.rms, cov, fr.converged(), fit_ok, present, outside)))
+    }
+}
+
+/// The pose (6,) and covariance (6, 6) of a solved frame as numpy arrays.
+fn pose_and_covariance<'py>(
+    py: Python<'py>,
+    fr: &FrameResult,
+) -> (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray2<f64>>) {
+    let s = &fr.state;
+    let pose = Array1::from_iter(s.position.iter().chain(s.axis.iter()).copied());
+    let c6 = fr.covariance6();
+    let cov = Array2::from_shape_fn((6, 6), |(i, j)| c6[(i, j)]);
+    (pose.into_pyarray(py), cov.into_pyarray(py))
 }
 
 impl FrameSolver {
-    /// `|C b|²` of a frame (NaN without a map or with a non-finite component).
+    /// The frame (N, 3) as vectors, its shape checked.
+    fn readings(&self, frame: &PyReadonlyArray2<'_, f64>) -> Result<Vec<Vector3<f64>>, Error> {
+        let readings = vectors2("frame", &frame.as_array())?;
+        if readings.len() != self.sensors.len() {
+            return Err(Error::Shape {
+                arg: "frame",
+                expected: format!("({}, 3)", self.sensors.len()),
+                got: format!("{:?}", frame.as_array().shape()),
+            });
+        }
+        Ok(readings)
+    }
+
+    /// One frame solved from `init` (else multi-start), the GIL released.
+    fn solve_one(
+        &self,
+        py: Python<'_>,
+        readings: &[Vector3<f64>],
+        init: Option<&[PoseState]>,
+        restart_rms_uT: f64,
+    ) -> PyResult<FrameResult> {
+        let mut opts = self.opts;
+        opts.restart_rms = restart_rms_uT;
+        let mut res = py.allow_threads(|| {
+            guarded("FrameSolver.solve", || {
+                let batch = self.batch(readings);
+                match &self.source {
+                    AnySource::Dipole(d) => localize_batch(d, &batch, init, false, false, &opts),
+                    AnySource::Body(b) => localize_batch(b, &batch, init, false, false, &opts),
+                }
+            })
+        })?;
+        Ok(res.swap_remove(0))
+    }
+
+    /// The null chi-square `|w|² − |Uᵀw|²` of a frame (`w = b / σ`; NaN
+    /// without a basis or with a non-finite component).
     fn quadratic(&self, readings: &[Vector3<f64>]) -> f64 {
         let m = 3 * readings.len();
-        if self.null_map.is_empty() || m == 0 {
+        if self.null_basis.is_empty() || m == 0 {
             return f64::NAN;
         }
-        let b: Vec<f64> = readings.iter().flat_map(|v| v.iter().copied()).collect();
-        self.null_map
-            .chunks_exact(m)
-            .map(|row| {
-                let r: f64 = row.iter().zip(&b).map(|(c, x)| c * x).sum();
-                r * r
-            })
-            .sum()
+        let r = self.null_basis.len() / m;
+        let mut proj = [0.0f64; 16];
+        let mut proj_vec = Vec::new();
+        let proj: &mut [f64] = if r <= 16 {
+            &mut proj[..r]
+        } else {
+            proj_vec.resize(r, 0.0);
+            &mut proj_vec
+        };
+        let mut ww = 0.0;
+        let comps = readings.iter().flat_map(|v| v.iter().copied());
+        for ((b, inv), row) in comps.zip(&self.null_inv_sigma).zip(self.null_basis.chunks_exact(r)) {
+            let w = b * inv;
+            ww += w * w;
+            for (p, u) in proj.iter_mut().zip(row) {
+                *p += u * w;
+            }
+        }
+        let pp: f64 = proj.iter().map(|p| p * p).sum();
+        if ww.is_finite() {
+            (ww - pp).max(0.0)
+        } else {
+            f64::NAN
+        }
     }
 
     fn batch<'a>(&'a self, readings: &'a [Vector3<f64>]) -> Batch<'a> {

@@ -114,7 +114,7 @@ impl SensorAxes<'_> {
     /// Whether component `a` of reading `b` of sensor `i` is usable: finite
     /// and below its range.
     #[inline]
-    fn usable(&self, range: f64, i: usize, a: usize, b: f64) -> bool {
+    pub fn usable(&self, range: f64, i: usize, a: usize, b: f64) -> bool {
         let r = match self.range_uT {
             None => range,
             Some(rr) => rr[i][a],

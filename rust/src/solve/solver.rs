@@ -53,7 +53,8 @@ where
 /// Why the solver stopped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Termination {
-    /// Relative cost reduction of an accepted step below `ftol`.
+    /// Relative cost reduction of an accepted step below `ftol`, or the
+    /// predicted reduction of a nearly undamped step below it.
     CostTolerance,
     /// Relative step length below `xtol`.
     StepTolerance,
@@ -222,7 +223,14 @@ where
             scaled += scale[j] * delta[j] * delta[j];
         }
         // L(0) − L(δ) = δᵀ JᵀJ δ + 2 μ δᵀ D δ  (> 0 for a non-zero step)
-        let predicted = (&jtj * &delta).dot(&delta) + 2.0 * mu * scaled;
+        let gauss_newton = (&jtj * &delta).dot(&delta);
+        let predicted = gauss_newton + 2.0 * mu * scaled;
+        // A nearly undamped step that the linear model says cannot lower the cost by
+        // more than `ftol` of it: the minimum is reached, and evaluating the step
+        // (one more linearisation) would only confirm it.
+        if predicted <= opts.ftol * cost && 2.0 * mu * scaled <= gauss_newton {
+            return report(x, cost, iterations, evaluations, Termination::CostTolerance, jtj);
+        }
         let mut jtj_n = OMatrix::<f64, D, D>::zeros_generic(d, d);
         let mut jtr_n = OVector::<f64, D>::zeros_generic(d, Const::<1>);
         let cost_n = problem.linearize(&xn, &mut jtj_n, &mut jtr_n);
