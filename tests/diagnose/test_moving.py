@@ -130,3 +130,26 @@ def test_a_turned_sensor_is_not_dropped_for_a_misalignment_turned_as_far():
     assert "sensor_orientation" in names
     for t in st.accepted:
         assert not t.effect.implausible(t.params), t.name
+
+
+def test_heldout_localisation_with_a_time_skew_moves_each_sensor_to_one_instant():
+    """With a sequentially read bus each sensor saw the moving magnet at its own instant: a single
+    frame's localisation sees a smeared magnet; the readings moved to one instant by the velocity of
+    the neighbouring frames localise it within the bound."""
+    rig = magrs.Rig.default()
+    n, lag_s = rig.n_sensors, 0.004
+    skew = np.arange(n) * 0.03 / n
+    t = np.arange(1500) / RATE_HZ
+    b = np.empty((len(t), n, 3))
+    for i in range(n):  # sensor i sees the magnet at t - lag + skew_i (exact, not interpolated)
+        b[:, i] = magrs.simulate(rig, smooth_path(rig, t - lag_s + skew[i]))[:, i]
+    b += np.random.default_rng(5).normal(size=b.shape) * rig.noise_uT_axes
+    rec = magrs.Recording(rig=rig, t=t, B=b, pose=smooth_path(rig, t), source="simulated")
+    data = prepare(rec, rig, max_groups=600)
+    lag, sk = new_term(fx.TimeLag, rig, "dipole"), new_term(fx.SensorTimeSkew, rig, "dipole")
+    lag.params["lag_s"], sk.params["skew_s"] = lag_s, skew.tolist()
+    doc = calibrated_model(Model(rig, "dipole", data), [lag, sk])
+    loc = heldout_localization(rec, rig, "dipole", data, np.arange(0, 600, 5), doc)
+    assert abs(loc["compared_at_s"] - (skew.mean() - lag_s)) < 1e-12
+    assert loc["after_single_frame"]["pos_mm"] > 3.0 * loc["crb_pos_mm"]
+    assert loc["after"]["pos_mm"] < 1.6 * loc["crb_pos_mm"]

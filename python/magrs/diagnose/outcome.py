@@ -15,10 +15,12 @@
 
 from __future__ import annotations
 
-from typing import Any
+import json
+from typing import Any, Optional
 
 import numpy as np
 
+from .. import _core
 from ..errors import MagrsError
 from ..io import Recording
 from ..physics.effects import CATALOGUE
@@ -151,6 +153,51 @@ def pose_at_times(rec: Recording, frames: np.ndarray, dt_s: float) -> np.ndarray
     return out
 
 
+#: The time terms of a calibrated model (a single frame sees its own pose: they act along frames).
+TIME_TERMS = ("time_lag", "sensor_time_skew")
+
+
+def _sensor_dt_s(model_doc: CalibratedModel) -> Optional[np.ndarray]:
+    """(N,) when each sensor saw the magnet relative to the frame, s (``−lag + skew_i``), or None
+    without a ``sensor_time_skew`` (all sensors at one instant: nothing to move)."""
+    effects = {e["name"]: e["params"] for e in model_doc.spec.get("effects", [])}
+    if "sensor_time_skew" not in effects:
+        return None
+    lag = float(effects.get("time_lag", {}).get("lag_s", 0.0))
+    return np.asarray(effects["sensor_time_skew"]["skew_s"], dtype=float) - lag
+
+
+def _to_common_instant(
+    model_doc: CalibratedModel, rec: Recording, pick: np.ndarray, first: Any, dt_s: np.ndarray
+) -> np.ndarray:
+    """Readings (F, N, 3) of the frames ``pick`` moved to the common instant ``t + mean(dt_s)``: sensor
+    ``i`` saw the magnet at ``t + dt_s[i]``; the pose velocity from the calibrated localisation of the
+    neighbouring frames, and the change of the model's field along it (central differences of the
+    calibrated model without its time terms) times ``dt_s[i] − mean(dt_s)``, taken off."""
+    ref = bool(model_doc.reference_frame)
+    lo, hi = np.maximum(pick - 1, 0), np.minimum(pick + 1, len(rec.t) - 1)
+    init = first.pose
+    p_lo = localize_calibrated(model_doc, rec.B[lo], rec.t[lo], init=init, init_in_array_frame=not ref).pose
+    p_hi = localize_calibrated(model_doc, rec.B[hi], rec.t[hi], init=init, init_in_array_frame=not ref).pose
+    span = np.maximum(rec.t[hi] - rec.t[lo], 1e-12)[:, None]
+    v = (p_hi - p_lo) / span  # (F, 6) per second
+    spec = dict(model_doc.spec)
+    spec["effects"] = [e for e in spec.get("effects", []) if e["name"] not in TIME_TERMS]
+    h = 0.005  # s
+
+    def at(pose: np.ndarray) -> np.ndarray:
+        q = pose.copy()
+        q[:, 3:] /= np.linalg.norm(q[:, 3:], axis=1, keepdims=True)
+        return np.asarray(_core.simulate_model(json.dumps(spec), np.ascontiguousarray(q), rec.t[pick]))
+
+    ok = np.all(np.isfinite(init), axis=1) & np.all(np.isfinite(v), axis=1)
+    base = np.where(ok[:, None], init, 0.0) + np.where(ok[:, None], 0.0, np.r_[0.0, 0.0, 100.0, 0.0, 0.0, 1.0])
+    vv = np.where(ok[:, None], v, 0.0)
+    rate = (at(base + h * vv) - at(base - h * vv)) / (2 * h)  # (F, N, 3) per second
+    moved = rec.B[pick] - rate * (dt_s - dt_s.mean())[None, :, None]
+    return np.where(ok[:, None, None], moved, rec.B[pick])
+
+
 def heldout_localization(
     rec: Recording,
     rig: Rig,
@@ -168,8 +215,12 @@ def heldout_localization(
     a fitted lag or time skew that is the reference pose at ``t`` plus
     :func:`time_shift_s` (``compared_at_s``), interpolated along the frames,
     against which the calibrated localisation is compared (the nominal one
-    at ``t``, as it assumes). Frames without a finite error or bound are left
-    out of the means (``n_frames`` counts those in them)."""
+    at ``t``, as it assumes). With a ``sensor_time_skew`` each sensor saw the
+    moving magnet at its own instant, which one frame's pose cannot explain:
+    the readings are first moved to one instant (:func:`_to_common_instant`,
+    the velocity from the neighbouring frames), and the single-frame error
+    is kept as ``after_single_frame``. Frames without a finite error or bound
+    are left out of the means (``n_frames`` counts those in them)."""
     ids = data.ids()[hold]
     frames = np.flatnonzero(np.isin(data.group_of_frame, ids))
     _, first = np.unique(data.group_of_frame[frames], return_index=True)
@@ -181,7 +232,16 @@ def heldout_localization(
     pe0, oe0 = pose_errors(res_b.pose, truth)
     res_a = localize_calibrated(model_doc, b, rec.t[pick], init=res_b.pose)
     shift = time_shift_s(model_doc)
-    pe1, oe1 = pose_errors(res_a.pose, pose_at_times(rec, pick, shift))
+    truth_a = pose_at_times(rec, pick, shift)
+    single = None
+    dt_s = _sensor_dt_s(model_doc) if rec.config is None else None
+    if dt_s is not None and len(pick):
+        # each sensor saw the moving magnet at its own instant: a single frame's readings, moved to one instant
+        single = pose_errors(res_a.pose, truth_a)
+        moved = _to_common_instant(model_doc, rec, pick, res_a, dt_s)
+        ref = not bool(model_doc.reference_frame)
+        res_a = localize_calibrated(model_doc, moved, rec.t[pick], init=res_a.pose, init_in_array_frame=ref)
+    pe1, oe1 = pose_errors(res_a.pose, truth_a)
     crb = res_a.position_std_mm
     ok = np.isfinite(pe0) & np.isfinite(pe1) & np.isfinite(crb)
     if not ok.any():
@@ -201,4 +261,5 @@ def heldout_localization(
         "n_frames": int(ok.sum()),
         "n_configs": len(hold),
         "compared_at_s": shift,
+        **({} if single is None else {"after_single_frame": {"pos_mm": float(np.mean(single[0][ok]))}}),
     }
