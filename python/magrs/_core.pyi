@@ -14,6 +14,9 @@ __all__ = [
     "__version__",
     "calibrate",
     "check_model",
+    "cobs_decode",
+    "counts_to_uT",
+    "decode_packet",
     "field_batch",
     "localize",
     "localize_model",
@@ -164,6 +167,30 @@ def check_model(model_json: str) -> int:
 
 def termination_names() -> list[str]: ...
 def num_threads() -> int: ...
+
+# ---- the binary serial protocol (rust/src/bindings/wire.rs) ----
+def decode_packet(
+    segment: bytes,
+) -> Union[
+    tuple[int, int, float, npt.NDArray[np.int16], npt.NDArray[np.uint8]],
+    tuple[str, str],
+]:
+    """One COBS segment (without its ``0x00``): ``(seq, t_us, lsb_uT, counts (n, 3),
+    status (n,))``, or ``(kind, message)`` with kind ``"framing"`` or ``"crc"``."""
+
+def cobs_decode(segment: bytes) -> tuple[Optional[bytes], Optional[str]]:
+    """``(decoded, None)`` or ``(None, why)``."""
+
+def counts_to_uT(
+    counts: Union[npt.NDArray[np.int16], npt.NDArray[np.float64]],
+    status: npt.NDArray[np.uint8],
+    lsb_uT: float,
+    range_uT: Union[float, npt.NDArray[np.float64]],
+    *,
+    integer: bool,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_], int, int, int]:
+    """Counts (n, 3) to uT by the rules of ``magrs.hardware.protocol.counts_to_uT``:
+    ``(B (n, 3), saturated (n, 3), sensors skipped, not ready, saturated)``."""
 
 # ---- one live frame per call (rust/src/bindings/frame.rs) ----
 @final

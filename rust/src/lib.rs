@@ -13,7 +13,8 @@
 //! 3. [`physics`]: field kernels, the effects catalogue, the forward model;
 //! 4. [`solve`]: the generic LM, localisation, calibration;
 //! 5. [`lut`]: lookup-table compensation of pose estimates;
-//! 6. `bindings`: the Python module `magrs._core`, compiled only with the
+//! 6. [`wire`]: the binary serial protocol's packet decoding (COBS, CRC);
+//! 7. `bindings`: the Python module `magrs._core`, compiled only with the
 //!    `python` feature (the rest of the crate is Python-free).
 
 pub mod error;
@@ -21,6 +22,7 @@ pub mod geometry;
 pub mod lut;
 pub mod physics;
 pub mod solve;
+pub mod wire;
 
 pub use error::{Error, Result};
 

@@ -1,13 +1,13 @@
 //! The crate's layers, checked on the module sources: a module may use only
 //! the layers below its own (error < geometry < physics < solve < lut <
-//! bindings), the generic solver no module of the crate but the error type,
+//! wire < bindings), the generic solver no module of the crate but the error type,
 //! and only `bindings` may mention pyo3 or numpy.
 
 use std::fs;
 use std::path::Path;
 
 /// The layers, bottom first: a `crate::<name>` path names the layer.
-const LAYERS: [&str; 6] = ["error", "geometry", "physics", "solve", "lut", "bindings"];
+const LAYERS: [&str; 7] = ["error", "geometry", "physics", "solve", "lut", "wire", "bindings"];
 
 fn rank(module: &str) -> Option<usize> {
     LAYERS.iter().position(|l| *l == module)

@@ -221,3 +221,42 @@ def test_text_protocol_lines():
     assert p.lsb_uT == 1.0 and p.counts.tolist() == [[0.5, -1.25, 800.0]]
     d3 = TextDecoder(Counters())
     assert d3.feed(b"1,2,3,4,5,6,7,8\n")[0].counts.shape == (2, 3)
+
+
+def _reference_counts_to_uT(counts, status, lsb_uT, range_uT):
+    """The rules of docs/serial.md in plain numpy (the pre-core implementation), the oracle."""
+    b = counts.astype(np.float64) * lsb_uT
+    level = np.asarray(range_uT, dtype=np.float64) * (1.0 - 1e-6)
+    sat = np.abs(b) >= level
+    if counts.dtype.kind in "iu":
+        sat |= np.abs(counts.astype(np.int64)) >= 32767
+    flagged = (status & 0x02) != 0
+    sat[flagged & ~sat.any(axis=1)] = True
+    b = np.where(sat, np.where(b < 0, -np.asarray(range_uT), range_uT), b)
+    skipped = (status & 0x04) != 0
+    b[skipped] = np.nan
+    sat[skipped] = False
+    return b, sat
+
+
+@given(
+    st.integers(1, 30),
+    st.integers(0, 2**32 - 1),
+    st.sampled_from([1 / 30, 0.15, 1.5, 25.0]),
+    st.booleans(),
+)
+def test_counts_to_uT_follows_the_rules_on_random_packets(n, seed, lsb, per_axis):
+    from magrs.hardware.protocol import convert_counts
+
+    rng = np.random.default_rng(seed)
+    counts = rng.integers(-32768, 32768, size=(n, 3)).astype(np.int16)
+    counts[rng.random((n, 3)) < 0.2] = 32767  # clipped counts are common
+    status = rng.choice(np.array([0, 1, 2, 3, 4, 5, 7], dtype=np.uint8), size=n)
+    range_uT = rng.uniform(50.0, 5000.0, size=(n, 3)) if per_axis else 800.0
+    b, sat = counts_to_uT(counts, status, lsb, range_uT)
+    rb, rsat = _reference_counts_to_uT(counts, status, lsb, range_uT)
+    np.testing.assert_array_equal(sat, rsat)
+    np.testing.assert_array_equal(b, rb)  # NaN where skipped, on both sides
+    _b, _s, skipped, not_ready, saturated = convert_counts(counts, status, lsb, range_uT)
+    assert skipped == int(((status & 4) != 0).sum()) and not_ready == int(((status & 5) == 0).sum())
+    assert saturated == int(rsat.any(axis=1).sum())

@@ -82,7 +82,7 @@ class TrackedPose:
 def step_frame(tracker: Tracker, frame: Frame) -> TrackedPose:
     """Solve one :class:`Frame` with the pipeline (saturated components left
     out); the latency runs from the packet's arrival to the return."""
-    b = np.where(frame.saturated, np.nan, frame.B)
+    b = frame.B if frame.n_saturated == 0 else np.where(frame.saturated, np.nan, frame.B)
     r = tracker.step(b, frame.t)
     lat = (time.perf_counter() - frame.t_arrival) * 1e6
     return TrackedPose(seq=frame.seq, t=frame.t, pose=r.pose, residual_uT=r.residual_uT, converged=r.converged,

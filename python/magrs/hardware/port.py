@@ -30,13 +30,11 @@ from .protocol import (
     _HALF,
     _U32,
     PROTOCOLS,
-    STATUS_READY,
-    STATUS_SKIPPED,
     AutoDecoder,
     BinaryDecoder,
     Counters,
     Packet,
-    counts_to_uT,
+    convert_counts,
     make_decoder,
 )
 
@@ -134,6 +132,8 @@ class Frame:
         Estimated host wall-clock time of the sample (UNIX s, via :class:`ClockSync`).
     packet : Packet
         The raw packet.
+    n_saturated : int, optional
+        Sensors with a saturated component (None: not counted).
     """
 
     seq: int
@@ -143,6 +143,7 @@ class Frame:
     t_arrival: float
     t_host: float
     packet: Packet
+    n_saturated: Optional[int] = None
 
 
 class Acquisition:
@@ -242,15 +243,12 @@ class Acquisition:
         self._last_raw_t = p.t_us
         t = self._t_unwrapped * 1e-6
         self.clock.update(t, p.t_arrival + self._wall_minus_perf)
-        b, sat = counts_to_uT(p.counts, p.status, p.lsb_uT, self.range_uT)
-        if p.status.min() != STATUS_READY or p.status.max() != STATUS_READY:
-            c.skipped += int(((p.status & STATUS_SKIPPED) != 0).sum())
-            c.not_ready += int(((p.status & (STATUS_READY | STATUS_SKIPPED)) == 0).sum())
-        if sat.any():
-            c.saturated += int(sat.any(axis=1).sum())
-        return Frame(
-            seq=p.seq, t=t, B=b, saturated=sat, t_arrival=p.t_arrival, t_host=self.clock.host_time(t), packet=p
-        )
+        b, sat, skipped, not_ready, saturated = convert_counts(p.counts, p.status, p.lsb_uT, self.range_uT)
+        c.skipped += skipped
+        c.not_ready += not_ready
+        c.saturated += saturated
+        return Frame(seq=p.seq, t=t, B=b, saturated=sat, t_arrival=p.t_arrival, t_host=self.clock.host_time(t),
+                     packet=p, n_saturated=saturated)  # fmt: skip
 
 
 # --------------------------------------------------------------------- reader

@@ -29,6 +29,7 @@ from typing import Any, Callable, Optional, Union
 
 import numpy as np
 
+from .. import _core
 from ..errors import MagrsError
 
 # ------------------------------------------------------------------ constants
@@ -94,25 +95,11 @@ class CobsError(MagrsError):
 
 def cobs_decode(data: bytes) -> bytes:
     """Inverse of :func:`cobs_encode`; raises :class:`CobsError` on a ``0x00``
-    inside the data or a code byte pointing past the end."""
-    out = bytearray()
-    i = 0
-    n = len(data)
-    while i < n:
-        c = data[i]
-        if c == 0:
-            raise CobsError(f"COBS: zero code byte at offset {i}")
-        j = i + c
-        if j > n:
-            raise CobsError(f"COBS: code byte {c} at offset {i} points past the end ({n} bytes)")
-        block = data[i + 1 : j]
-        if 0 in block:
-            raise CobsError(f"COBS: zero byte inside the block at offset {i}")
-        out += block
-        i = j
-        if c < 0xFF and i < n:
-            out.append(0)
-    return bytes(out)
+    inside the data or a code byte pointing past the end (the core's decoder)."""
+    out, why = _core.cobs_decode(bytes(data))
+    if out is None:
+        raise CobsError(str(why))
+    return out
 
 
 # ------------------------------------------------------------------- packets
@@ -208,24 +195,10 @@ def decode_packet(segment: bytes, t_arrival: float = 0.0) -> Packet:
         ``n_sensors``, a bad magic or an unknown version; ``kind="crc"`` for a
         CRC mismatch. Checked in that order.
     """
-    try:
-        p = cobs_decode(segment)
-    except CobsError as e:
-        raise PacketError(str(e), "framing") from None
-    if len(p) < HEADER.size + 2:
-        raise PacketError(f"packet: {len(p)} bytes, shorter than the {HEADER.size + 2}-byte minimum", "framing")
-    magic, version, n, seq, t_us, lsb = HEADER.unpack_from(p)
-    if magic != MAGIC:
-        raise PacketError(f"packet: bad magic {magic!r} (expected {MAGIC!r})", "framing")
-    if version != VERSION:
-        raise PacketError(f"packet: unknown version {version} (this reader speaks {VERSION})", "framing")
-    if n == 0 or len(p) != packet_size(n):
-        raise PacketError(f"packet: {len(p)} bytes for n_sensors={n}, expected {packet_size(n)}", "framing")
-    (crc,) = struct.unpack_from("<H", p, len(p) - 2)
-    if crc16_ccitt_false(p[:-2]) != crc:
-        raise PacketError("packet: CRC mismatch", "crc")
-    counts = np.frombuffer(p, dtype="<i2", count=3 * n, offset=HEADER.size).reshape(n, 3).astype(np.int16)
-    status = np.frombuffer(p, dtype=np.uint8, count=n, offset=HEADER.size + 6 * n).copy()
+    r = _core.decode_packet(bytes(segment))
+    if len(r) == 2:
+        raise PacketError(r[1], r[0])
+    seq, t_us, lsb, counts, status = r
     return Packet(seq=seq, t_us=t_us, lsb_uT=float(lsb), counts=counts, status=status, t_arrival=t_arrival)
 
 
@@ -619,32 +592,27 @@ def counts_to_uT(
         Readings, uT (NaN where skipped).
     saturated : ndarray of bool, shape (N, 3)
     """
-    b = counts.astype(np.float64) * lsb_uT
-    if np.ndim(range_uT) == 0:
-        range_uT = float(range_uT)  # type: ignore[arg-type]
-    elif np.shape(range_uT) != b.shape:
-        range_uT = float("inf")
-    else:
-        range_uT = np.asarray(range_uT, dtype=np.float64)
-    level = range_uT * (1.0 - 1e-6)  # the f32 LSB may put a clipped count a hair under the range
-    flags = int(np.bitwise_or.reduce(status)) if status.size else 0
-    is_int = counts.dtype.kind in "iu"
-    if (
-        not flags & (STATUS_OVERFLOW | STATUS_SKIPPED)
-        and bool(np.all(np.abs(b) < level))
-        and not (is_int and (counts.min() <= -COUNT_LIMIT or counts.max() >= COUNT_LIMIT))
-    ):
-        return b, np.zeros(b.shape, dtype=bool)  # the common case: nothing to flag
-    sat = np.abs(b) >= level
-    if is_int:
-        sat |= np.abs(counts.astype(np.int64)) >= COUNT_LIMIT
-    flagged = (status & STATUS_OVERFLOW) != 0
-    sat[flagged & ~sat.any(axis=1)] = True
-    b = np.where(sat, np.where(b < 0, -range_uT, range_uT), b)
-    skipped = (status & STATUS_SKIPPED) != 0
-    b[skipped] = np.nan
-    sat[skipped] = False
+    b, sat, _skipped, _not_ready, _saturated = convert_counts(counts, status, lsb_uT, range_uT)
     return b, sat
+
+
+def convert_counts(
+    counts: np.ndarray, status: np.ndarray, lsb_uT: float, range_uT: Union[float, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, int, int, int]:
+    """:func:`counts_to_uT` (the core's kernel) with the per-sensor status summary:
+    ``(B, saturated, sensors skipped, sensors not ready, sensors saturated)``."""
+    c = np.asarray(counts)
+    integer = c.dtype.kind in "iub"
+    if c.dtype != np.int16:
+        c = np.asarray(c, dtype=np.float64)
+    if np.ndim(range_uT) == 0:
+        rng: Union[float, np.ndarray] = float(range_uT)  # type: ignore[arg-type]
+    elif np.shape(range_uT) != c.shape:
+        rng = math.inf
+    else:
+        rng = np.asarray(range_uT, dtype=np.float64)
+    st = np.asarray(status, dtype=np.uint8)
+    return _core.counts_to_uT(c, st, float(lsb_uT), rng, integer=integer)
 
 
 __all__ = [

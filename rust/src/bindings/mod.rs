@@ -6,8 +6,8 @@
 //! conversions and the thread pools; the functions live one file per domain:
 //! [`fields`] (`field_batch`, `simulate_model`), [`localize`] (`localize`,
 //! `termination_names`), [`frame`] (`FrameSolver`: one live frame per call; `ModelSolver`: a composed model kept parsed), [`calibrate`] (`calibrate`, `model_jacobian`,
-//! `localize_model`, `check_model`), [`multi`] (`localize_multi`) and [`lut`] (`LookupTable`,
-//! `lut_corrections`, `slerp`).
+//! `localize_model`, `check_model`), [`multi`] (`localize_multi`), [`lut`] (`LookupTable`,
+//! `lut_corrections`, `slerp`) and [`wire`] (`decode_packet`, `cobs_decode`, `counts_to_uT`).
 //!
 //! Thin wrappers: arrays in as `PyReadonlyArray` views (any strides), checked
 //! for shape, handed to the pure kernels with the GIL released, results back
@@ -33,6 +33,7 @@ mod frame;
 mod localize;
 mod lut;
 mod multi;
+mod wire;
 
 create_exception!(
     _core,
@@ -205,6 +206,9 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fields::field_batch, m)?)?;
     m.add_function(wrap_pyfunction!(localize::localize, m)?)?;
     m.add_function(wrap_pyfunction!(localize::termination_names, m)?)?;
+    m.add_function(wrap_pyfunction!(wire::decode_packet, m)?)?;
+    m.add_function(wrap_pyfunction!(wire::cobs_decode, m)?)?;
+    m.add_function(wrap_pyfunction!(wire::counts_to_uT, m)?)?;
     m.add_class::<frame::FrameSolver>()?;
     m.add_class::<frame::ModelSolver>()?;
     m.add_function(wrap_pyfunction!(multi::localize_multi, m)?)?;
