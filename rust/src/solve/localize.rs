@@ -181,7 +181,6 @@ impl<S: Source, const P: usize> Problem<Const<P>> for PoseProblem<'_, S> {
         jtj.fill(0.0);
         jtr.fill(0.0);
         let mut c = 0.0;
-        let mut jb = SMatrix::<f64, 3, P>::zeros();
         for i in 0..f.sensors.len() {
             let w = &f.weights[i];
             if w.iter().all(|&v| v == 0.0) {
@@ -204,32 +203,31 @@ impl<S: Source, const P: usize> Problem<Const<P>> for PoseProblem<'_, S> {
             c += r.norm_squared();
             for a in 0..3 {
                 let wa = w[a];
-                for j in 0..3 {
-                    jb[(a, j)] = -e.db_dr[(a, j)] * wa;
+                if wa == 0.0 {
+                    continue; // a row of zeros
                 }
-                jb[(a, 3)] = du1[a] * wa;
-                jb[(a, 4)] = du2[a] * wa;
+                // the weighted Jacobian row of component a
+                let mut row = SVector::<f64, P>::zeros();
+                for j in 0..3 {
+                    row[j] = -e.db_dr[(a, j)] * wa;
+                }
+                row[3] = du1[a] * wa;
+                row[4] = du2[a] * wa;
                 if self.unknowns.strength {
-                    jb[(a, ik)] = e.db_dk[a] * wa;
+                    row[ik] = e.db_dk[a] * wa;
                 }
                 if self.unknowns.background {
                     for j in 0..3 {
-                        jb[(a, ib + j)] = match rot {
-                            None => {
-                                if a == j {
-                                    wa
-                                } else {
-                                    0.0
-                                }
-                            }
+                        row[ib + j] = match rot {
+                            None => (a == j) as u8 as f64 * wa,
                             Some(rt) => rt[(a, j)] * wa,
                         };
                     }
                 }
+                add_row(jtj, jtr, &row, r[a]);
             }
-            *jtj += jb.transpose() * jb;
-            *jtr += jb.transpose() * r;
         }
+        mirror_upper(jtj);
         c
     }
 
@@ -387,6 +385,29 @@ fn plain_ss<S: Source>(source: &S, frame: &Frame, x: &PoseState) -> f64 {
         ss += weighted_residual(&b, &frame.readings[i], &w.map(|v| (v != 0.0) as u8 as f64)).norm_squared();
     }
     ss
+}
+
+/// `JᵀJ += row rowᵀ` (upper triangle only) and `Jᵀr += row r` for one
+/// weighted Jacobian row and its residual.
+#[inline]
+fn add_row<const P: usize>(jtj: &mut SMatrix<f64, P, P>, jtr: &mut SVector<f64, P>, row: &SVector<f64, P>, r: f64) {
+    for i in 0..P {
+        let ri = row[i];
+        for j in i..P {
+            jtj[(i, j)] += ri * row[j];
+        }
+        jtr[i] += ri * r;
+    }
+}
+
+/// Copy the upper triangle of a matrix accumulated by [`add_row`] onto its lower one.
+#[inline]
+fn mirror_upper<const P: usize>(jtj: &mut SMatrix<f64, P, P>) {
+    for i in 0..P {
+        for j in 0..i {
+            jtj[(i, j)] = jtj[(j, i)];
+        }
+    }
 }
 
 fn run_lm<S: Source>(
