@@ -153,3 +153,12 @@ def test_heldout_localisation_with_a_time_skew_moves_each_sensor_to_one_instant(
     assert abs(loc["compared_at_s"] - (skew.mean() - lag_s)) < 1e-12
     assert loc["after_single_frame"]["pos_mm"] > 3.0 * loc["crb_pos_mm"]
     assert loc["after"]["pos_mm"] < 1.6 * loc["crb_pos_mm"]
+
+
+def test_a_spent_time_budget_stops_search_and_simplification_and_still_reports():
+    rig = magrs.Rig.default()
+    rec = lagged_recording(rig, 400, 0.02, seed=6)
+    rep = diagnose(rec, time_budget_s=0.0, max_groups=300).to_json()
+    assert rep["search"]["stopped"].startswith("time budget")
+    assert rep["search"]["expansions"] == 0 and rep["search"]["fits"] == 0
+    assert rep["effects"] == [] and rep["unexplained"]["significant"]  # the lag is left unexplained, and said so

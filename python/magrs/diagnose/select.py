@@ -117,6 +117,10 @@ class Context:
             fold_ids=[np.sort(f) for f in folds],
         )
 
+    def elapsed(self) -> float:
+        """Seconds since the selection started."""
+        return time.perf_counter() - self.t0
+
     def over_budget(self) -> Optional[str]:
         """Why the search must stop now (:attr:`Settings.time_budget_s`,
         :attr:`Settings.max_fits`), or None while within its budget."""
@@ -773,6 +777,10 @@ def _fresh(ctx: Context, effect: type[Effect]) -> Term:
     return term
 
 
+#: Simplification tries no further swap once the diagnosis has run this many times its search budget.
+SIMPLIFY_CAP = 1.5
+
+
 def _best_alternative(
     ctx: Context, st: State, swaps: tuple[tuple[tuple[str, ...], str], ...]
 ) -> Optional[_Alternative]:
@@ -781,6 +789,9 @@ def _best_alternative(
     names_now = [e.name for e in st.accepted]
     for cheap, costly in swaps:
         if costly not in names_now or any(c in names_now for c in cheap):
+            continue
+        if ctx.elapsed() > SIMPLIFY_CAP * ctx.settings.time_budget_s:
+            ctx.say(f"  simplify: {costly} not tried, {ctx.elapsed():.0f} s spent")
             continue
         effects = [CATALOGUE[c] for c in cheap]
         if not all(_refittable(ctx, e) for e in effects):
@@ -859,6 +870,9 @@ def simplify(ctx: Context, st: State) -> None:
     # (sensor positions mimic part of the finite size, or a moment scale when the poses are free)
     drops = _promising_drops(ctx, st)
     for _pass in range(3):
+        if _pass and ctx.over_budget():
+            ctx.say("  simplify: one pass only (the search's budget is spent)")
+            break
         alt = _best_alternative(ctx, st, SIMPLER + drops)
         if alt is None:
             break
