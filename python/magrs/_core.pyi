@@ -201,7 +201,8 @@ class FrameSolver:
     chi-square ``|w|² - |Uᵀw|²`` (``w = b / sigma``) of the frame. ``tests``: the frame
     tests of ``FrameTests.whole_frame_args`` (n_unknowns, fit, reject and ratio
     thresholds, far ceiling, workspace lo+hi (6,), range centre (3,), range radius² mm²)
-    that ``step`` applies."""
+    that ``step`` applies; ``null_design`` (3N, p), the null model's weighted design, and
+    ``enough`` (min_components, range_uT) let it take frames with unused components too."""
 
     def __new__(
         cls,
@@ -225,6 +226,8 @@ class FrameSolver:
         null_basis: Optional[npt.NDArray[np.float64]] = None,
         null_inv_sigma: Optional[npt.NDArray[np.float64]] = None,
         tests: Optional[tuple[int, float, float, float, float, Sequence[float], Sequence[float], float]] = None,
+        null_design: Optional[npt.NDArray[np.float64]] = None,
+        enough: Optional[tuple[int, float]] = None,
     ) -> FrameSolver: ...
     def solve(
         self, frame: npt.NDArray[np.float64], init: Optional[npt.NDArray[np.float64]], restart_rms_uT: float
@@ -233,11 +236,19 @@ class FrameSolver:
         covariance (6, 6), converged, chi2, n_used, null chi-square (NaN without ``null_basis``)."""
     def step(
         self, frame: npt.NDArray[np.float64], prev: Optional[npt.NDArray[np.float64]], restart_rms_uT: float
-    ) -> Optional[tuple[npt.NDArray[np.float64], float, npt.NDArray[np.float64], bool, bool, bool, bool]]:
-        """Track a frame (N, 3) uT whose every component is finite and in range from ``prev``
-        (6,) or None (multi-start), with the ``tests``: pose (6,) as solved, residual_uT,
-        covariance (6, 6), converged, fit_ok, present, outside; None for any other frame,
-        or without ``tests``."""
+    ) -> Optional[
+        Union[
+            tuple[npt.NDArray[np.float64], float, npt.NDArray[np.float64], bool, bool, bool, bool],
+            tuple[npt.NDArray[np.float64], float, npt.NDArray[np.float64], bool, float, int, float, int],
+            tuple[()],
+        ]
+    ]:
+        """Track a frame (N, 3) uT from ``prev`` (6,) or None (multi-start) with the ``tests``.
+        Every component finite and in range: pose (6,) as solved, residual_uT, covariance
+        (6, 6), converged, fit_ok, present, outside. With ``null_design`` (3N, p) and
+        ``enough`` (min_components, range_uT), any other frame: ``()`` with too few usable
+        components, else pose, residual_uT, covariance, converged, chi2, n_used, null
+        chi-square and null rank (the caller's thresholds). None: take the general path."""
 
 @final
 class ModelSolver:

@@ -192,6 +192,7 @@ class Tracker:
         if source not in MODELS:
             raise MagrsError(f"source: unknown source model {source!r} (available: {', '.join(MODELS)})")
         self.rig = rig
+        self._n_sensors = rig.n_sensors
         self.source = source
         self.fit_background = _flag("fit_background", fit_background)
         self.fit_strength = _flag("fit_strength", fit_strength)
@@ -588,7 +589,7 @@ class Tracker:
         if self.model is not None and (self.fit_background or self.fit_strength) and not self._refitted:
             name = "fit_background" if self.fit_background else "fit_strength"
             raise MagrsError(f"{name}: with a calibrated model it is fitted on a batch; call Tracker.refit(B) first")
-        b = frame_array(frame_uT, self.rig.n_sensors)
+        b = frame_array(frame_uT, self._n_sensors)
         if self.n_magnets > 1:
             return self._multi_step(b)
         t = None if t_s is None else _step_time(t_s)
@@ -624,7 +625,12 @@ class Tracker:
         complete frame solved and tested in one core call, any other by the general path."""
         rms0 = self._prev_rms
         out = lean.solver.step(b, self._prev, lean.restart_uT(rms0))
-        if out is not None:
+        if out is not None and len(out) == 8:  # unused components: the tests here, at its degrees of freedom
+            pose, rms, cov, converged, chi2, n_used, chi2_null, k0 = out
+            tested = (False, False, False) if pose[0] != pose[0] else self._tests.assess_partial(
+                chi2, n_used, chi2_null, k0, pose)  # fmt: skip
+            out = (pose, rms, cov, converged, *tested)
+        if out is not None and len(out) == 7:
             pose, rms, cov, converged, fit_ok, present, outside = out
             if present and not (outside and self.bounded):
                 self._prev, self._prev_rms = pose.copy(), rms
@@ -635,6 +641,9 @@ class Tracker:
             if not present:
                 self._prev, self._prev_rms = pose, rms
                 return StepResult(np.full(6, np.nan), rms, np.full((6, 6), np.nan), converged, fit_ok, False, False)
+        elif out is not None:  # (): too few usable components
+            self._prev = None
+            return _no_step()
         prev = None if self._prev is None else self._prev[None]
         ans, used = lean.solve_checked(b, prev, rms0)
         if ans is None:  # too few usable components

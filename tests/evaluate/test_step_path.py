@@ -39,6 +39,9 @@ def test_step_equals_the_general_path_and_the_batch(name):
     general = magrs.Tracker(rig)
     general._lean = None  # the path every frame took before the lean one
     assert lean._lean is not None
+    core = lean._lean.solver
+    assert len(core.step(b[5], None, 3.0)) == 8  # missing sensors: solved in the core, tested here
+    assert core.step(b[9], None, 3.0) == ()  # nothing to solve
     pl, fl, rl = _answers([lean.step(f) for f in b])
     pg, fg, rg = _answers([general.step(f) for f in b])
     np.testing.assert_array_equal(fl, fg)
@@ -135,3 +138,27 @@ def test_one_core_call_per_frame_equals_the_general_path_for_absent_and_outside_
     assert present[:24].all() and not present[24:36].any() and present[36:].all()
     assert outside_flag[12:24].all() and not outside_flag[:12].any() and not outside_flag[24:].any()
     assert fit_ok.all() == ("fit_background" in options)  # the ambient field fails the fit unless fitted
+
+
+@pytest.mark.parametrize("name", ["paper-5x5", "patch-4x4-bent", "mlx-10"])
+def test_the_cores_null_fit_of_a_partial_frame_equals_the_detection_modules(name):
+    """The core's null chi-square and rank over the used components of a frame (normal equations)
+    equal magrs.solve.detect's (an SVD of the used rows), on frames with random components missing."""
+    rig = magrs.Rig.named(name)
+    rng = np.random.default_rng(5)
+    b = _frames(rig, 30, 7) + rng.normal(0.0, 30.0, 3)  # an ambient field the null model takes up
+    tr = magrs.Tracker(rig)
+    core, null = tr._lean.solver, tr._tests.null
+    checked = 0
+    for f in b:
+        f = f.copy()
+        f[rng.random(f.shape) < 0.15] = np.nan
+        out = core.step(f, None, 3.0)
+        if out is None or len(out) != 8:  # too few components left, or a rank the core cannot tell
+            continue
+        used = np.isfinite(f) & (np.abs(f) < np.asarray(rig.range_uT_axes))
+        chi2_null, k0 = null.chi2_one(f, used, False)
+        assert out[7] == k0 and out[5] == used.sum()
+        assert out[6] == pytest.approx(chi2_null, rel=1e-7, abs=1e-6)
+        checked += 1
+    assert checked >= 20

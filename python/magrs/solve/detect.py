@@ -419,6 +419,22 @@ class FrameTests:
             rej_thr = self.detect_threshold.one(int(used.sum()) - k0)
             lr_thr = self.detect_threshold.one(max(1, self.n_unknowns - k0))
         fit_ok = n_used <= self.n_unknowns or chi2 <= fit_thr
+        return self._decide(fit_ok, chi2, chi2_null, rej_thr, lr_thr, centre_mm)
+
+    def assess_partial(
+        self, chi2: float, n_used: int, chi2_null: float, k0: int, centre_mm: np.ndarray
+    ) -> tuple[bool, bool, bool]:
+        """:meth:`assess_one` of a frame with unused components whose null chi-square ``chi2_null``
+        and null rank ``k0`` over its ``n_used`` used components are known (the core's ``step``)."""
+        fit_ok = n_used <= self.n_unknowns or chi2 <= self.fit_threshold.one(n_used - self.n_unknowns)
+        rej_thr = self.detect_threshold.one(n_used - k0)
+        lr_thr = self.detect_threshold.one(max(1, self.n_unknowns - k0))
+        return self._decide(fit_ok, chi2, chi2_null, rej_thr, lr_thr, centre_mm)
+
+    def _decide(
+        self, fit_ok: bool, chi2: float, chi2_null: float, rej_thr: float, lr_thr: float, centre_mm: np.ndarray
+    ) -> tuple[bool, bool, bool]:
+        """fit_ok, present, outside from the chi-squares, their thresholds and the solved centre."""
         if chi2_null <= rej_thr:  # the background alone explains the readings
             return fit_ok, False, False
         if chi2_null - chi2 <= lr_thr and (fit_ok or chi2_null <= self.far_ceiling):

@@ -110,8 +110,10 @@ class SourceStep:
         null: dict[str, Any] = {}
         if tests is not None:
             null = {"null_basis": tests.null.basis, "null_inv_sigma": tests.null.inv_sigma}
-            if self.whole_is_enough:  # a frame the core takes whole is then tracked in one call
-                null["tests"] = tests.whole_frame_args()
+            # a frame is then tracked in one call (the thresholds of a partial frame's dof here)
+            null["tests"] = tests.whole_frame_args()
+            null["null_design"] = tests.null.design
+            null["enough"] = (self.min_components, self.range_uT)
         self.solver = _core.FrameSolver(self.positions, **self.kwargs, **null)
         self._abs = np.empty((n, 3))
 

@@ -8,7 +8,7 @@
 
 use std::sync::Mutex;
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use numpy::ndarray::{Array1, Array2};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::prelude::*;
@@ -49,6 +49,32 @@ type StepAnswer<'py> = (
     bool,
     bool,
 );
+
+/// A frame with missing or saturated components: pose (6,) as solved, RMS
+/// residual (uT), covariance (6, 6), converged, chi-square, components used,
+/// null chi-square of the used components and the null fit's rank (the
+/// thresholds for these degrees of freedom are the caller's).
+type PartialAnswer<'py> = (
+    Bound<'py, PyArray1<f64>>,
+    f64,
+    Bound<'py, PyArray2<f64>>,
+    bool,
+    f64,
+    usize,
+    f64,
+    usize,
+);
+
+/// What `FrameSolver.step` did with a frame.
+#[derive(IntoPyObject)]
+enum Stepped<'py> {
+    /// Solved and tested (a 7-tuple).
+    Decided(StepAnswer<'py>),
+    /// Solved, tests left to the caller (an 8-tuple).
+    Partial(PartialAnswer<'py>),
+    /// Too few usable components (an empty tuple).
+    NotEnough(()),
+}
 
 /// The per-frame tests of `magrs.solve.detect.FrameTests` for a frame whose
 /// every component is used (thresholds fixed once, as `assess_one` does).
@@ -135,6 +161,12 @@ pub(super) struct FrameSolver {
     null_inv_sigma: Vec<f64>,
     /// The tests of `step` (None: `step` declines every frame).
     tests: Option<WholeFrameTests>,
+    /// The null model's weighted design (3N, p) row-major, or empty: with it
+    /// `step` solves frames with unused components too.
+    null_design: Vec<f64>,
+    /// `(min_components, range_uT)`: a frame needs that many components
+    /// below that range (the sensor's) to be solved.
+    enough: Option<(usize, f64)>,
 }
 
 #[pymethods]
@@ -146,7 +178,7 @@ impl FrameSolver {
         fit_strength = false, fit_background = false, sigma_uT = ScalarOrAxes::Scalar(0.3),
         range_uT = ScalarOrAxes::Scalar(f64::INFINITY), rotations = None,
         workspace = None, grid = (5, 5, 3), n_starts = 3, max_iterations = 100, null_basis = None,
-        null_inv_sigma = None, tests = None
+        null_inv_sigma = None, tests = None, null_design = None, enough = None
     ))]
     fn new(
         sensor_positions: PyReadonlyArray2<'_, f64>,
@@ -168,6 +200,8 @@ impl FrameSolver {
         null_basis: Option<PyReadonlyArray2<'_, f64>>,
         null_inv_sigma: Option<PyReadonlyArray1<'_, f64>>,
         tests: Option<TestsArg>,
+        null_design: Option<PyReadonlyArray2<'_, f64>>,
+        enough: Option<(usize, f64)>,
     ) -> PyResult<Self> {
         let source = AnySource::from_name(model, shape, inner_radius_mm, outer_radius_mm, length_mm)?;
         let sensors = vectors2("sensor_positions", &sensor_positions.as_array())?;
@@ -210,7 +244,21 @@ impl FrameSolver {
             null_basis: Vec::new(),
             null_inv_sigma: Vec::new(),
             tests: tests.map(whole_frame_tests).transpose()?,
+            null_design: Vec::new(),
+            enough,
         };
+        if let Some(d) = null_design {
+            let d = d.as_array();
+            if d.nrows() != 3 * n || d.ncols() == 0 {
+                return Err(Error::Shape {
+                    arg: "null_design",
+                    expected: format!("({}, p)", 3 * n),
+                    got: format!("{:?}", d.shape()),
+                }
+                .into());
+            }
+            solver.null_design = d.iter().copied().collect();
+        }
         match (null_basis, null_inv_sigma) {
             (None, None) => {}
             (Some(u), Some(inv)) => {
@@ -272,13 +320,16 @@ impl FrameSolver {
         ))
     }
 
-    /// Track one frame (N, 3) uT (sensor axes) whose every component is
-    /// finite and in range, from `prev` (6,) (else multi-start), with the
-    /// frame tests of `tests=` (see `solve` for `restart_rms_uT`). Returns
-    /// `(pose (6,) as solved, residual_uT, covariance (6, 6), converged,
-    /// fit_ok, present, outside)`, or None, when the frame has a missing or
-    /// saturated component or the solver was built without `tests`: the
-    /// caller then takes the general path.
+    /// Track one frame (N, 3) uT (sensor axes) from `prev` (6,) (else
+    /// multi-start) with the frame tests of `tests=` (see `solve` for
+    /// `restart_rms_uT`). A frame whose every component is finite and in
+    /// range: `(pose (6,) as solved, residual_uT, covariance (6, 6),
+    /// converged, fit_ok, present, outside)`. With `null_design` and
+    /// `enough`, any other frame: `()` when it has too few usable components,
+    /// else `(pose, residual_uT, covariance, converged, chi2, n_used,
+    /// null_chi2, null_rank)` (the thresholds of these degrees of freedom
+    /// are the caller's). None: the caller takes the general path (no
+    /// `tests`, an infinite value, a rank-deficient null fit).
     #[pyo3(signature = (frame, prev, restart_rms_uT))]
     fn step<'py>(
         &self,
@@ -286,41 +337,67 @@ impl FrameSolver {
         frame: PyReadonlyArray2<'py, f64>,
         prev: Option<PyReadonlyArray1<'py, f64>>,
         restart_rms_uT: f64,
-    ) -> PyResult<Option<StepAnswer<'py>>> {
+    ) -> PyResult<Option<Stepped<'py>>> {
         let Some(tests) = self.tests else {
             return Ok(None);
         };
         let readings = self.readings(&frame)?;
         let axes = self.batch(&readings).axes;
-        let whole = readings
+        let usable: Vec<bool> = readings
             .iter()
             .enumerate()
-            .all(|(i, b)| (0..3).all(|a| axes.usable(self.opts.range, i, a, b[a])));
-        if !whole {
-            return Ok(None);
-        }
-        let init = match prev {
-            None => None,
-            Some(p) => {
-                let p = p.as_array();
-                let row = p.view().into_shape_with_order((1, p.len())).map_err(|_| Error::Shape {
-                    arg: "prev",
-                    expected: "(6,)".into(),
-                    got: format!("{:?}", p.shape()),
-                })?;
-                Some(poses("prev", &row, self.opts.strength)?)
+            .flat_map(|(i, b)| (0..3).map(move |a| (i, a, b[a])))
+            .map(|(i, a, v)| axes.usable(self.opts.range, i, a, v))
+            .collect();
+        let comps = || readings.iter().flat_map(|v| v.iter().copied());
+        if let Some((min_components, range)) = self.enough {
+            if comps().any(|v| v.is_infinite()) {
+                return Ok(None); // the general path says what is wrong
             }
-        };
+            if comps().filter(|v| v.abs() < range).count() < min_components {
+                return Ok(Some(Stepped::NotEnough(())));
+            }
+        }
+        let mut partial_null = None;
+        if !usable.iter().all(|&u| u) {
+            if self.enough.is_none() || self.null_design.is_empty() {
+                return Ok(None);
+            }
+            partial_null = match self.partial_null(&readings, &usable) {
+                None => return Ok(None),
+                some => some,
+            };
+        }
+        let init = prev.map(|p| prev_pose(&p, self.opts.strength)).transpose()?;
         let fr = self.solve_one(py, &readings, init.as_deref(), restart_rms_uT)?;
         let (pose, cov) = pose_and_covariance(py, &fr);
+        let chi2 = fr.cost / self.sigma_ref2;
+        let conv = fr.converged();
+        if let Some((null, rank)) = partial_null {
+            return Ok(Some(Stepped::Partial((
+                pose, fr.rms, cov, conv, chi2, fr.n_used, null, rank,
+            ))));
+        }
         let c = fr.state.position;
         if !(c.iter().chain(fr.state.axis.iter()).all(|v| v.is_finite())) {
-            return Ok(Some((pose, fr.rms, cov, fr.converged(), false, false, false)));
+            return Ok(Some(Stepped::Decided((pose, fr.rms, cov, conv, false, false, false))));
         }
-        let (fit_ok, present, outside) =
-            tests.assess(fr.cost / self.sigma_ref2, fr.n_used, self.quadratic(&readings), &c);
-        Ok(Some((pose, fr.rms, cov, fr.converged(), fit_ok, present, outside)))
+        let (fit_ok, present, outside) = tests.assess(chi2, fr.n_used, self.quadratic(&readings), &c);
+        Ok(Some(Stepped::Decided((
+            pose, fr.rms, cov, conv, fit_ok, present, outside,
+        ))))
     }
+}
+
+/// A start pose (6,) as the one-row pose list of the core.
+fn prev_pose(p: &PyReadonlyArray1<'_, f64>, strength: f64) -> Result<Vec<PoseState>, Error> {
+    let p = p.as_array();
+    let row = p.view().into_shape_with_order((1, p.len())).map_err(|_| Error::Shape {
+        arg: "prev",
+        expected: "(6,)".into(),
+        got: format!("{:?}", p.shape()),
+    })?;
+    poses("prev", &row, strength)
 }
 
 /// The pose (6,) and covariance (6, 6) of a solved frame as numpy arrays.
@@ -369,6 +446,60 @@ impl FrameSolver {
             })
         })?;
         Ok(res.swap_remove(0))
+    }
+
+    /// The null chi-square and rank of the least-squares null fit to the
+    /// used components (`usable`, 3N) of a frame: `|w|² − hᵀ G⁺ h` with
+    /// `G = AᵀA`, `h = Aᵀw` over the used rows of the weighted design `A`
+    /// and `w = b / σ`; the rank counts eigenvalues of `G` above `1e-20` of
+    /// the largest (singular values of `A` above `1e-10` of the largest, as
+    /// `magrs.solve.detect` does). None when an eigenvalue is too close to
+    /// that cut to tell (`G` loses half the digits of `A`).
+    fn partial_null(&self, readings: &[Vector3<f64>], usable: &[bool]) -> Option<(f64, usize)> {
+        let m = 3 * readings.len();
+        let p = self.null_design.len() / m;
+        let mut g = DMatrix::<f64>::zeros(p, p);
+        let mut h = DVector::<f64>::zeros(p);
+        let mut ww = 0.0;
+        let comps = readings.iter().flat_map(|v| v.iter().copied());
+        for (k, b) in comps.enumerate() {
+            if !usable[k] {
+                continue;
+            }
+            let w = b * self.null_inv_sigma[k];
+            ww += w * w;
+            let row = &self.null_design[k * p..(k + 1) * p];
+            for i in 0..p {
+                h[i] += row[i] * w;
+                for j in i..p {
+                    g[(i, j)] += row[i] * row[j];
+                }
+            }
+        }
+        for i in 0..p {
+            for j in 0..i {
+                g[(i, j)] = g[(j, i)];
+            }
+        }
+        let eig = g.symmetric_eigen();
+        let top = eig.eigenvalues.iter().fold(0.0f64, |a, &l| a.max(l));
+        if top <= 0.0 {
+            return Some((ww, 0));
+        }
+        let mut chi2 = ww;
+        let mut rank = 0;
+        for (i, &l) in eig.eigenvalues.iter().enumerate() {
+            let ratio = l / top;
+            if ratio > 1e-25 && ratio < 1e-13 {
+                return None;
+            }
+            if ratio > 1e-20 {
+                rank += 1;
+                let v = eig.eigenvectors.column(i).dot(&h);
+                chi2 -= v * v / l;
+            }
+        }
+        Some((chi2.max(0.0), rank))
     }
 
     /// The null chi-square `|w|² − |Uᵀw|²` of a frame (`w = b / σ`; NaN
