@@ -1150,15 +1150,18 @@ impl Problem<Const<5>> for ModelPoseProblem<'_> {
             }
             let r = weighted_residual(b, &self.readings[i], w);
             c += r.norm_squared();
-            // weighted rows: w_a · J[a, :] (0 where the weight is 0)
-            let mut jw = jac[i];
+            // weighted rows: w_a · J[a, :] (rows of weight 0 left out)
+            let j = &jac[i];
             for a in 0..3 {
                 let wa = w[a];
-                jw.row_mut(a).apply(|v| *v = if wa == 0.0 { 0.0 } else { *v * wa });
+                if wa == 0.0 {
+                    continue;
+                }
+                let row = SVector::<f64, 5>::from_fn(|k, _| j[(a, k)] * wa);
+                add_row(jtj, jtr, &row, r[a]);
             }
-            *jtj += jw.transpose() * jw;
-            *jtr += jw.transpose() * r;
         }
+        mirror_upper(jtj);
         c
     }
 
