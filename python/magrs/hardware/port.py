@@ -24,6 +24,7 @@ from typing import Any, Optional, Union
 
 import numpy as np
 
+from .. import _core
 from ..errors import MagrsError
 from ..rig import Rig
 from .protocol import (
@@ -36,6 +37,7 @@ from .protocol import (
     Packet,
     convert_counts,
     make_decoder,
+    range_for,
 )
 
 
@@ -186,6 +188,7 @@ class Acquisition:
         self.mismatch_n: Optional[int] = None
         """Sensor count of the last packet dropped for another sensor count."""
         self.clock = ClockSync()
+        self._ranges: dict[int, Union[float, np.ndarray]] = {}  # range_for(range_uT) per packet sensor count
         self._last_seq: Optional[int] = None
         self._last_raw_t: Optional[int] = None
         self._t_unwrapped = 0
@@ -243,7 +246,14 @@ class Acquisition:
         self._last_raw_t = p.t_us
         t = self._t_unwrapped * 1e-6
         self.clock.update(t, p.t_arrival + self._wall_minus_perf)
-        b, sat, skipped, not_ready, saturated = convert_counts(p.counts, p.status, p.lsb_uT, self.range_uT)
+        if p.counts.dtype == np.int16 and p.status.dtype == np.uint8:  # binary packets: straight to the core
+            rng = self._ranges.get(len(p.status))
+            if rng is None:
+                rng = self._ranges[len(p.status)] = range_for(self.range_uT, p.counts.shape)
+            conv = _core.counts_to_uT(p.counts, p.status, p.lsb_uT, rng, integer=True)
+        else:
+            conv = convert_counts(p.counts, p.status, p.lsb_uT, self.range_uT)
+        b, sat, skipped, not_ready, saturated = conv
         c.skipped += skipped
         c.not_ready += not_ready
         c.saturated += saturated

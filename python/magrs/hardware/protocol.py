@@ -605,14 +605,18 @@ def convert_counts(
     integer = c.dtype.kind in "iub"
     if c.dtype != np.int16:
         c = np.asarray(c, dtype=np.float64)
-    if np.ndim(range_uT) == 0:
-        rng: Union[float, np.ndarray] = float(range_uT)  # type: ignore[arg-type]
-    elif np.shape(range_uT) != c.shape:
-        rng = math.inf
-    else:
-        rng = np.asarray(range_uT, dtype=np.float64)
     st = np.asarray(status, dtype=np.uint8)
-    return _core.counts_to_uT(c, st, float(lsb_uT), rng, integer=integer)
+    return _core.counts_to_uT(c, st, float(lsb_uT), range_for(range_uT, c.shape), integer=integer)
+
+
+def range_for(range_uT: Union[float, np.ndarray], shape: tuple[int, ...]) -> Union[float, np.ndarray]:
+    """The full-scale range of :func:`counts_to_uT` for counts of ``shape``: a float, or the
+    per-component (N, 3) array when it has that shape (else +inf: saturated only at ±32767 counts)."""
+    if np.ndim(range_uT) == 0:
+        return float(range_uT)  # type: ignore[arg-type]
+    if np.shape(range_uT) != shape:
+        return math.inf
+    return np.asarray(range_uT, dtype=np.float64)
 
 
 __all__ = [
