@@ -175,16 +175,20 @@ class CalibratedModel:
         """Per-component LM weights ``1/sigma`` for ``readings`` (T, N, 3):
         zero where masked, clipped (at the model's ``clip_uT`` or at the rail of
         each sensor axis, ``rig.range_uT_axes``) or not finite."""
-        w = np.broadcast_to(1.0 / self.noise_uT, readings.shape).copy()
+        base, limit_uT = self._weight_parts(readings.shape[-2:])
+        # a component is used where |b| is below its limit: False for NaN and inf too
+        return np.where(np.abs(readings) < limit_uT, base, 0.0)
+
+    def _weight_parts(self, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """``1/sigma`` with the masked axes at 0, and the clipping limit (N, 3) of :meth:`weights`."""
+        base = np.broadcast_to(1.0 / np.asarray(self.noise_uT, dtype=np.float64), shape).copy()
         for i, a in self.masked_axes:
-            w[:, i, a] = 0.0
-        mag = np.abs(np.nan_to_num(readings))
-        lsb = self.rig.lsb_uT_axes
+            base[i, a] = 0.0
+        lsb = np.broadcast_to(np.asarray(self.rig.lsb_uT_axes, dtype=np.float64), shape)
+        limit = np.broadcast_to(np.asarray(self.rig.range_uT_axes, dtype=np.float64), shape) - lsb * 0.51
         if self.clip_uT:
-            w[mag >= self.clip_uT - lsb * 0.51] = 0.0
-        w[mag >= self.rig.range_uT_axes - lsb * 0.51] = 0.0
-        w[~np.isfinite(readings)] = 0.0
-        return w
+            limit = np.minimum(limit, self.clip_uT - lsb * 0.51)
+        return base, limit
 
     # ------------------------------------------------------------ files
     def to_dict(self) -> dict[str, Any]:
