@@ -126,7 +126,7 @@ def localize_calibrated(
     bad = ~np.all(np.isfinite(x0), axis=1)
     x0 = np.where(bad[:, None], np.array([0.0, 0.0, 100.0, 0.0, 0.0, 1.0]), x0)
     out = model_solver(model.spec_json, int(max_iterations)).localize(
-        np.nan_to_num(b),
+        _used_readings(b, w),
         w,
         np.ascontiguousarray(x0, dtype=np.float64),
         tt,
@@ -146,20 +146,25 @@ def _track(
     """Track with the model itself (``ModelSolver.track``): each frame from the previous
     frame's solution; the first frame (of each worker's chunk) and a frame whose warm
     solve fails start from the nominal localiser's cold solve of that frame."""
-    masked = np.where(w > 0, b, np.nan)
     rig, nominal = model.rig, model.nominal
 
     def fallback(k: int) -> Optional[np.ndarray]:
-        pose = localize_source(masked[k : k + 1], rig, model=nominal, fit_background=True, threads=1).pose[0]
+        masked = np.where(w[k : k + 1] > 0, b[k : k + 1], np.nan)
+        pose = localize_source(masked, rig, model=nominal, fit_background=True, threads=1).pose[0]
         return pose if np.all(np.isfinite(pose)) else None
 
     sigma = float(np.min(rig.noise_uT_axes))
     out = model_solver(model.spec_json, max_iterations).track(
-        np.nan_to_num(b), w, t, fallback, restart_rms_uT=10.0 * sigma, threads=threads
+        _used_readings(b, w), w, t, fallback, restart_rms_uT=10.0 * sigma, threads=threads
     )
     res = Localization.from_core(out)
     res.converged &= np.all(np.isfinite(res.pose), axis=1)
     return res
+
+
+def _used_readings(b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The readings for the core: 0 where the weight is 0 (those components never enter the cost)."""
+    return np.where(w > 0, b, 0.0)
 
 
 def _free_terms(model: CalibratedModel, background: bool, strength: bool) -> CalibratedModel:
