@@ -56,7 +56,7 @@ from .physics.sources import MODELS, source_kwargs
 from .rig import Rig
 from .solve.calibrated import localize_calibrated, refit_calibrated
 from .solve.detect import FrameTests, angles_axis, axis_angles, bounded_solve
-from .solve.frame import Answer, CalibratedStep, SourceStep, answer_of, frame_array
+from .solve.frame import Answer, CalibratedStep, SourceStep, frame_array
 from .solve.lut import LookupTable
 from .solve.result import TERMINATIONS, Localization
 from .solve.source import localize_source
@@ -477,7 +477,7 @@ class Tracker:
             unknowns = 5 + self.fit_strength + 3 * self.fit_background
         self._tests = FrameTests(self.rig, self._sigma, unknowns, weighted_cost=self.model is not None)
         self._range_uT = self.rig.range_uT_axes
-        self._model_bg: tuple[Optional[CalibratedModel], np.ndarray] = (None, np.zeros((n, 3)))
+        self._model_bg: tuple[Optional[CalibratedModel], bool, np.ndarray] = (None, False, np.zeros((n, 3)))
 
     def _used(self, b: np.ndarray) -> np.ndarray:
         """(T, N, 3) bool: the reading components the base physics uses."""
@@ -501,12 +501,14 @@ class Tracker:
             return arr
         if given is not None:
             raise MagrsError("null_background_uT: a calibrated model predicts its own background")
-        if t is not None and any(e in ("offset_drift", "time_lag") for e in self.model.effect_names):
+        if self._model_bg[0] is not self.model:  # cached per model (a re-fit makes a new one)
+            timed = any(e in ("offset_drift", "time_lag") for e in self.model.effect_names)
+            bg = _core.simulate_model(self.model.spec_json, _FAR_POSE, np.zeros(1))[0]
+            self._model_bg = (self.model, timed, bg)
+        if t is not None and self._model_bg[1]:  # the background changes with time
             far = np.repeat(_FAR_POSE, n_frames, axis=0)
             return _core.simulate_model(self.model.spec_json, far, np.ascontiguousarray(t, dtype=np.float64))
-        if self._model_bg[0] is not self.model:  # cached per model (a re-fit makes a new one)
-            self._model_bg = (self.model, _core.simulate_model(self.model.spec_json, _FAR_POSE, np.zeros(1))[0])
-        return self._model_bg[1]
+        return self._model_bg[2]
 
     def _attach(self, out: Localization, b: np.ndarray, t: Optional[np.ndarray], null_bg: Optional[Any]) -> None:
         """fit_ok, present, outside of a batch (in place); absent frames' poses NaN; bounded re-solves."""
@@ -658,10 +660,11 @@ class Tracker:
         if (cal.n_full if full else int(np.count_nonzero(w))) < self.min_components:
             self._prev = None
             return _no_step()
-        assert self._prev is not None
-        res = cal.solve(b, w, self._prev[None], t)
+        prev = self._prev
+        assert prev is not None
+        ans = cal.answer(b, w, prev, t)
         r0 = (b - self._known_background(t, 1, None)).reshape(b.shape)
-        return self._lean_result(answer_of(res), r0, None if full else w > 0, t, lambda: res, b)
+        return self._lean_result(ans, r0, None if full else w > 0, t, lambda: cal.solve(b, w, prev[None], t), b)
 
     def _lean_result(
         self,

@@ -232,6 +232,12 @@ class CalibratedStep:
             raise MagrsError("frame_uT: infinite values (use NaN for a missing reading)")
         return self.model.weights(b[None])[0]
 
+    def answer(self, b: np.ndarray, w: np.ndarray, prev: np.ndarray, t: Optional[np.ndarray]) -> Answer:
+        """:meth:`solve` as the :data:`Answer` tuple (``ModelSolver.solve``: no dict, no Localization);
+        ``prev`` (6,)."""
+        bb = b if w is self.weights_full else np.where(np.isnan(b), 0.0, b)
+        return self.solver.solve(bb, w, prev, 0.0 if t is None else float(t[0]))
+
     def solve(self, b: np.ndarray, w: np.ndarray, prev: np.ndarray, t: Optional[np.ndarray]) -> Localization:
         """One frame ``b`` (N, 3) with weights ``w``, warm-started from ``prev`` (1, 6) in the model's frame."""
         # with the full weights every component is finite (nothing to zero); else NaN -> 0 (weight 0)
@@ -245,18 +251,3 @@ class CalibratedStep:
             threads=1,
         )
         return Localization.from_core(d)
-
-
-def answer_of(res: Localization) -> Answer:
-    """The :data:`Answer` of the first frame of ``res``."""
-    chi2 = res.chi2 if res.chi2 is not None else res.cost
-    assert chi2 is not None
-    return (
-        res.pose[0],
-        float(res.residual_uT[0]),
-        res.covariance[0],
-        bool(res.converged[0]),
-        float(chi2[0]),
-        int(res.n_used[0]),
-        math.nan,
-    )
