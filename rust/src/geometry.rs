@@ -168,8 +168,16 @@ pub fn slerp(a: &Vector3<f64>, b: &Vector3<f64>, w: f64) -> Vector3<f64> {
 }
 
 /// Pose (centre, axis) at time `tq` along frames `poses` at increasing times
-/// `t` (same length, not empty): linear in position, slerp on the axis,
-/// clamped to the first and last frame outside `[t₀, t_last]`.
+/// `t` (same length, not empty), clamped to the first and last frame outside
+/// `[t₀, t_last]`. Between the bracketing frames `j−1, j` the pose is the
+/// cubic Lagrange interpolant of the four frames `j−2..=j+1` (position; the
+/// axis componentwise, renormalised), or the quadratic one of three where a
+/// neighbour is missing or further than twice the bracketing interval (a gap
+/// between blocks of frames); linear in position and slerp on the axis where
+/// neither neighbour is usable, or where the axes of the stencil are more
+/// than 90° apart. A lag of a fraction of a frame on a smooth trajectory is
+/// then interpolated to O(h⁴) (linear: O(h²), which at 17 Hz left a
+/// systematic error many times the noise).
 pub fn interpolate_pose(poses: &[PoseState], t: &[f64], tq: f64) -> (Vector3<f64>, Vector3<f64>) {
     let last = poses.len() - 1;
     if tq <= t[0] {
@@ -182,5 +190,93 @@ pub fn interpolate_pose(poses: &[PoseState], t: &[f64], tq: f64) -> (Vector3<f64
     let (a, b) = (&poses[j - 1], &poses[j]);
     let dt = t[j] - t[j - 1];
     let w = if dt > 0.0 { (tq - t[j - 1]) / dt } else { 0.0 };
-    (a.position * (1.0 - w) + b.position * w, slerp(&a.axis, &b.axis, w))
+    let linear = (a.position * (1.0 - w) + b.position * w, slerp(&a.axis, &b.axis, w));
+    if dt <= 0.0 {
+        return linear;
+    }
+    let near = |k: usize, other: usize| {
+        let h = (t[k] - t[other]).abs();
+        h > 0.0 && h <= 2.0 * dt && poses[k].axis.dot(&poses[other].axis) > 0.0
+    };
+    let lo = if j >= 2 && near(j - 2, j - 1) { j - 2 } else { j - 1 };
+    let hi = if j < last && near(j + 1, j) { j + 1 } else { j };
+    if hi - lo < 2 || a.axis.dot(&b.axis) <= 0.0 {
+        return linear;
+    }
+    let mut p = Vector3::zeros();
+    let mut u = Vector3::zeros();
+    for k in lo..=hi {
+        let mut c = 1.0;
+        for m in lo..=hi {
+            if m != k {
+                c *= (tq - t[m]) / (t[k] - t[m]);
+            }
+        }
+        p += poses[k].position * c;
+        u += poses[k].axis * c;
+    }
+    let n = u.norm();
+    if n.is_nan() || n <= 0.5 || !p.iter().all(|v| v.is_finite()) {
+        return linear;
+    }
+    (p, u / n)
+}
+
+#[cfg(test)]
+mod interpolation_tests {
+    use super::*;
+
+    fn state(p: Vector3<f64>, u: Vector3<f64>) -> PoseState {
+        PoseState {
+            position: p,
+            axis: u.normalize(),
+            strength: 1.0,
+            background: Vector3::zeros(),
+        }
+    }
+
+    #[test]
+    fn a_cubic_path_is_interpolated_exactly_between_frames() {
+        // position cubic in time: the four-frame Lagrange interpolant is exact inside,
+        // the three-frame one at the ends exact for its quadratic part
+        let path = |t: f64| Vector3::new(t * t * t, 2.0 * t * t - t, 5.0);
+        let t: Vec<f64> = (0..12).map(|k| k as f64 / 17.0).collect();
+        let poses: Vec<_> = t.iter().map(|&x| state(path(x), Vector3::new(0.1, 0.2, 1.0))).collect();
+        for k in 1..10 {
+            let tq = t[k] + 0.37 / 17.0;
+            let (p, u) = interpolate_pose(&poses, &t, tq);
+            assert!((p - path(tq)).norm() < 1e-12, "frame {k}: {}", (p - path(tq)).norm());
+            assert!((u - Vector3::new(0.1, 0.2, 1.0).normalize()).norm() < 1e-12);
+        }
+        // the linear interpolant is off by the curvature over a frame
+        let tq = t[5] + 0.5 / 17.0;
+        let lin = poses[5].position * 0.5 + poses[6].position * 0.5;
+        assert!((lin - path(tq)).norm() > 1e-3);
+    }
+
+    #[test]
+    fn a_precessing_axis_is_interpolated_far_better_than_by_slerp() {
+        let axis = |t: f64| Vector3::new(0.5 * (5.0 * t).cos(), 0.5 * (5.0 * t).sin(), 0.8).normalize();
+        let t: Vec<f64> = (0..12).map(|k| k as f64 / 17.0).collect();
+        let poses: Vec<_> = t.iter().map(|&x| state(Vector3::zeros(), axis(x))).collect();
+        let tq = t[5] + 0.5 / 17.0;
+        let (_, u) = interpolate_pose(&poses, &t, tq);
+        let s = slerp(&poses[5].axis, &poses[6].axis, 0.5);
+        let (e_cubic, e_slerp) = ((u - axis(tq)).norm(), (s - axis(tq)).norm());
+        assert!(e_cubic < 0.02 * e_slerp, "cubic {e_cubic}, slerp {e_slerp}");
+        assert!((u.norm() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_gap_between_blocks_of_frames_is_not_spanned() {
+        // frames 0..4, then a block starting 10 s later: the frames across the gap are not in the stencil
+        let mut t: Vec<f64> = (0..5).map(|k| k as f64 * 0.02).collect();
+        t.extend((0..5).map(|k| 10.0 + k as f64 * 0.02));
+        let poses: Vec<_> = t
+            .iter()
+            .map(|&x| state(Vector3::new(if x < 5.0 { x } else { 1000.0 }, 0.0, 0.0), Vector3::z()))
+            .collect();
+        let (p, _) = interpolate_pose(&poses, &t, 0.07); // between frames 3 and 4, next to the gap
+        assert!((p.x - 0.07).abs() < 1e-12);
+    }
 }

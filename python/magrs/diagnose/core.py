@@ -192,7 +192,7 @@ def diagnose(
     if rig.n_sensors != rec.rig.n_sensors:
         raise MagrsError(f"rig: {rig.n_sensors} sensors but the recording has {rec.rig.n_sensors}")
     _check_diagnosable(rec, blind)
-    budget = {
+    budget: dict[str, Any] = {
         "time_budget_s": float(time_budget_s),
         "max_fits": int(max_fits),
         "max_frames_moving": int(max_frames_moving),

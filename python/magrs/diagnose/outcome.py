@@ -181,8 +181,8 @@ def _to_common_instant(
     p_hi = localize_calibrated(model_doc, rec.B[hi], rec.t[hi], init=init, init_in_array_frame=not ref).pose
     span = np.maximum(rec.t[hi] - rec.t[lo], 1e-12)[:, None]
     v = (p_hi - p_lo) / span  # (F, 6) per second
-    spec = dict(model_doc.spec)
-    spec["effects"] = [e for e in spec.get("effects", []) if e["name"] not in TIME_TERMS]
+    spec: dict[str, Any] = dict(model_doc.spec)
+    spec["effects"] = [e for e in model_doc.spec.get("effects", []) if e["name"] not in TIME_TERMS]
     h = 0.005  # s
 
     def at(pose: np.ndarray) -> np.ndarray:

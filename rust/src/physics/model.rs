@@ -11,7 +11,8 @@
 //! fixed order, whatever the order of the spec:
 //!
 //! 1. `time_lag`: the reading at time `t` sees the pose at `t − lag_s`
-//!    (interpolated along the frames: linear in position, slerp on the axis);
+//!    (interpolated along the frames: cubic Lagrange of the four frames about it, see
+//!    [`crate::geometry::interpolate_pose`]);
 //!    `sensor_time_skew`: reading `i` sees it at `t − lag_s + skew_s[i]`
 //!    (each sensor of a sequentially read bus sampled at its own time). Both
 //!    act along a sequence of frames ([`ForwardModel::predict`]); a single
