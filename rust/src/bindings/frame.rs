@@ -293,7 +293,7 @@ impl FrameSolver {
     /// `restart_rms_uT` (or that fails) is retried by multi-start. Returns
     /// `(pose (6,), residual_uT, covariance (6, 6), converged, chi2, n_used,
     /// null_chi2)` with `null_chi2 = |w|² − |Uᵀw|²` of the frame (`null_basis` U, the
-    /// background-only chi-square of `magrs.solve.detect`; NaN without a map,
+    /// background-only chi-square of `magrs.solve.detect`; NaN without a basis,
     /// not finite when a component is not).
     #[pyo3(signature = (frame, init, restart_rms_uT))]
     fn solve<'py>(
