@@ -192,3 +192,20 @@ def _pty_full(fd: int) -> bool:
 
     n = struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
     return n >= 4000  # Linux holds 4 KiB or more unread before the writer has to wait
+
+
+def test_emulate_stops_on_sigterm_at_any_moment_of_its_loop():
+    """SIGTERM at 25 random moments of a running ``magrs emulate`` (read by a live reader): each run
+    ends within 5 s, with exit status 0. Its handler sets the stop event while the main thread may be
+    anywhere in its pacing, port-waiting or write loops (none of which may hold the event's lock)."""
+    import random
+
+    rng = random.Random(3)
+    for _ in range(25):
+        with emulator("--rate", "1000") as (p, port):
+            with SerialReader(port) as rd:
+                t_end = time.monotonic() + rng.uniform(0.05, 0.4)
+                while time.monotonic() < t_end:
+                    rd.read()
+                p.terminate()
+                assert p.wait(timeout=5) == 0  # (stopped within the reader's settle time: no summary)

@@ -40,7 +40,7 @@ from .._validate import int_option
 from ..errors import MagrsError
 from ..physics.simulation import rig_magnets, simulate
 from ..rig import Rig
-from .protocol import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED, cobs_encode, packet_payload
+from .protocol import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED, cobs_encode, packet_payload, sleep_unless_stopped
 
 TRAJECTORIES = ("circle", "random-walk", "static")
 """Trajectories of :class:`Emulator`."""
@@ -615,8 +615,7 @@ class _Schedule:
         due = self.t0 + k * self.period
         now = time.perf_counter()
         if now < due:
-            self.stop.wait(due - now)
-            return not self.stop.is_set()
+            return not sleep_unless_stopped(self.stop, due - now)
         if now - due > 1.0:
             self.t0 = now - k * self.period
             self.report.late_rebases += 1
@@ -654,9 +653,8 @@ class PtyPort:
         input flush on open); ``False`` if stopped first."""
         while not stop.is_set():
             if self.connected():
-                stop.wait(settle_s)
-                return not stop.is_set()
-            stop.wait(0.02)
+                return not sleep_unless_stopped(stop, settle_s)
+            sleep_unless_stopped(stop, 0.02)
         return False
 
     def write(self, data: bytes) -> None:
@@ -778,7 +776,7 @@ def run_emulator(
             # let the reader drain what is buffered before the pseudo-terminal goes away
             t_end = time.perf_counter() + linger_s
             while time.perf_counter() < t_end and dest.pty.connected() and not stop.is_set():
-                stop.wait(0.02)
+                sleep_unless_stopped(stop, 0.02)
         if log is not None:
             log.write(json.dumps({"summary": rep.as_dict()}) + "\n")
         print(

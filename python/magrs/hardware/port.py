@@ -38,6 +38,7 @@ from .protocol import (
     convert_counts,
     make_decoder,
     range_for,
+    sleep_unless_stopped,
 )
 
 
@@ -435,7 +436,7 @@ class SerialReader:
                     raise SerialPortError(
                         f"serial port {self.url}: {why}; gave up reconnecting after {self.reconnect_timeout:g} s ({e})"
                     ) from None
-                self._stop.wait(delay)
+                sleep_unless_stopped(self._stop, delay)
                 delay = min(2.0, delay * 2)
                 continue
             self.counters.reconnects += 1

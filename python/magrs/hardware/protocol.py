@@ -24,6 +24,8 @@ import binascii
 import contextlib
 import math
 import struct
+import threading
+import time
 from dataclasses import asdict, dataclass
 from typing import Any, Callable, Optional, Union
 
@@ -100,6 +102,23 @@ def cobs_decode(data: bytes) -> bytes:
     if out is None:
         raise CobsError(str(why))
     return out
+
+
+def sleep_unless_stopped(stop: threading.Event, seconds: float, slice_s: float = 0.02) -> bool:
+    """Sleep ``seconds`` (in slices of at most ``slice_s``) unless ``stop`` is set; True when it was.
+
+    The waits of the acquisition and emulator loops use this rather than ``stop.wait``:
+    their SIGINT/SIGTERM handlers set ``stop`` in the main thread, and a handler that runs
+    while the main thread is inside ``Event.wait`` (holding the event's own lock between
+    entering and releasing it) deadlocks on that lock; here the main thread never holds it.
+    """
+    t_end = time.perf_counter() + seconds
+    while not stop.is_set():
+        left = t_end - time.perf_counter()
+        if left <= 0.0:
+            return False
+        time.sleep(min(left, slice_s))
+    return True
 
 
 # ------------------------------------------------------------------- packets
@@ -646,4 +665,5 @@ __all__ = [
     "make_decoder",
     "packet_payload",
     "packet_size",
+    "sleep_unless_stopped",
 ]
