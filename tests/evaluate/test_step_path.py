@@ -162,3 +162,32 @@ def test_the_cores_null_fit_of_a_partial_frame_equals_the_detection_modules(name
         assert out[6] == pytest.approx(chi2_null, rel=1e-7, abs=1e-6)
         checked += 1
     assert checked >= 20
+
+
+def test_the_one_call_path_on_saturation_patterns_of_a_magnet_close_above_the_array():
+    """Symmetric saturation patterns (a magnet 5-60 mm above the middle of the paper's board): the
+    core's null fit of the used components equals detect's SVD, and the flags equal the general
+    path's (a normal-equations eigen-decomposition once gave a null chi-square of 0 here: "absent")."""
+    rig = magrs.Rig.default()
+    rng = np.random.default_rng(11)
+    n = 120
+    poses = np.column_stack([rng.uniform(-10, 10, (n, 2)), rng.uniform(5.0, 60.0, n), rng.normal(0, 0.3, (n, 2)),
+                             np.ones(n)])  # fmt: skip
+    poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
+    b = magrs.simulate(rig, poses, noise=True, seed=1, clip=True)
+    fast, general = magrs.Tracker(rig), magrs.Tracker(rig)
+    general._lean = None
+    core, null = fast._lean.solver, fast._tests.null
+    partial = 0
+    for f in b:
+        out = core.step(f, None, 3.0)
+        if out is not None and len(out) == 8:
+            used = np.isfinite(f) & (np.abs(f) < np.asarray(rig.range_uT_axes))
+            chi2_null, k0 = null.chi2_one(f, used, False)
+            assert out[7] == k0 and out[6] == pytest.approx(chi2_null, rel=1e-7, abs=1e-6)
+            partial += 1
+        s_fast, s_gen = fast.step(f), general.step(f)
+        fast.reset()
+        general.reset()
+        assert (s_fast.present, s_fast.fit_ok, s_fast.outside) == (s_gen.present, s_gen.fit_ok, s_gen.outside)
+    assert partial >= 60

@@ -213,3 +213,14 @@ def test_loop_and_socket_urls():
 def test_clear_error_for_a_missing_port(tmp_path):
     with pytest.raises(SerialPortError, match="cannot open"):
         SerialReader(str(tmp_path / "no-such-tty"))
+
+
+def test_a_replaced_range_applies_to_the_next_binary_packet():
+    from magrs.hardware import protocol as P
+
+    acq = Acquisition("binary", range_uT=800.0)
+    packet = lambda seq: P.encode_packet(seq, seq, 0.125, np.full((2, 3), 3000), [1, 1])  # noqa: E731
+    assert acq.feed(packet(0))[0].B[0].tolist() == [375.0, 375.0, 375.0]  # 0.125 uT: exact in f32
+    acq.range_uT = 200.0
+    f = acq.feed(packet(1))[0]
+    assert f.B[0].tolist() == [200.0, 200.0, 200.0] and f.saturated.all()

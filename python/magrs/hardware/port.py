@@ -190,6 +190,7 @@ class Acquisition:
         """Sensor count of the last packet dropped for another sensor count."""
         self.clock = ClockSync()
         self._ranges: dict[int, Union[float, np.ndarray]] = {}  # range_for(range_uT) per packet sensor count
+        self._ranges_of: Any = self.range_uT  # the range_uT they were resolved from
         self._last_seq: Optional[int] = None
         self._last_raw_t: Optional[int] = None
         self._t_unwrapped = 0
@@ -248,6 +249,8 @@ class Acquisition:
         t = self._t_unwrapped * 1e-6
         self.clock.update(t, p.t_arrival + self._wall_minus_perf)
         if p.counts.dtype == np.int16 and p.status.dtype == np.uint8:  # binary packets: straight to the core
+            if self._ranges_of is not self.range_uT:  # range_uT was replaced: resolve it again
+                self._ranges, self._ranges_of = {}, self.range_uT
             rng = self._ranges.get(len(p.status))
             if rng is None:
                 rng = self._ranges[len(p.status)] = range_for(self.range_uT, p.counts.shape)

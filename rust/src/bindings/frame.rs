@@ -449,54 +449,39 @@ impl FrameSolver {
     }
 
     /// The null chi-square and rank of the least-squares null fit to the
-    /// used components (`usable`, 3N) of a frame: `|w|² − hᵀ G⁺ h` with
-    /// `G = AᵀA`, `h = Aᵀw` over the used rows of the weighted design `A`
-    /// and `w = b / σ`; the rank counts eigenvalues of `G` above `1e-20` of
-    /// the largest (singular values of `A` above `1e-10` of the largest, as
-    /// `magrs.solve.detect` does). None when an eigenvalue is too close to
-    /// that cut to tell (`G` loses half the digits of `A`).
+    /// used components (`usable`, 3N) of a frame: `|w|² − |U_rᵀw|²` with
+    /// `w = b / σ` and `U_r` the left singular vectors of the used rows of the
+    /// weighted design whose singular values exceed `1e-10` of the largest
+    /// (as `magrs.solve.detect` does, by an SVD of those rows). None when a
+    /// singular value is too close to that cut to tell.
     fn partial_null(&self, readings: &[Vector3<f64>], usable: &[bool]) -> Option<(f64, usize)> {
         let m = 3 * readings.len();
         let p = self.null_design.len() / m;
-        let mut g = DMatrix::<f64>::zeros(p, p);
-        let mut h = DVector::<f64>::zeros(p);
-        let mut ww = 0.0;
-        let comps = readings.iter().flat_map(|v| v.iter().copied());
-        for (k, b) in comps.enumerate() {
-            if !usable[k] {
-                continue;
-            }
-            let w = b * self.null_inv_sigma[k];
-            ww += w * w;
-            let row = &self.null_design[k * p..(k + 1) * p];
-            for i in 0..p {
-                h[i] += row[i] * w;
-                for j in i..p {
-                    g[(i, j)] += row[i] * row[j];
-                }
-            }
+        let rows: Vec<usize> = (0..m).filter(|&k| usable[k]).collect();
+        if rows.is_empty() {
+            return Some((0.0, 0));
         }
-        for i in 0..p {
-            for j in 0..i {
-                g[(i, j)] = g[(j, i)];
-            }
-        }
-        let eig = g.symmetric_eigen();
-        let top = eig.eigenvalues.iter().fold(0.0f64, |a, &l| a.max(l));
-        if top <= 0.0 {
+        let comps: Vec<f64> = readings.iter().flat_map(|v| v.iter().copied()).collect();
+        let a = DMatrix::<f64>::from_fn(rows.len(), p, |r, j| self.null_design[rows[r] * p + j]);
+        let w = DVector::<f64>::from_iterator(rows.len(), rows.iter().map(|&k| comps[k] * self.null_inv_sigma[k]));
+        let ww = w.norm_squared();
+        let svd = a.svd(true, false);
+        let u = svd.u?;
+        let top = svd.singular_values.max();
+        if top.is_nan() || top <= 0.0 {
             return Some((ww, 0));
         }
         let mut chi2 = ww;
         let mut rank = 0;
-        for (i, &l) in eig.eigenvalues.iter().enumerate() {
-            let ratio = l / top;
-            if ratio > 1e-25 && ratio < 1e-13 {
+        for (i, &sv) in svd.singular_values.iter().enumerate() {
+            let ratio = sv / top;
+            if ratio > 1e-12 && ratio < 1e-8 {
                 return None;
             }
-            if ratio > 1e-20 {
+            if ratio > 1e-10 {
                 rank += 1;
-                let v = eig.eigenvectors.column(i).dot(&h);
-                chi2 -= v * v / l;
+                let c = u.column(i).dot(&w);
+                chi2 -= c * c;
             }
         }
         Some((chi2.max(0.0), rank))
