@@ -27,7 +27,7 @@ use crate::solve::localize::{
 use crate::solve::solver::LmOptions;
 
 /// One frame's answer: pose (6,), RMS residual (uT), covariance (6, 6),
-/// converged, chi-square, components used, `|C b|²` of the frame.
+/// converged, chi-square, components used, null chi-square of the frame.
 type FrameAnswer<'py> = (
     Bound<'py, PyArray1<f64>>,
     f64,
