@@ -10,11 +10,13 @@ use magrs_core::geometry::PoseState;
 use magrs_core::physics::fields::{dipole_field, Dipole};
 use magrs_core::physics::jacobian::SensorJacobian;
 use magrs_core::physics::model::ForwardModel;
+use magrs_core::solve::localize::PoseProblem;
 use magrs_core::solve::localize::{
     frame_weights, localize_cold, localize_from, localize_with_model_opts, Frame, LocalizeOptions, ModelJacobian,
     ModelLocalizeOptions,
 };
-use nalgebra::Vector3;
+use magrs_core::solve::solver::Problem;
+use nalgebra::{Const, SMatrix, SVector, Vector3};
 use serde_json::json;
 
 fn rig() -> Vec<Vector3<f64>> {
@@ -55,6 +57,14 @@ fn benches(c: &mut Criterion) {
     let mut start = truth;
     start.position += Vector3::new(1.5, -1.0, 2.0);
     start.axis = (start.axis + Vector3::new(0.03, -0.02, 0.0)).normalize();
+    let problem = PoseProblem::new(&Dipole, &frame, opts.unknowns);
+    c.bench_function("linearize_25_sensors", |b| {
+        b.iter(|| {
+            let mut jtj = SMatrix::<f64, 5, 5>::zeros();
+            let mut jtr = SVector::<f64, 5>::zeros();
+            Problem::<Const<5>>::linearize(&problem, black_box(&start), &mut jtj, &mut jtr)
+        })
+    });
     c.bench_function("lm_warm_start", |b| {
         b.iter(|| localize_from(&Dipole, &frame, black_box(start), &opts, used))
     });

@@ -32,6 +32,31 @@ pub trait Source: Sync {
     fn field(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> Vector3<f64>;
     /// Field and derivatives.
     fn eval(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> FieldEval;
+    /// Field and the columns of the pose Jacobian the solver uses, for the
+    /// tangent basis `(e1, e2)` of the axis: `[dB/dp_x, dB/dp_y, dB/dp_z, dB/dt1,
+    /// dB/dt2, dB/dk]`, with `p` the magnet centre (`dB/dp = −dB/dr`) and `t1`,
+    /// `t2` the axis moved along `e1`, `e2` (`dB/du · e`). From [`Source::eval`]
+    /// unless a model has a faster closed form.
+    #[inline]
+    fn pose_columns(
+        &self,
+        r: &Vector3<f64>,
+        u: &Vector3<f64>,
+        k: f64,
+        e1: &Vector3<f64>,
+        e2: &Vector3<f64>,
+    ) -> (Vector3<f64>, [Vector3<f64>; 6]) {
+        let e = self.eval(r, u, k);
+        let cols = [
+            -e.db_dr.column(0).into_owned(),
+            -e.db_dr.column(1).into_owned(),
+            -e.db_dr.column(2).into_owned(),
+            e.db_du * e1,
+            e.db_du * e2,
+            e.db_dk,
+        ];
+        (e.b, cols)
+    }
 }
 
 /// The point dipole, `B = k (3 (u·r) r / R⁵ − u / R³)`.
@@ -87,6 +112,37 @@ impl Source for Dipole {
             db_dk,
         }
     }
+
+    /// The columns without 3 × 3 matrices: with `G v = (3 r (r·v)/R² − v)/R³`,
+    /// `B = k G u`, `dB/dt = k G e`, `dB/dk = G u`; `dB/dr` is symmetric, its
+    /// column `j` is `k/R⁵ [3 r u_j + 3 u r_j + 3 (u·r) e_j − 15 (u·r) r r_j / R²]`.
+    #[inline(always)]
+    fn pose_columns(
+        &self,
+        r: &Vector3<f64>,
+        u: &Vector3<f64>,
+        k: f64,
+        e1: &Vector3<f64>,
+        e2: &Vector3<f64>,
+    ) -> (Vector3<f64>, [Vector3<f64>; 6]) {
+        let r2 = r.norm_squared();
+        let inv_r2 = 1.0 / r2;
+        let inv_r3 = inv_r2 * inv_r2.sqrt();
+        let r3 = r * (3.0 * inv_r2);
+        let g = |v: &Vector3<f64>| (r3 * r.dot(v) - v) * inv_r3;
+        let gu = g(u);
+        let ur = u.dot(r);
+        let s = -3.0 * k * inv_r3 * inv_r2; // dB/dp = −dB/dr
+        let su = u * s;
+        let q = r * (-5.0 * ur * inv_r2 * s);
+        let d = s * ur;
+        let col = |j: usize| {
+            let mut c = r * su[j] + su * r[j] + q * r[j];
+            c[j] += d;
+            c
+        };
+        (gu * k, [col(0), col(1), col(2), g(e1) * k, g(e2) * k, gu])
+    }
 }
 
 #[cfg(test)]
@@ -103,6 +159,36 @@ mod tests {
             m.set_column(j, &((f(&xp) - f(&xm)) / (2.0 * h)));
         }
         m
+    }
+
+    #[test]
+    fn dipole_pose_columns_match_eval() {
+        // the fused columns against the default ones built from `eval` (and so
+        // against the central differences that check `eval` below)
+        struct ViaEval;
+        impl Source for ViaEval {
+            fn field(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> Vector3<f64> {
+                Dipole.field(r, u, k)
+            }
+            fn eval(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> FieldEval {
+                Dipole.eval(r, u, k)
+            }
+        }
+        for (r, u) in [
+            (Vector3::new(12.0, -30.0, -95.0), Vector3::new(0.3, 0.4, 0.866)),
+            (Vector3::new(-0.5, 70.0, -20.0), Vector3::new(-0.9, 0.1, 0.2)),
+            (Vector3::new(3.0, 2.0, 1.0), Vector3::new(0.0, 0.0, 1.0)),
+        ] {
+            let u = u.normalize();
+            let (e1, e2) = tangent_basis(&u);
+            let k = 2.53e8;
+            let (b, c) = Dipole.pose_columns(&r, &u, k, &e1, &e2);
+            let (b0, c0) = ViaEval.pose_columns(&r, &u, k, &e1, &e2);
+            assert!((b - b0).norm() <= 1e-12 * b0.norm());
+            for j in 0..6 {
+                assert!((c[j] - c0[j]).norm() <= 1e-12 * c0[j].norm().max(1e-300), "column {j}");
+            }
+        }
     }
 
     #[test]

@@ -181,51 +181,40 @@ impl<S: Source, const P: usize> Problem<Const<P>> for PoseProblem<'_, S> {
         jtj.fill(0.0);
         jtr.fill(0.0);
         let mut c = 0.0;
+        // the weighted 3 × P Jacobian block of one sensor, by columns
+        let mut cols = [Vector3::<f64>::zeros(); P];
         for i in 0..f.sensors.len() {
             let w = &f.weights[i];
-            if w.iter().all(|&v| v == 0.0) {
+            if w.x == 0.0 && w.y == 0.0 && w.z == 0.0 {
                 continue;
             }
-            let mut e = self.source.eval(&(f.sensors[i] - x.position), &x.axis, x.strength);
-            let mut bm = e.b + x.background;
-            let mut du1 = e.db_du * e1;
-            let mut du2 = e.db_du * e2;
-            let rot = f.to_sensor.map(|rt| rt[i]);
-            if let Some(rt) = rot {
-                // Sensor axes: every array-axes row block rotated by R_iᵀ.
+            let (b, pc) = self
+                .source
+                .pose_columns(&(f.sensors[i] - x.position), &x.axis, x.strength, &e1, &e2);
+            let mut bm = b + x.background;
+            cols[..5].copy_from_slice(&pc[..5]);
+            if self.unknowns.strength {
+                cols[ik] = pc[5];
+            }
+            if self.unknowns.background {
+                for j in 0..3 {
+                    cols[ib + j] = Vector3::ith(j, 1.0);
+                }
+            }
+            if let Some(rt) = f.to_sensor {
+                // Sensor axes: every array-axes block rotated by R_iᵀ.
+                let rt = rt[i];
                 bm = rt * bm;
-                e.db_dr = rt * e.db_dr;
-                e.db_dk = rt * e.db_dk;
-                du1 = rt * du1;
-                du2 = rt * du2;
+                for col in cols.iter_mut() {
+                    *col = rt * *col;
+                }
+            }
+            for col in cols.iter_mut() {
+                *col = col.component_mul(w);
             }
             let r = weighted_residual(&bm, &f.readings[i], w);
             c += r.norm_squared();
-            for a in 0..3 {
-                let wa = w[a];
-                if wa == 0.0 {
-                    continue; // a row of zeros
-                }
-                // the weighted Jacobian row of component a
-                let mut row = SVector::<f64, P>::zeros();
-                for j in 0..3 {
-                    row[j] = -e.db_dr[(a, j)] * wa;
-                }
-                row[3] = du1[a] * wa;
-                row[4] = du2[a] * wa;
-                if self.unknowns.strength {
-                    row[ik] = e.db_dk[a] * wa;
-                }
-                if self.unknowns.background {
-                    for j in 0..3 {
-                        row[ib + j] = match rot {
-                            None => (a == j) as u8 as f64 * wa,
-                            Some(rt) => rt[(a, j)] * wa,
-                        };
-                    }
-                }
-                add_row(jtj, jtr, &row, r[a]);
-            }
+            add_block(jtj, jtr, &cols, &r);
         }
         mirror_upper(jtj);
         c
@@ -400,7 +389,26 @@ fn add_row<const P: usize>(jtj: &mut SMatrix<f64, P, P>, jtr: &mut SVector<f64, 
     }
 }
 
-/// Copy the upper triangle of a matrix accumulated by [`add_row`] onto its lower one.
+/// `JᵀJ += Bᵀ B` (upper triangle only) and `Jᵀr += Bᵀ r` for one sensor's
+/// weighted 3 × P Jacobian block `B` (by columns) and its weighted residual.
+#[inline]
+fn add_block<const P: usize>(
+    jtj: &mut SMatrix<f64, P, P>,
+    jtr: &mut SVector<f64, P>,
+    cols: &[Vector3<f64>; P],
+    r: &Vector3<f64>,
+) {
+    for p in 0..P {
+        let cp = &cols[p];
+        jtr[p] += cp.dot(r);
+        for q in p..P {
+            let cq = &cols[q];
+            jtj[(p, q)] += cp.x * cq.x + cp.y * cq.y + cp.z * cq.z;
+        }
+    }
+}
+
+/// Copy the upper triangle of a matrix accumulated by [`add_row`] or [`add_block`] onto its lower one.
 #[inline]
 fn mirror_upper<const P: usize>(jtj: &mut SMatrix<f64, P, P>) {
     for i in 0..P {

@@ -172,6 +172,58 @@ impl<'a> MultiProblem<'a> {
     fn model(&self, x: &MultiState, i: usize) -> Vector3<f64> {
         model_reading(self.sources, self.frame, x, i)
     }
+
+    /// Modelled field of sensor `i` in its own axes (returned) and its unweighted
+    /// 3 × n Jacobian block by columns (`jb`, length n), for the tangent bases of
+    /// the magnets' axes.
+    fn sensor_block(
+        &self,
+        x: &MultiState,
+        i: usize,
+        bases: &[(Vector3<f64>, Vector3<f64>)],
+        jb: &mut [Vector3<f64>],
+    ) -> Vector3<f64> {
+        let f = self.frame;
+        let k = self.sources.len();
+        let ik = 5 * k;
+        let ib = ik + k * self.unknowns.strength as usize;
+        let mut bm = x.background;
+        for (j, (src, m)) in self.sources.iter().zip(&x.magnets).enumerate() {
+            let (e1, e2) = &bases[j];
+            let (b, pc) = src.pose_columns(&(f.sensors[i] - m.position), &m.axis, m.strength, e1, e2);
+            bm += b;
+            jb[5 * j..5 * j + 5].copy_from_slice(&pc[..5]);
+            if self.unknowns.strength {
+                jb[ik + j] = pc[5];
+            }
+        }
+        if self.unknowns.background {
+            for a in 0..3 {
+                jb[ib + a] = Vector3::ith(a, 1.0);
+            }
+        }
+        if let Some(rt) = f.to_sensor {
+            bm = rt[i] * bm;
+            for col in jb.iter_mut() {
+                *col = rt[i] * *col;
+            }
+        }
+        bm
+    }
+}
+
+/// `upper += Bᵀ B` (upper triangle of an n × n row-major buffer) and `g += Bᵀ r`
+/// for one sensor's weighted 3 × n Jacobian block `B` (by columns) and its residual.
+#[inline]
+fn add_block(upper: &mut [f64], g: &mut [f64], cols: &[Vector3<f64>], r: &Vector3<f64>) {
+    let n = cols.len();
+    for (p, (cp, gp)) in cols.iter().zip(g.iter_mut()).enumerate() {
+        *gp += cp.dot(r);
+        let dst = &mut upper[p * n + p..p * n + n];
+        for (d, cq) in dst.iter_mut().zip(&cols[p..]) {
+            *d += cp.x * cq.x + cp.y * cq.y + cp.z * cq.z;
+        }
+    }
 }
 
 fn model_reading(sources: &[&dyn Source], frame: &Frame, x: &MultiState, i: usize) -> Vector3<f64> {
@@ -205,58 +257,31 @@ impl Problem<Dyn> for MultiProblem<'_> {
         let f = self.frame;
         let k = self.sources.len();
         let n = dim(k, self.unknowns);
-        let ik = 5 * k;
-        let ib = ik + k * self.unknowns.strength as usize;
         let bases: Vec<_> = x.magnets.iter().map(|m| tangent_basis(&m.axis)).collect();
-        jtj.fill(0.0);
-        jtr.fill(0.0);
-        let mut jb = vec![Vector3::<f64>::zeros(); n]; // column c of the 3 × n row block
+        // column c of the weighted 3 × n row block of one sensor
+        let mut jb = vec![Vector3::<f64>::zeros(); n];
+        let mut upper = vec![0.0; n * n]; // JᵀJ, upper triangle, row-major
+        let mut g = vec![0.0; n];
         let mut c = 0.0;
         for i in 0..f.sensors.len() {
             let w = &f.weights[i];
             if w.iter().all(|&v| v == 0.0) {
                 continue;
             }
-            let mut bm = x.background;
-            for (j, (src, m)) in self.sources.iter().zip(&x.magnets).enumerate() {
-                let e = src.eval(&(f.sensors[i] - m.position), &m.axis, m.strength);
-                bm += e.b;
-                for a in 0..3 {
-                    jb[5 * j + a] = -e.db_dr.column(a).into_owned();
-                }
-                let (e1, e2) = bases[j];
-                jb[5 * j + 3] = e.db_du * e1;
-                jb[5 * j + 4] = e.db_du * e2;
-                if self.unknowns.strength {
-                    jb[ik + j] = e.db_dk;
-                }
-            }
-            if self.unknowns.background {
-                for a in 0..3 {
-                    jb[ib + a] = Vector3::ith(a, 1.0);
-                }
-            }
-            if let Some(rt) = f.to_sensor {
-                bm = rt[i] * bm;
-                for col in jb.iter_mut() {
-                    *col = rt[i] * *col;
-                }
-            }
+            let bm = self.sensor_block(x, i, &bases, &mut jb);
             for col in jb.iter_mut() {
                 *col = col.component_mul(w);
             }
             let r = weighted_residual(&bm, &f.readings[i], w);
             c += r.norm_squared();
-            for p in 0..n {
-                jtr[p] += jb[p].dot(&r);
-                for q in p..n {
-                    jtj[(p, q)] += jb[p].dot(&jb[q]);
-                }
-            }
+            add_block(&mut upper, &mut g, &jb, &r);
         }
         for p in 0..n {
-            for q in 0..p {
-                jtj[(p, q)] = jtj[(q, p)];
+            jtr[p] = g[p];
+            for q in p..n {
+                let v = upper[p * n + q];
+                jtj[(p, q)] = v;
+                jtj[(q, p)] = v;
             }
         }
         c

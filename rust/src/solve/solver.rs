@@ -17,7 +17,9 @@
 //!   `μ ← μ ν`, `ν ← 2ν`;
 //! * a step whose cost is not finite is rejected like any failed step; it can
 //!   never end in convergence;
-//! * termination: relative cost reduction `≤ ftol`, relative step `≤ xtol`,
+//! * termination: relative cost reduction `≤ ftol` (or a predicted one `≤
+//!   FINAL_STEP_FTOL · ftol` for a nearly undamped step, taken unevaluated:
+//!   [`FINAL_STEP_FTOL`]), relative step `≤ xtol`,
 //!   scaled gradient (cosine between `r` and the columns of `J`) `≤ gtol`, the
 //!   iteration cap, or a stall when the damping overflows.
 
@@ -104,6 +106,17 @@ impl Termination {
         Termination::ALL.iter().position(|&t| t == self).unwrap_or(0) as u8
     }
 }
+
+/// The last step is taken unevaluated when its predicted cost reduction is at
+/// most `FINAL_STEP_FTOL · ftol` of the cost (and the damping is small). Near
+/// the minimum Gauss–Newton converges linearly at a rate set by the residual,
+/// so the error left after that step is far below the step itself: on noisy
+/// tracked frames of three rigs (paper 5 × 5, 4 × 4 patch, MLX board) the poses
+/// stay within 3e-7–9e-7 mm of a solve to `ftol = 1e-17` (as with the old stop
+/// at `ftol` without the step) with 12–25 % fewer linearisations. The returned
+/// cost is that of the returned state (one field pass, no Jacobian); `JᵀJ`
+/// that of the state before the step.
+pub const FINAL_STEP_FTOL: f64 = 1e4;
 
 /// Solver settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -226,10 +239,16 @@ where
         let gauss_newton = (&jtj * &delta).dot(&delta);
         let predicted = gauss_newton + 2.0 * mu * scaled;
         // A nearly undamped step that the linear model says cannot lower the cost by
-        // more than `ftol` of it: the minimum is reached, and evaluating the step
-        // (one more linearisation) would only confirm it.
-        if predicted <= opts.ftol * cost && 2.0 * mu * scaled <= gauss_newton {
-            return report(x, cost, iterations, evaluations, Termination::CostTolerance, jtj);
+        // more than `FINAL_STEP_FTOL · ftol` of it: the minimum is reached; the step
+        // is taken with its cost but without its linearisation (its error is second
+        // order in the step), unless it does not lower the cost.
+        if predicted <= FINAL_STEP_FTOL * opts.ftol * cost && 2.0 * mu * scaled <= gauss_newton {
+            let cost_n = problem.cost(&xn);
+            return if cost_n.is_finite() && cost_n <= cost {
+                report(xn, cost_n, iterations, evaluations, Termination::CostTolerance, jtj)
+            } else {
+                report(x, cost, iterations, evaluations, Termination::CostTolerance, jtj)
+            };
         }
         let mut jtj_n = OMatrix::<f64, D, D>::zeros_generic(d, d);
         let mut jtr_n = OVector::<f64, D>::zeros_generic(d, Const::<1>);
