@@ -102,6 +102,21 @@ class StepResult:
     covariance_joint: Optional[np.ndarray] = None
 
 
+_new_object = object.__new__
+
+
+def _stepped(pose: np.ndarray, rms: float, cov: np.ndarray, converged: bool, fit_ok: bool, present: bool,
+             outside: bool) -> StepResult:  # fmt: skip
+    """``StepResult(pose, rms, cov, converged, fit_ok, present, outside)`` for the per-frame path:
+    the fields set in the instance's dict (a frozen dataclass' ``__init__`` sets each through
+    ``object.__setattr__``: 2.2 us against 0.7 us here); the same object, equal and frozen."""
+    r = _new_object(StepResult)
+    d = r.__dict__
+    d["pose"], d["residual_uT"], d["covariance"], d["converged"] = pose, rms, cov, converged
+    d["fit_ok"], d["present"], d["outside"], d["covariance_joint"] = fit_ok, present, outside, None
+    return r
+
+
 def _no_step() -> StepResult:
     return StepResult(np.full(6, np.nan), math.nan, np.full((6, 6), np.nan), False)
 
@@ -588,6 +603,12 @@ class Tracker:
         thresholds) is done once when the Tracker is built
         (:mod:`magrs.solve.frame`); a rig changed afterwards is not seen.
         """
+        lean = self._lean  # one magnet, a source model, no correction: no model, no time terms
+        if lean is not None:
+            b = frame_array(frame_uT, self._n_sensors)
+            if t_s is not None:
+                _step_time(t_s)  # checked, not used
+            return self._step_source(lean, b)
         if self.model is not None and (self.fit_background or self.fit_strength) and not self._refitted:
             name = "fit_background" if self.fit_background else "fit_strength"
             raise MagrsError(f"{name}: with a calibrated model it is fitted on a batch; call Tracker.refit(B) first")
@@ -595,8 +616,6 @@ class Tracker:
         if self.n_magnets > 1:
             return self._multi_step(b)
         t = None if t_s is None else _step_time(t_s)
-        if self._lean is not None:
-            return self._step_source(self._lean, b)
         cal = self._calibrated_step()
         if cal is not None and self._prev is not None:
             return self._step_calibrated(cal, b, t)
@@ -626,7 +645,8 @@ class Tracker:
         """:meth:`step` of a source model without a correction (``_core.FrameSolver``): a
         complete frame solved and tested in one core call, any other by the general path."""
         rms0 = self._prev_rms
-        out = lean.solver.step(b, self._prev, lean.restart_uT(rms0))
+        floor = lean.restart_floor_uT  # lean.restart_uT(rms0), inline
+        out = lean.solver.step(b, self._prev, floor if rms0 != rms0 or rms0 * 3.0 < floor else 3.0 * rms0)
         if out is not None and len(out) == 8:  # unused components: the tests here, at its degrees of freedom
             pose, rms, cov, converged, chi2, n_used, chi2_null, k0 = out
             tested = (False, False, False) if pose[0] != pose[0] else self._tests.assess_partial(
@@ -636,7 +656,7 @@ class Tracker:
             pose, rms, cov, converged, fit_ok, present, outside = out
             if present and not (outside and self.bounded):
                 self._prev, self._prev_rms = pose.copy(), rms
-                return StepResult(pose, rms, cov, converged, fit_ok, True, outside)
+                return _stepped(pose, rms, cov, converged, fit_ok, True, outside)
             if pose[0] != pose[0]:  # NaN: no solution
                 self._prev, self._prev_rms = None, math.nan
                 return StepResult(pose, rms, cov, converged)
@@ -694,7 +714,7 @@ class Tracker:
             return self._step_result(full(), b, t)
         if not present:
             return StepResult(np.full(6, np.nan), rms, np.full((6, 6), np.nan), converged, fit_ok, False, outside)
-        return StepResult(pose, rms, cov, converged, fit_ok, True, outside)
+        return _stepped(pose, rms, cov, converged, fit_ok, True, outside)
 
     def _step_result(self, res: Localization, b: np.ndarray, t: Optional[np.ndarray]) -> StepResult:
         """The StepResult of one solved frame, with its per-frame answers (the lean path of :meth:`_attach`)."""

@@ -154,8 +154,9 @@ pub(super) struct FrameSolver {
     opts: LocalizeOptions,
     /// `sigma_ref²`: the chi-square is `cost / sigma_ref²`.
     sigma_ref2: f64,
-    /// The null model's orthonormal basis `U` (3N, r) row-major (weighted
-    /// readings), or empty: the answer's `|w|² − |Uᵀw|²`, `w = b / σ`.
+    /// The null model's orthonormal basis `U` (3N, r) stored by columns (`Uᵀ`
+    /// row-major: r rows of 3N, weighted readings), or empty: the answer's
+    /// `|w|² − |Uᵀw|²`, `w = b / σ`.
     null_basis: Vec<f64>,
     /// `1 / σ` per component (3N,), sensor-major.
     null_inv_sigma: Vec<f64>,
@@ -271,7 +272,7 @@ impl FrameSolver {
                     }
                     .into());
                 }
-                solver.null_basis = u.iter().copied().collect();
+                solver.null_basis = u.t().iter().copied().collect(); // Uᵀ row-major
                 solver.null_inv_sigma = inv.iter().copied().collect();
             }
             _ => {
@@ -343,27 +344,35 @@ impl FrameSolver {
         };
         let readings = self.readings(&frame)?;
         let axes = self.batch(&readings).axes;
-        let usable: Vec<bool> = readings
-            .iter()
-            .enumerate()
-            .flat_map(|(i, b)| (0..3).map(move |a| (i, a, b[a])))
-            .map(|(i, a, v)| axes.usable(self.opts.range, i, a, v))
-            .collect();
-        let comps = || readings.iter().flat_map(|v| v.iter().copied());
-        if let Some((min_components, range)) = self.enough {
-            if comps().any(|v| v.is_infinite()) {
+        let usable = |i: usize, a: usize, v: f64| axes.usable(self.opts.range, i, a, v);
+        // one pass: every component usable? any infinite? how many within `enough`'s range?
+        let (mut all_usable, mut infinite, mut n_in) = (true, false, 0usize);
+        let enough_range = self.enough.map_or(f64::INFINITY, |(_, r)| r);
+        for (i, b) in readings.iter().enumerate() {
+            for a in 0..3 {
+                let v = b[a];
+                all_usable &= usable(i, a, v);
+                infinite |= v.is_infinite();
+                n_in += (v.abs() < enough_range) as usize;
+            }
+        }
+        if let Some((min_components, _)) = self.enough {
+            if infinite {
                 return Ok(None); // the general path says what is wrong
             }
-            if comps().filter(|v| v.abs() < range).count() < min_components {
+            if n_in < min_components {
                 return Ok(Some(Stepped::NotEnough(())));
             }
         }
         let mut partial_null = None;
-        if !usable.iter().all(|&u| u) {
+        if !all_usable {
             if self.enough.is_none() || self.null_design.is_empty() {
                 return Ok(None);
             }
-            partial_null = match self.partial_null(&readings, &usable) {
+            let used: Vec<bool> = (0..3 * readings.len())
+                .map(|k| usable(k / 3, k % 3, readings[k / 3][k % 3]))
+                .collect();
+            partial_null = match self.partial_null(&readings, &used) {
                 None => return Ok(None),
                 some => some,
             };
@@ -410,6 +419,20 @@ fn pose_and_covariance<'py>(
     let c6 = fr.covariance6();
     let cov = Array2::from_shape_fn((6, 6), |(i, j)| c6[(i, j)]);
     (pose.into_pyarray(py), cov.into_pyarray(py))
+}
+
+/// `a · b` with four partial sums (the compiler may then use packed operations).
+#[inline]
+fn dot4(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 impl FrameSolver {
@@ -494,25 +517,20 @@ impl FrameSolver {
         if self.null_basis.is_empty() || m == 0 {
             return f64::NAN;
         }
-        let r = self.null_basis.len() / m;
-        let mut proj = [0.0f64; 16];
-        let mut proj_vec = Vec::new();
-        let proj: &mut [f64] = if r <= 16 {
-            &mut proj[..r]
+        let mut buf = [0.0f64; 192];
+        let mut heap = Vec::new();
+        let w: &mut [f64] = if m <= buf.len() {
+            &mut buf[..m]
         } else {
-            proj_vec.resize(r, 0.0);
-            &mut proj_vec
+            heap.resize(m, 0.0);
+            &mut heap
         };
-        let mut ww = 0.0;
         let comps = readings.iter().flat_map(|v| v.iter().copied());
-        for ((b, inv), row) in comps.zip(&self.null_inv_sigma).zip(self.null_basis.chunks_exact(r)) {
-            let w = b * inv;
-            ww += w * w;
-            for (p, u) in proj.iter_mut().zip(row) {
-                *p += u * w;
-            }
+        for ((wk, b), inv) in w.iter_mut().zip(comps).zip(&self.null_inv_sigma) {
+            *wk = b * inv;
         }
-        let pp: f64 = proj.iter().map(|p| p * p).sum();
+        let ww = dot4(w, w);
+        let pp: f64 = self.null_basis.chunks_exact(m).map(|u| dot4(u, w).powi(2)).sum();
         if ww.is_finite() {
             (ww - pp).max(0.0)
         } else {

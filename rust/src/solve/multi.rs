@@ -213,15 +213,19 @@ impl<'a> MultiProblem<'a> {
 }
 
 /// `upper += Bᵀ B` (upper triangle of an n × n row-major buffer) and `g += Bᵀ r`
-/// for one sensor's weighted 3 × n Jacobian block `B` (by columns) and its residual.
+/// for one sensor's weighted 3 × n Jacobian block `B`, given by its rows, and
+/// its weighted residual (the rows contiguous, so the inner loop can be packed).
 #[inline]
-fn add_block(upper: &mut [f64], g: &mut [f64], cols: &[Vector3<f64>], r: &Vector3<f64>) {
-    let n = cols.len();
-    for (p, (cp, gp)) in cols.iter().zip(g.iter_mut()).enumerate() {
-        *gp += cp.dot(r);
+fn add_rows3(upper: &mut [f64], g: &mut [f64], [rx, ry, rz]: [&mut [f64]; 3], r: &Vector3<f64>) {
+    let n = rx.len();
+    for p in 0..n {
+        let (a, b, c) = (rx[p], ry[p], rz[p]);
+        g[p] += a * r.x + b * r.y + c * r.z;
         let dst = &mut upper[p * n + p..p * n + n];
-        for (d, cq) in dst.iter_mut().zip(&cols[p..]) {
-            *d += cp.x * cq.x + cp.y * cq.y + cp.z * cq.z;
+        let m = dst.len();
+        let (xs, ys, zs) = (&rx[p..p + m], &ry[p..p + m], &rz[p..p + m]);
+        for q in 0..m {
+            dst[q] += a * xs[q] + b * ys[q] + c * zs[q];
         }
     }
 }
@@ -258,8 +262,9 @@ impl Problem<Dyn> for MultiProblem<'_> {
         let k = self.sources.len();
         let n = dim(k, self.unknowns);
         let bases: Vec<_> = x.magnets.iter().map(|m| tangent_basis(&m.axis)).collect();
-        // column c of the weighted 3 × n row block of one sensor
+        // the 3 × n Jacobian block of one sensor by columns, then its three weighted rows
         let mut jb = vec![Vector3::<f64>::zeros(); n];
+        let mut rows = vec![0.0; 3 * n];
         let mut upper = vec![0.0; n * n]; // JᵀJ, upper triangle, row-major
         let mut g = vec![0.0; n];
         let mut c = 0.0;
@@ -269,12 +274,14 @@ impl Problem<Dyn> for MultiProblem<'_> {
                 continue;
             }
             let bm = self.sensor_block(x, i, &bases, &mut jb);
-            for col in jb.iter_mut() {
-                *col = col.component_mul(w);
+            let (rx, rest) = rows.split_at_mut(n);
+            let (ry, rz) = rest.split_at_mut(n);
+            for (((col, vx), vy), vz) in jb.iter().zip(rx.iter_mut()).zip(ry.iter_mut()).zip(rz.iter_mut()) {
+                (*vx, *vy, *vz) = (col.x * w.x, col.y * w.y, col.z * w.z);
             }
             let r = weighted_residual(&bm, &f.readings[i], w);
             c += r.norm_squared();
-            add_block(&mut upper, &mut g, &jb, &r);
+            add_rows3(&mut upper, &mut g, [rx, ry, rz], &r);
         }
         for p in 0..n {
             jtr[p] = g[p];
