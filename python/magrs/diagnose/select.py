@@ -13,6 +13,10 @@ child model: ΔBIC = Δχ² − k ln M above ``bic_min``, plausible parameters
 (K folds grouped by configuration, each refit by one Gauss–Newton step from
 the full fit), and an improvement that is not a partial fit concentrated at a
 few sensors that stay inconsistent with noise (:func:`concentration_limit`).
+A significant candidate with nothing to fit (the magnet body the rig
+declares) is fitted first, and the other candidates on the model with it
+(:func:`_fixed_first`): fitted after terms with parameters, those would have
+taken its residual.
 Each child then makes backward moves (:func:`drop_redundant`: an earlier term
 a later one explains better, or whose gain has become a partial fit, is
 dropped) and looks for faulty axes again. The frontier keeps the
@@ -663,10 +667,53 @@ def _copy_state(st: State) -> State:
     return State(st.model, copy_terms(st.accepted), st.chi2, st.n_par)
 
 
+def _child(ctx: Context, st: State, cand: _Screened) -> Optional[State]:
+    """The model ``st`` with a screened candidate if it passes every test
+    (:func:`try_accept`), with the terms it made redundant dropped and
+    faulty axes looked for again; None if it does not pass."""
+    child = try_accept(ctx, st, cand)
+    if child is None:
+        return None
+    child = drop_redundant(ctx, child)
+    # a faulty axis hides behind a poor prediction: look again with the model as fitted so far
+    add_faults(ctx, child, child.model.predict(child.accepted), again=True)
+    return child
+
+
+def _rebased(base: State, cand: _Screened) -> _Screened:
+    """A candidate screened against a parent model, its trial rebuilt on ``base`` (the parent plus more)."""
+    return _Screened(cand.score, copy_terms(base.accepted) + copy_terms([cand.term]), None)
+
+
+def _fixed_first(ctx: Context, st: State, scores: list[_Screened], kids: list[State]) -> State:
+    """Fit the significant candidates with nothing to fit first (another
+    source model: the body the rig declares, ``finite_magnet_size``); each
+    one that passes is a child (in ``kids``) and the base the other
+    candidates are fitted on. It costs no parameter, so it cannot lose by
+    BIC to a sibling, yet fitted after terms with parameters it no longer
+    fits: they have taken part of its residual (a marker offset of a few mm
+    and a plate of the wrong depth mimic the near field of a ring magnet;
+    independent seed 36), and with the magnet a point dipole the search
+    needs two more expansions and far more parameters to reach the noise.
+    The model the remaining candidates are fitted on is returned."""
+    for cand in scores:
+        if cand.term.free or cand.score < ctx.settings.bic_min or not ctx.worth_fitting(cand.term.name, st):
+            continue
+        if ctx.over_budget():
+            break
+        child = _child(ctx, st, cand)
+        if child is not None:
+            kids.append(child)
+            st = child
+    return st
+
+
 def _expand(ctx: Context, st: State, pool: list[type[Effect]]) -> list[State]:
-    """The children of a model in the beam: each of the best screened
-    candidates that passes every test (up to ``Settings.branch``), with the
-    terms it made redundant dropped and faulty axes looked for again."""
+    """The children of a model in the beam: the candidates with nothing to
+    fit that pass (:func:`_fixed_first`), then each of the best screened
+    candidates that passes every test (up to ``Settings.branch``), fitted on
+    the model with the former, with the terms it made redundant dropped and
+    faulty axes looked for again."""
     if sum(t.effect.candidate for t in st.accepted) >= ctx.settings.max_effects:
         return []
     cands = [c for c in pool if c.name not in st.tried and c.name not in {t.name for t in st.accepted}]
@@ -674,21 +721,24 @@ def _expand(ctx: Context, st: State, pool: list[type[Effect]]) -> list[State]:
     scores = screen(ctx, st, cands)
     ctx.say("  screening dBIC: " + ", ".join(f"{s.term.name} {s.score:.3g}" for s in scores[:20]))
     kids: list[State] = []
+    base = _fixed_first(ctx, st, scores, kids)
+    if kids and kids[-1].chi2 / ctx.dof(kids[-1].n_par) <= ctx.settings.chi2_target:
+        return kids
+    n_fixed = len(kids)
+    have = {t.name for t in base.accepted}
+    scores = [s for s in scores if s.term.free and s.term.name not in have]
     for n_fit, cand in enumerate(scores[: ctx.settings.fits_when_stuck]):
-        if cand.score < ctx.settings.bic_min or len(kids) >= ctx.settings.branch:
+        if cand.score < ctx.settings.bic_min or len(kids) - n_fixed >= ctx.settings.branch:
             break
-        if n_fit >= ctx.settings.fits_per_model and kids:
+        if n_fit >= ctx.settings.fits_per_model and len(kids) > n_fixed:
             break  # further down the screening list only while no candidate has passed
-        if not ctx.worth_fitting(cand.term.name, st):
+        if not ctx.worth_fitting(cand.term.name, base):
             continue
         if ctx.over_budget():
             break
-        child = try_accept(ctx, st, cand)
+        child = _child(ctx, base, cand if base is st else _rebased(base, cand))
         if child is None:
             continue
-        child = drop_redundant(ctx, child)
-        # a faulty axis hides behind a poor prediction: look again with the model as fitted so far
-        add_faults(ctx, child, child.model.predict(child.accepted), again=True)
         kids.append(child)
         if child.chi2 / ctx.dof(child.n_par) <= ctx.settings.chi2_target:
             break  # consistent with noise: no sibling is needed
