@@ -530,7 +530,9 @@ def _reject(ctx: Context, st: State, cand: _Screened, why: str, pair: bool) -> N
         ctx.say(f"  ... not with it either: {why}")
 
 
-def try_accept(ctx: Context, st: State, cand: _Screened, *, pair: bool = True) -> Optional[State]:
+def try_accept(
+    ctx: Context, st: State, cand: _Screened, *, pair: bool = True, local_pair: bool = True
+) -> Optional[State]:
     """Fit a screened candidate (the new terms of ``cand.trial``) jointly with
     the terms of ``st``; the model with it (a new state, ``st`` unchanged) if
     it passes every test, else None (``pair``: a partial fit concentrated at a
@@ -551,7 +553,7 @@ def try_accept(ctx: Context, st: State, cand: _Screened, *, pair: bool = True) -
     dbic = st.chi2 - c2 - k * ctx.ln_m
     why, ho_drop, rj = _why_not(ctx, st, cand, dbic, trial_model)
     if why:
-        if pair and why.startswith(CONCENTRATED):
+        if pair and local_pair and why.startswith(CONCENTRATED):
             child = _with_local_object(ctx, st, cand, State(trial_model, trial, c2, st.n_par + k))
             if child is not None:
                 return child
@@ -667,11 +669,12 @@ def _copy_state(st: State) -> State:
     return State(st.model, copy_terms(st.accepted), st.chi2, st.n_par)
 
 
-def _child(ctx: Context, st: State, cand: _Screened) -> Optional[State]:
+def _child(ctx: Context, st: State, cand: _Screened, *, local_pair: bool = True) -> Optional[State]:
     """The model ``st`` with a screened candidate if it passes every test
-    (:func:`try_accept`), with the terms it made redundant dropped and
-    faulty axes looked for again; None if it does not pass."""
-    child = try_accept(ctx, st, cand)
+    (:func:`try_accept`; ``local_pair``: a partial fit is tried again with a
+    local object), with the terms it made redundant dropped and faulty axes
+    looked for again; None if it does not pass."""
+    child = try_accept(ctx, st, cand, local_pair=local_pair)
     if child is None:
         return None
     child = drop_redundant(ctx, child)
@@ -685,7 +688,7 @@ def _rebased(base: State, cand: _Screened) -> _Screened:
     return _Screened(cand.score, copy_terms(base.accepted) + copy_terms([cand.term]), None)
 
 
-def _fixed_first(ctx: Context, st: State, scores: list[_Screened], kids: list[State]) -> State:
+def _fixed_first(ctx: Context, st: State, scores: list[_Screened], kids: list[State]) -> tuple[State, set[str]]:
     """Fit the significant candidates with nothing to fit first (another
     source model: the body the rig declares, ``finite_magnet_size``); each
     one that passes is a child (in ``kids``) and the base the other
@@ -695,17 +698,38 @@ def _fixed_first(ctx: Context, st: State, scores: list[_Screened], kids: list[St
     and a plate of the wrong depth mimic the near field of a ring magnet;
     independent seed 36), and with the magnet a point dipole the search
     needs two more expansions and far more parameters to reach the noise.
-    The model the remaining candidates are fitted on is returned."""
+    The model the remaining candidates are fitted on is returned, with the
+    names of the terms fitted here (the next step does not fit them again; a child
+    that is more than the base plus the term is not a base: :func:`_adds_only`).
+    Only a term never rejected before is fitted first, without the retry with
+    a local object: the body of a magnet that stays near a few sensors is a
+    partial fit there until the terms of the rest are in (independent seed 6),
+    and a fit of it in every expansion would spend the budget."""
+    done: set[str] = set()
     for cand in scores:
-        if cand.term.free or cand.score < ctx.settings.bic_min or not ctx.worth_fitting(cand.term.name, st):
-            continue
+        if cand.term.free or cand.score < ctx.settings.bic_min or cand.term.name in ctx.rejected_in:
+            continue  # once rejected anywhere, the term waits for its rank like any other
         if ctx.over_budget():
             break
-        child = _child(ctx, st, cand)
-        if child is not None:
-            kids.append(child)
+        done.add(cand.term.name)
+        child = _child(ctx, st, cand, local_pair=False)
+        if child is None:
+            continue
+        kids.append(child)
+        if _adds_only(st, child, cand.term.name):
             st = child
-    return st
+    return st, done
+
+
+def _adds_only(st: State, child: State, name: str) -> bool:
+    """Whether ``child`` is ``st`` plus the term ``name`` (and faulty axes):
+    not a pair with a local object, nor with ``name`` or an earlier term
+    dropped by the backward moves."""
+
+    def terms(s: State) -> set[str]:
+        return {k for k in _key(s) if not k.startswith(FaultySensor.name + "/")}
+
+    return terms(child) == terms(st) | {name}
 
 
 def _expand(ctx: Context, st: State, pool: list[type[Effect]]) -> list[State]:
@@ -721,12 +745,12 @@ def _expand(ctx: Context, st: State, pool: list[type[Effect]]) -> list[State]:
     scores = screen(ctx, st, cands)
     ctx.say("  screening dBIC: " + ", ".join(f"{s.term.name} {s.score:.3g}" for s in scores[:20]))
     kids: list[State] = []
-    base = _fixed_first(ctx, st, scores, kids)
+    base, done = _fixed_first(ctx, st, scores, kids)
     if kids and kids[-1].chi2 / ctx.dof(kids[-1].n_par) <= ctx.settings.chi2_target:
         return kids
     n_fixed = len(kids)
-    have = {t.name for t in base.accepted}
-    scores = [s for s in scores if s.term.free and s.term.name not in have]
+    done |= {t.name for t in base.accepted}
+    scores = [s for s in scores if s.term.name not in done]
     for n_fit, cand in enumerate(scores[: ctx.settings.fits_when_stuck]):
         if cand.score < ctx.settings.bic_min or len(kids) - n_fixed >= ctx.settings.branch:
             break
