@@ -14,7 +14,9 @@ Figures (all printed, with their targets):
 * three magnets: the share within 3 mm (>= 90 %);
 * tracking two magnets on crossing paths for 10 s at 200 Hz: identity swaps
   (0), mean error vs mean bound (<= 1.2x), warm cost per frame vs one magnet
-  tracked on the same frames (<= 4x);
+  tracked on the same frames (<= 4x; CPU time of this thread, the two runs
+  interleaved three times and the fastest of each kept: a shared machine's
+  other jobs only ever slow a run down);
 * cold solve of two magnets per frame on one core (<= 2 ms).
 
 The bound of a frame is the joint Cramér–Rao bound at the true poses
@@ -28,6 +30,7 @@ Run: ``python3 benchmarks/multi_magnet.py [--frames 400] [--seed 0]``.
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import numpy as np
@@ -108,18 +111,20 @@ def crossing(n: int, rate_hz: float) -> np.ndarray:
 
 
 def tracking(
-    rig: magrs.Rig, rng: np.random.Generator, rate_hz: float = 200.0, seconds: float = 10.0
+    rig: magrs.Rig, rng: np.random.Generator, rate_hz: float = 200.0, seconds: float = 10.0, repeat: int = 3
 ) -> dict[str, float]:
     n = round(rate_hz * seconds)
     truth = crossing(n, rate_hz)
     b = magpylib_readings(rig, truth, rng)
-    t0 = time.perf_counter()
-    res = magrs.localize(b, rig, n_magnets=2, init=truth[0], track=True, threads=1)
-    warm2 = (time.perf_counter() - t0) / n
     one_b = magpylib_readings(rig, truth[:, :1], rng)
-    t0 = time.perf_counter()
-    one = magrs.localize(one_b, rig, init=truth[0, 0], track=True, threads=1)
-    warm1 = (time.perf_counter() - t0) / n
+    warm2 = warm1 = math.inf
+    for _ in range(repeat):  # interleaved, the fastest of each: the least disturbed by other jobs
+        t0 = time.thread_time()
+        res = magrs.localize(b, rig, n_magnets=2, init=truth[0], track=True, threads=1)
+        warm2 = min(warm2, (time.thread_time() - t0) / n)
+        t0 = time.thread_time()
+        one = magrs.localize(one_b, rig, init=truth[0, 0], track=True, threads=1)
+        warm1 = min(warm1, (time.thread_time() - t0) / n)
     err = np.linalg.norm(res.pose[..., :3] - truth[..., :3], axis=-1)  # identities as given by init
     crb = bound_at_truth(rig, truth)
     pe1, _ = magrs.pose_errors(one.pose, truth[:, 0])

@@ -27,17 +27,20 @@
 //! Sensor axes, per-axis sigmas and ranges act exactly as in
 //! [`super::localize`] (the same [`Frame`] weights and rotations).
 
-use nalgebra::{DMatrix, DVector, Dyn, Vector3};
+use nalgebra::{Const, DMatrix, DVector, Dyn, SMatrix, SVector, Vector3};
 use rayon::prelude::*;
 
 use super::localize::{
     frame_weights_axes, grid_seeds, localize_from, validate, weighted_residual, workspace_grid, Batch, Frame,
     LocalizeOptions, Unknowns,
 };
-use super::solver::{solve, Problem, Termination};
+use super::solver::{solve, LmReport, Problem, Termination};
 use crate::error::{Error, Result};
 use crate::geometry::{exp_map, tangent_basis, PoseState};
 use crate::physics::fields::{dipole_matrix, Dipole, Source};
+
+/// Initial LM damping of a warm-started (tracked) frame.
+pub const WARM_DAMPING: f64 = 1e-5;
 
 /// The most magnets one solve takes (permutation matching is exhaustive).
 pub const MAX_MAGNETS: usize = 8;
@@ -214,10 +217,11 @@ impl<'a> MultiProblem<'a> {
 
 /// `upper += Bᵀ B` (upper triangle of an n × n row-major buffer) and `g += Bᵀ r`
 /// for one sensor's weighted 3 × n Jacobian block `B`, given by its rows, and
-/// its weighted residual (the rows contiguous, so the inner loop can be packed).
+/// its weighted residual (the rows contiguous, so the inner loop can be packed);
+/// `N` the length n when known at compile time, else 0.
 #[inline]
-fn add_rows3(upper: &mut [f64], g: &mut [f64], [rx, ry, rz]: [&mut [f64]; 3], r: &Vector3<f64>) {
-    let n = rx.len();
+fn add_rows3<const N: usize>(upper: &mut [f64], g: &mut [f64], [rx, ry, rz]: [&mut [f64]; 3], r: &Vector3<f64>) {
+    let n = if N > 0 { N } else { rx.len() };
     for p in 0..n {
         let (a, b, c) = (rx[p], ry[p], rz[p]);
         g[p] += a * r.x + b * r.y + c * r.z;
@@ -242,14 +246,15 @@ fn model_reading(sources: &[&dyn Source], frame: &Frame, x: &MultiState, i: usiz
     }
 }
 
-impl Problem<Dyn> for MultiProblem<'_> {
-    type State = MultiState;
+/// Largest joint dimension: `5 K + K + 3` for [`MAX_MAGNETS`].
+const MAX_DIM: usize = 6 * MAX_MAGNETS + 3;
 
-    fn dim(&self) -> Dyn {
-        Dyn(dim(self.sources.len(), self.unknowns))
+impl MultiProblem<'_> {
+    fn n_dim(&self) -> usize {
+        dim(self.sources.len(), self.unknowns)
     }
 
-    fn cost(&self, x: &MultiState) -> f64 {
+    fn cost_of(&self, x: &MultiState) -> f64 {
         let f = self.frame;
         (0..f.sensors.len())
             .filter(|&i| f.weights[i].iter().any(|&w| w != 0.0))
@@ -257,44 +262,49 @@ impl Problem<Dyn> for MultiProblem<'_> {
             .sum()
     }
 
-    fn linearize(&self, x: &MultiState, jtj: &mut DMatrix<f64>, jtr: &mut DVector<f64>) -> f64 {
+    /// `JᵀJ` into `jtj` (n × n, column-major, zeroed here) and `Jᵀr` into `jtr`
+    /// (n); returns the cost. Scratch on the stack (no allocation). `N` is the
+    /// dimension when known at compile time (its loops then unrolled), else 0.
+    fn accumulate<const N: usize>(&self, x: &MultiState, jtj: &mut [f64], jtr: &mut [f64]) -> f64 {
         let f = self.frame;
-        let k = self.sources.len();
-        let n = dim(k, self.unknowns);
-        let bases: Vec<_> = x.magnets.iter().map(|m| tangent_basis(&m.axis)).collect();
+        let n = if N > 0 { N } else { self.n_dim() };
+        debug_assert!(n <= MAX_DIM && jtj.len() == n * n && jtr.len() == n);
+        let mut bases = [(Vector3::zeros(), Vector3::zeros()); MAX_MAGNETS];
+        for (b, m) in bases.iter_mut().zip(&x.magnets) {
+            *b = tangent_basis(&m.axis);
+        }
         // the 3 × n Jacobian block of one sensor by columns, then its three weighted rows
-        let mut jb = vec![Vector3::<f64>::zeros(); n];
-        let mut rows = vec![0.0; 3 * n];
-        let mut upper = vec![0.0; n * n]; // JᵀJ, upper triangle, row-major
-        let mut g = vec![0.0; n];
+        let mut jb = [Vector3::<f64>::zeros(); MAX_DIM];
+        let jb = &mut jb[..n];
+        let mut rows = [0.0; 3 * MAX_DIM];
+        jtj.fill(0.0);
+        jtr.fill(0.0);
         let mut c = 0.0;
         for i in 0..f.sensors.len() {
             let w = &f.weights[i];
             if w.iter().all(|&v| v == 0.0) {
                 continue;
             }
-            let bm = self.sensor_block(x, i, &bases, &mut jb);
-            let (rx, rest) = rows.split_at_mut(n);
+            let bm = self.sensor_block(x, i, &bases, jb);
+            let (rx, rest) = rows[..3 * n].split_at_mut(n);
             let (ry, rz) = rest.split_at_mut(n);
             for (((col, vx), vy), vz) in jb.iter().zip(rx.iter_mut()).zip(ry.iter_mut()).zip(rz.iter_mut()) {
                 (*vx, *vy, *vz) = (col.x * w.x, col.y * w.y, col.z * w.z);
             }
             let r = weighted_residual(&bm, &f.readings[i], w);
             c += r.norm_squared();
-            add_rows3(&mut upper, &mut g, [rx, ry, rz], &r);
+            // row-major upper triangle = column-major lower triangle
+            add_rows3::<N>(jtj, jtr, [rx, ry, rz], &r);
         }
         for p in 0..n {
-            jtr[p] = g[p];
-            for q in p..n {
-                let v = upper[p * n + q];
-                jtj[(p, q)] = v;
-                jtj[(q, p)] = v;
+            for q in p + 1..n {
+                jtj[q * n + p] = jtj[p * n + q]; // (p, q) from (q, p)
             }
         }
         c
     }
 
-    fn retract(&self, x: &MultiState, d: &DVector<f64>) -> MultiState {
+    fn retract_by(&self, x: &MultiState, d: &[f64]) -> MultiState {
         let k = self.sources.len();
         let ik = 5 * k;
         let mut y = x.clone();
@@ -313,8 +323,59 @@ impl Problem<Dyn> for MultiProblem<'_> {
         y
     }
 
-    fn state_norm(&self, x: &MultiState) -> f64 {
+    fn norm_of(&self, x: &MultiState) -> f64 {
         x.magnets.iter().map(|m| m.position.norm_squared()).sum::<f64>().sqrt() + 1.0
+    }
+}
+
+impl Problem<Dyn> for MultiProblem<'_> {
+    type State = MultiState;
+
+    fn dim(&self) -> Dyn {
+        Dyn(self.n_dim())
+    }
+
+    fn cost(&self, x: &MultiState) -> f64 {
+        self.cost_of(x)
+    }
+
+    fn linearize(&self, x: &MultiState, jtj: &mut DMatrix<f64>, jtr: &mut DVector<f64>) -> f64 {
+        self.accumulate::<0>(x, jtj.as_mut_slice(), jtr.as_mut_slice())
+    }
+
+    fn retract(&self, x: &MultiState, d: &DVector<f64>) -> MultiState {
+        self.retract_by(x, d.as_slice())
+    }
+
+    fn state_norm(&self, x: &MultiState) -> f64 {
+        self.norm_of(x)
+    }
+}
+
+/// The same problem with a compile-time dimension (`P` = its joint dimension:
+/// stack matrices in the LM, the common sizes of two and three magnets).
+impl<const P: usize> Problem<Const<P>> for MultiProblem<'_> {
+    type State = MultiState;
+
+    fn dim(&self) -> Const<P> {
+        debug_assert_eq!(P, self.n_dim());
+        Const
+    }
+
+    fn cost(&self, x: &MultiState) -> f64 {
+        self.cost_of(x)
+    }
+
+    fn linearize(&self, x: &MultiState, jtj: &mut SMatrix<f64, P, P>, jtr: &mut SVector<f64, P>) -> f64 {
+        self.accumulate::<P>(x, jtj.as_mut_slice(), jtr.as_mut_slice())
+    }
+
+    fn retract(&self, x: &MultiState, d: &SVector<f64, P>) -> MultiState {
+        self.retract_by(x, d.as_slice())
+    }
+
+    fn state_norm(&self, x: &MultiState) -> f64 {
+        self.norm_of(x)
     }
 }
 
@@ -349,10 +410,24 @@ pub fn solve_joint(
     used: usize,
 ) -> MultiResult {
     let pb = MultiProblem::new(sources, frame, opts.base.unknowns);
-    let rep = solve::<Dyn, _>(&pb, x0, &opts.base.lm);
     let d = opts.dim();
+    let rep = match d {
+        10 => fixed::<10>(&pb, x0, opts),
+        12 => fixed::<12>(&pb, x0, opts),
+        13 => fixed::<13>(&pb, x0, opts),
+        15 => fixed::<15>(&pb, x0, opts),
+        _ => solve::<Dyn, _>(&pb, x0, &opts.base.lm),
+    };
     let sigma2 = opts.base.sigma * opts.base.sigma;
-    let covariance = match rep.jtj.clone().try_inverse() {
+    // JᵀJ is symmetric positive definite where the pose is determined (Cholesky,
+    // half the work of an LU inverse); else the LU inverse, or NaN
+    let covariance = match rep
+        .jtj
+        .clone()
+        .cholesky()
+        .map(|c| c.inverse())
+        .or_else(|| rep.jtj.clone().try_inverse())
+    {
         Some(inv) => inv * sigma2,
         None => DMatrix::repeat(d, d, f64::NAN),
     };
@@ -369,6 +444,19 @@ pub fn solve_joint(
         n_used: used,
         multistart: false,
         covariance,
+    }
+}
+
+/// The LM at a compile-time dimension, its report with a run-time one.
+fn fixed<const P: usize>(pb: &MultiProblem, x0: MultiState, opts: &MultiOptions) -> LmReport<MultiState, Dyn> {
+    let r = solve::<Const<P>, _>(pb, x0, &opts.base.lm);
+    LmReport {
+        x: r.x,
+        cost: r.cost,
+        iterations: r.iterations,
+        evaluations: r.evaluations,
+        termination: r.termination,
+        jtj: DMatrix::from_column_slice(P, P, r.jtj.as_slice()),
     }
 }
 
@@ -893,7 +981,13 @@ pub fn localize_multi_warm(
     if !opts.base.unknowns.background {
         start.background = Vector3::zeros();
     }
-    let warm = solve_joint(sources, frame, start.clone(), opts, used);
+    // A warm start is near the minimum: little damping to start with (the coupled
+    // K-magnet problem converges in 3.1 instead of 4.0 linearisations on average
+    // with 1e-5 instead of 1e-3 on the crossing tracks of benchmarks/multi_magnet.py;
+    // a failed step raises it as usual).
+    let mut warm_opts = opts.clone();
+    warm_opts.base.lm.initial_damping = opts.base.lm.initial_damping.min(WARM_DAMPING);
+    let warm = solve_joint(sources, frame, start.clone(), &warm_opts, used);
     let limit = opts.base.restart_rms.max(3.0 * prev_rms.unwrap_or(0.0));
     if warm.converged() && warm.rms <= limit {
         return warm;
@@ -1166,6 +1260,59 @@ mod tests {
             let c6 = r[0].covariance6();
             assert_eq!(c6.nrows(), 6 * truth.len());
             assert!(c6[(0, 0)] > 0.0 && c6[(0, 0)].is_finite());
+        }
+    }
+
+    #[test]
+    fn fixed_dimension_solve_equals_the_run_time_one() {
+        // the LM at Const<P> (the sizes solve_joint specialises) and at Dyn: same
+        // iterations, states and JᵀJ, for K = 2 with and without strengths and background
+        let s = grid();
+        let k = 2.53e8;
+        let truth = vec![
+            magnet([-30.0, 20.0, 80.0], [0.2, 0.1, 1.0], k),
+            magnet([40.0, -30.0, 110.0], [-0.5, 0.3, 0.8], k),
+        ];
+        let mut b = readings(&s, &truth);
+        for (i, v) in b.iter_mut().enumerate() {
+            *v += Vector3::new(0.3, -0.2, 0.1) * ((i % 5) as f64 - 2.0); // a residual
+        }
+        let mut start = MultiState {
+            magnets: truth.clone(),
+            background: Vector3::zeros(),
+        };
+        start.magnets[0].position += Vector3::new(1.0, -0.5, 0.8);
+        start.magnets[1].axis = (start.magnets[1].axis + Vector3::new(0.05, 0.0, -0.02)).normalize();
+        let mut w = vec![Vector3::zeros(); s.len()];
+        frame_weights_axes(
+            &b,
+            f64::INFINITY,
+            &crate::solve::localize::SensorAxes::default(),
+            &mut w,
+        );
+        let frame = Frame::new(&s, &b, &w);
+        for (strength, background) in [(false, false), (true, false), (false, true), (true, true)] {
+            let base = LocalizeOptions {
+                unknowns: Unknowns { strength, background },
+                ..LocalizeOptions::default()
+            };
+            let opts = MultiOptions::new(base, vec![k; 2]);
+            let pb = MultiProblem::new(&[&Dipole, &Dipole], &frame, base.unknowns);
+            let dynamic = solve::<Dyn, _>(&pb, start.clone(), &base.lm);
+            let fixed = match opts.dim() {
+                10 => fixed::<10>(&pb, start.clone(), &opts),
+                12 => fixed::<12>(&pb, start.clone(), &opts),
+                13 => fixed::<13>(&pb, start.clone(), &opts),
+                15 => fixed::<15>(&pb, start.clone(), &opts),
+                d => panic!("dimension {d} not specialised"),
+            };
+            assert_eq!(dynamic.iterations, fixed.iterations);
+            assert_eq!(dynamic.termination, fixed.termination);
+            for (a, c) in dynamic.x.magnets.iter().zip(&fixed.x.magnets) {
+                assert!((a.position - c.position).norm() < 1e-12 && (a.axis - c.axis).norm() < 1e-12);
+            }
+            let scale = dynamic.jtj.amax();
+            assert!((dynamic.jtj - fixed.jtj).amax() <= 1e-12 * scale);
         }
     }
 
