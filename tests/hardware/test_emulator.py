@@ -209,3 +209,27 @@ def test_emulate_stops_on_sigterm_at_any_moment_of_its_loop():
                     rd.read()
                 p.terminate()
                 assert p.wait(timeout=5) == 0  # (stopped within the reader's settle time: no summary)
+
+
+def test_emulate_stops_on_two_quick_signals():
+    """Two signals 0-2 ms apart (a double Ctrl-C, or SIGINT then timeout's SIGTERM), 15 times at
+    random moments of a running, read ``magrs emulate``: each run ends within 5 s (the second
+    handler may run inside the first one's ``stop.set()``: a lock there would hang), with exit
+    status 0, or the second signal's default outcome when it came after the handlers were restored."""
+    import random
+    import signal
+
+    rng = random.Random(7)
+    for _ in range(15):
+        with emulator("--rate", "1000") as (p, port):
+            with SerialReader(port) as rd:
+                t_end = time.monotonic() + rng.uniform(0.05, 0.3)
+                while time.monotonic() < t_end:
+                    rd.read()
+                p.send_signal(signal.SIGINT)
+                time.sleep(rng.uniform(0.0, 0.002))
+                second = rng.choice([signal.SIGINT, signal.SIGTERM])
+                p.send_signal(second)
+                # 0, or the second signal's own outcome once the handlers are restored: killed
+                # by it, or the CLI's 130 for a KeyboardInterrupt
+                assert p.wait(timeout=5) in (0, 130, -second)

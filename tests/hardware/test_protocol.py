@@ -260,3 +260,32 @@ def test_counts_to_uT_follows_the_rules_on_random_packets(n, seed, lsb, per_axis
     _b, _s, skipped, not_ready, saturated = convert_counts(counts, status, lsb, range_uT)
     assert skipped == int(((status & 4) != 0).sum()) and not_ready == int(((status & 5) == 0).sum())
     assert saturated == int(rsat.any(axis=1).sum())
+
+
+def test_stop_flag_is_an_event_whose_set_takes_no_lock():
+    """StopFlag: set/clear/is_set/wait as threading.Event's; ``set`` works while the event's lock is
+    held (as it is when a second signal lands inside the first handler's ``Event.set``), where
+    ``threading.Event.set`` would block for ever."""
+    import threading
+    import time
+
+    from magrs.hardware.protocol import StopFlag
+
+    f = StopFlag()
+    assert isinstance(f, threading.Event) and not f.is_set()
+    t0 = time.perf_counter()
+    assert f.wait(0.05) is False and time.perf_counter() - t0 >= 0.045
+    with f._cond:  # the lock threading.Event.set would take
+        f.set()
+    assert f.is_set() and f.wait(0.0) is True and f.wait() is True
+    f.clear()
+    assert not f.is_set()
+    threading.Timer(0.05, f.set).start()  # set from another thread wakes a waiter
+    assert f.wait(5.0) is True
+    plain = threading.Event()
+    with plain._cond:
+        t = threading.Thread(target=plain.set, daemon=True)
+        t.start()
+        t.join(0.2)
+        assert t.is_alive()  # the stock Event blocks on its held lock: what StopFlag avoids
+    t.join(1.0)

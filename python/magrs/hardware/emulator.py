@@ -40,7 +40,15 @@ from .._validate import int_option
 from ..errors import MagrsError
 from ..physics.simulation import rig_magnets, simulate
 from ..rig import Rig
-from .protocol import STATUS_OVERFLOW, STATUS_READY, STATUS_SKIPPED, cobs_encode, packet_payload, sleep_unless_stopped
+from .protocol import (
+    STATUS_OVERFLOW,
+    STATUS_READY,
+    STATUS_SKIPPED,
+    StopFlag,
+    cobs_encode,
+    packet_payload,
+    sleep_unless_stopped,
+)
 
 TRAJECTORIES = ("circle", "random-walk", "static")
 """Trajectories of :class:`Emulator`."""
@@ -553,7 +561,7 @@ class Emulator:
             raise MagrsError(f"seconds: must be > 0, got {seconds!r}")
         if frames is None and seconds is not None:
             frames = max(1, round(seconds * self.rate_hz))
-        ev = stop or threading.Event()
+        ev = stop or StopFlag()
         r = self.report
         it = self.frames()
         t0 = time.perf_counter()
@@ -760,7 +768,7 @@ def run_emulator(
         The exit status (0).
     """
     _warn_baud(emulator, baudrate, err)
-    stop = threading.Event()
+    stop = StopFlag()
     log_cm = open(fault_log, "w") if fault_log else contextlib.nullcontext(None)
     with _stop_on_signals(stop), log_cm as log, _Output(port, baudrate, stop) as dest:
         print(f"PORT {dest.name}", file=out, flush=True)

@@ -15,7 +15,6 @@ import contextlib
 import math
 import select
 import sys
-import threading
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -35,6 +34,7 @@ from .protocol import (
     BinaryDecoder,
     Counters,
     Packet,
+    StopFlag,
     convert_counts,
     make_decoder,
     range_for,
@@ -327,7 +327,7 @@ class SerialReader:
         self.stall_timeout = stall_timeout
         self.reconnect = bool(reconnect)
         self.reconnect_timeout = reconnect_timeout
-        self._stop = threading.Event()
+        self._stop = StopFlag()
         self._queue: deque[Frame] = deque()
         self._owned = isinstance(port, str)
         self.url = port if isinstance(port, str) else str(getattr(port, "port", None) or repr(port))

@@ -121,6 +121,39 @@ def sleep_unless_stopped(stop: threading.Event, seconds: float, slice_s: float =
     return True
 
 
+class StopFlag(threading.Event):
+    """A stop request: a :class:`threading.Event` whose :meth:`set` takes no lock.
+
+    ``threading.Event.set`` takes the event's lock; a SIGINT/SIGTERM handler that
+    calls it while the main thread is itself inside ``set`` (a second Ctrl-C during
+    the first handler) waits on that lock for ever. Here ``set`` is one attribute
+    store (atomic under the GIL) and :meth:`wait` polls in slices (nothing waits on
+    the lock, so ``set`` has no one to notify). The stop events of the serial
+    reader and the emulator are StopFlags.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._requested = False
+
+    def set(self) -> None:
+        self._requested = True
+
+    def clear(self) -> None:
+        self._requested = False
+
+    def is_set(self) -> bool:
+        return self._requested
+
+    def wait(self, timeout: Optional[float] = None) -> bool:
+        """Block until set (True) or ``timeout`` s have passed (False)."""
+        if timeout is None:
+            while not self._requested:
+                time.sleep(0.02)
+            return True
+        return sleep_unless_stopped(self, timeout)
+
+
 # ------------------------------------------------------------------- packets
 @dataclass
 class Packet:
