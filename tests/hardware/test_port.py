@@ -59,6 +59,16 @@ def test_first_partial_segment_is_a_sync_discard():
     assert (c.sync_discards, c.framing_errors, c.seq_resets) == (1, 0, 1)
 
 
+def test_feed_takes_any_bytes_like_object_and_names_anything_else():
+    wire = encode_packet(5, 0, 0.1, np.ones((4, 3), np.int16))
+    for data in (wire, bytearray(wire), memoryview(wire), np.frombuffer(wire, np.uint8)):
+        acq = Acquisition("binary")
+        assert [f.seq for f in acq.feed(data)] == [5] and acq.counters.bytes == len(wire)
+    for bad in (12, "abc", None):
+        with pytest.raises(magrs.MagrsError, match="data: expected bytes"):
+            Acquisition("binary").feed(bad)
+
+
 def test_sequence_gaps_wrap_and_resets():
     acq = Acquisition("binary")
     c0 = np.zeros((1, 3), np.int16)

@@ -289,3 +289,25 @@ def test_stop_flag_is_an_event_whose_set_takes_no_lock():
         t.join(0.2)
         assert t.is_alive()  # the stock Event blocks on its held lock: what StopFlag avoids
     t.join(1.0)
+
+
+def test_counts_to_uT_and_sleep_reject_bad_values_by_name():
+    import threading
+
+    from magrs.hardware.protocol import counts_to_uT, sleep_unless_stopped
+
+    ok = counts_to_uT(np.array([[3, -3, 0]]), [1], 0.5, 800.0)[0]
+    np.testing.assert_array_equal(ok, [[1.5, -1.5, 0.0]])  # integer counts and status as lists
+    for counts, status, lsb, name in [
+        (np.zeros((2, 3)), [300, 1], 0.1, "status"),
+        (np.zeros((1, 3)), [-1], 0.1, "status"),
+        (np.zeros((1, 3)), [1.5], 0.1, "status"),
+        (np.array([["a", "b", "c"]]), [1], 0.1, "counts"),
+        (np.zeros((1, 3)), [1], "x", "lsb_uT"),
+    ]:
+        with pytest.raises(magrs.MagrsError, match=name):
+            counts_to_uT(counts, status, lsb, 800.0)
+    stop = threading.Event()
+    assert sleep_unless_stopped(stop, float("nan")) is False and sleep_unless_stopped(stop, -1.0) is False
+    stop.set()
+    assert sleep_unless_stopped(stop, float("nan")) is True

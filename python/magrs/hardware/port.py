@@ -210,8 +210,14 @@ class Acquisition:
 
     def feed(self, data: bytes, t_arrival: Optional[float] = None) -> list[Frame]:
         """Consume bytes read at host time ``t_arrival`` (``perf_counter`` s);
-        return the frames they complete. Never raises on bad data."""
+        return the frames they complete. Never raises on bad bytes (any bytes-like
+        object: bytes, bytearray, memoryview); anything else is a MagrsError."""
         ta = time.perf_counter() if t_arrival is None else t_arrival
+        if not isinstance(data, (bytes, bytearray)):
+            try:
+                data = memoryview(data).tobytes()  # a memoryview, an array of bytes (not an int)
+            except (TypeError, ValueError):
+                raise MagrsError(f"data: expected bytes, got {type(data).__name__}") from None
         self.counters.bytes += len(data)
         return [self._frame(p) for p in self.decoder.feed(data, ta) if self._fits(p)]
 

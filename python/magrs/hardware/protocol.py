@@ -112,6 +112,8 @@ def sleep_unless_stopped(stop: threading.Event, seconds: float, slice_s: float =
     while the main thread is inside ``Event.wait`` (holding the event's own lock between
     entering and releasing it) deadlocks on that lock; here the main thread never holds it.
     """
+    if not seconds > 0.0:  # also NaN: no sleep
+        return stop.is_set()
     t_end = time.perf_counter() + seconds
     while not stop.is_set():
         left = t_end - time.perf_counter()
@@ -655,10 +657,28 @@ def convert_counts(
     ``(B, saturated, sensors skipped, sensors not ready, sensors saturated)``."""
     c = np.asarray(counts)
     integer = c.dtype.kind in "iub"
+    st = np.asarray(status)
+    if c.dtype != np.int16 or st.dtype != np.uint8:  # not the decoder's own arrays: checked here
+        c, st = _numeric_counts(c, st)
+    try:
+        lsb = float(lsb_uT)
+    except (TypeError, ValueError):
+        raise MagrsError(f"lsb_uT: expected a number of uT per count, got {lsb_uT!r}") from None
+    return _core.counts_to_uT(c, st, lsb, range_for(range_uT, c.shape), integer=integer)
+
+
+def _numeric_counts(c: np.ndarray, st: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Counts as int16 or float64 and status bytes as uint8, else a MagrsError naming which."""
     if c.dtype != np.int16:
+        if c.dtype.kind not in "iubf":
+            raise MagrsError(f"counts: expected numbers, got an array of {c.dtype}")
         c = np.asarray(c, dtype=np.float64)
-    st = np.asarray(status, dtype=np.uint8)
-    return _core.counts_to_uT(c, st, float(lsb_uT), range_for(range_uT, c.shape), integer=integer)
+    if st.dtype != np.uint8:
+        if st.dtype.kind not in "iub" or (st.size and (st.min() < 0 or st.max() > 255)):
+            got = f"{st.dtype} {st.ravel()[:4].tolist()}"
+            raise MagrsError(f"status: expected status bytes (integers 0-255), got {got}")
+        st = st.astype(np.uint8)
+    return c, st
 
 
 def range_for(range_uT: Union[float, np.ndarray], shape: tuple[int, ...]) -> Union[float, np.ndarray]:
