@@ -209,10 +209,14 @@ impl<S: Source, const P: usize> Problem<Const<P>> for PoseProblem<'_, S> {
                     *col = rt * *col;
                 }
             }
-            for col in cols.iter_mut() {
-                *col = col.component_mul(w);
-            }
-            let r = weighted_residual(&bm, &f.readings[i], w);
+            let r = if w.x == 1.0 && w.y == 1.0 && w.z == 1.0 {
+                bm - f.readings[i] // unit weights (equal sigmas, nothing left out): nothing to scale
+            } else {
+                for col in cols.iter_mut() {
+                    *col = col.component_mul(w);
+                }
+                weighted_residual(&bm, &f.readings[i], w)
+            };
             c += r.norm_squared();
             add_block(jtj, jtr, &cols, &r);
         }
