@@ -192,6 +192,42 @@ mod tests {
     }
 
     #[test]
+    fn body_pose_columns_match_eval() {
+        struct ViaEval(BodySource);
+        impl Source for ViaEval {
+            fn field(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> Vector3<f64> {
+                self.0.field(r, u, k)
+            }
+            fn eval(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> FieldEval {
+                self.0.eval(r, u, k)
+            }
+        }
+        for model in ["exact", "octupole"] {
+            let src = match AnySource::from_name(model, "ring", 2.0, 5.0, 3.0).unwrap() {
+                AnySource::Body(b) => b,
+                AnySource::Dipole(_) => unreachable!(),
+            };
+            for (r, u) in [
+                (Vector3::new(12.0, -30.0, -95.0), Vector3::new(0.3, 0.4, 0.866)),
+                (Vector3::new(-0.5, 20.0, -8.0), Vector3::new(-0.9, 0.1, -0.2)),
+                (Vector3::new(3.0, 2.0, 9.0), Vector3::new(0.0, 0.0, 1.0)),
+            ] {
+                let u = u.normalize();
+                let (e1, e2) = tangent_basis(&u);
+                let (b, c) = src.pose_columns(&r, &u, 2.53e8, &e1, &e2);
+                let (b0, c0) = ViaEval(src).pose_columns(&r, &u, 2.53e8, &e1, &e2);
+                assert!((b - b0).norm() <= 1e-12 * b0.norm(), "{model}");
+                for j in 0..6 {
+                    assert!(
+                        (c[j] - c0[j]).norm() <= 1e-10 * c0[j].norm().max(1e-300),
+                        "{model} column {j}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
     fn on_axis_and_equatorial_limits() {
         let k = 2.5e8;
         let u = Vector3::new(0.0, 0.0, 1.0);
@@ -433,6 +469,40 @@ impl Source for BodySource {
                 db_dk: Vector3::repeat(f64::NAN),
             },
         }
+    }
+
+    /// The columns of [`Source::eval`] without its 3 × 3 axis derivative: with
+    /// `R = [e1 e2 u]` (the body frame, from the solver's own tangent basis),
+    /// `G = R G₁ Rᵀ k` and `w = u × e`, `dB/du · e = −B × w + G (r × w)`.
+    #[inline]
+    fn pose_columns(
+        &self,
+        r: &Vector3<f64>,
+        u: &Vector3<f64>,
+        k: f64,
+        e1: &Vector3<f64>,
+        e2: &Vector3<f64>,
+    ) -> (Vector3<f64>, [Vector3<f64>; 6]) {
+        let rot = Matrix3::from_columns(&[*e1, *e2, *u]);
+        let Some((b1, g1)) = self.body_eval(&(rot.transpose() * r), true) else {
+            return (Vector3::repeat(f64::NAN), [Vector3::repeat(f64::NAN); 6]);
+        };
+        let unit = rot * b1;
+        let b = unit * k;
+        let g = rot * (g1 * k) * rot.transpose();
+        let dt = |e: &Vector3<f64>| {
+            let w = u.cross(e);
+            g * r.cross(&w) - b.cross(&w)
+        };
+        let cols = [
+            -g.column(0).into_owned(),
+            -g.column(1).into_owned(),
+            -g.column(2).into_owned(),
+            dt(e1),
+            dt(e2),
+            unit,
+        ];
+        (b, cols)
     }
 }
 
