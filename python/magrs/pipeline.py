@@ -613,9 +613,9 @@ class Tracker:
             name = "fit_background" if self.fit_background else "fit_strength"
             raise MagrsError(f"{name}: with a calibrated model it is fitted on a batch; call Tracker.refit(B) first")
         b = frame_array(frame_uT, self._n_sensors)
+        t = None if t_s is None else _step_time(t_s)
         if self.n_magnets > 1:
             return self._multi_step(b)
-        t = None if t_s is None else _step_time(t_s)
         cal = self._calibrated_step()
         if cal is not None and self._prev is not None:
             return self._step_calibrated(cal, b, t)
@@ -768,7 +768,10 @@ class Tracker:
         takes the new solution (the scene changed)."""
         k = self.n_magnets
         if np.count_nonzero(np.abs(b) < self._range_uT) < 5 * k + self.min_components - 5:
-            self._prev = None
+            if self._prev is not None and self._lost_frames < MULTI_LOST_FRAMES:
+                self._lost_frames += 1  # a dropout is a glitch too: the track stays on the last frame explained
+            else:
+                self._prev, self._lost_frames = None, 0
             return StepResult(np.full((k, 6), np.nan), math.nan, np.full((k, 6, 6), np.nan), False,
                               covariance_joint=np.full((6 * k, 6 * k), np.nan))  # fmt: skip
         floor = 10.0 * self.rig.sensor.noise_uT

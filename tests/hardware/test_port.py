@@ -64,7 +64,7 @@ def test_feed_takes_any_bytes_like_object_and_names_anything_else():
     for data in (wire, bytearray(wire), memoryview(wire), np.frombuffer(wire, np.uint8)):
         acq = Acquisition("binary")
         assert [f.seq for f in acq.feed(data)] == [5] and acq.counters.bytes == len(wire)
-    for bad in (12, "abc", None):
+    for bad in (12, "abc", None, np.frombuffer(wire, np.uint8).astype(np.int64)):
         with pytest.raises(magrs.MagrsError, match="data: expected bytes"):
             Acquisition("binary").feed(bad)
 

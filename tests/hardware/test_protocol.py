@@ -304,6 +304,12 @@ def test_counts_to_uT_and_sleep_reject_bad_values_by_name():
         (np.zeros((1, 3)), [1.5], 0.1, "status"),
         (np.array([["a", "b", "c"]]), [1], 0.1, "counts"),
         (np.zeros((1, 3)), [1], "x", "lsb_uT"),
+        (np.zeros((1, 3)), [1], float("nan"), "lsb_uT"),
+        (np.zeros((1, 3)), [1], -1.0, "lsb_uT"),
+        (np.zeros((1, 3)), [1], 0.0, "lsb_uT"),
+        (np.zeros((2, 3)), 0, 0.1, "status"),
+        (np.zeros((2, 3)), np.zeros((2, 1), np.uint8), 0.1, "status"),
+        (np.zeros((2, 3)), [], 0.1, "status"),
     ]:
         with pytest.raises(magrs.MagrsError, match=name):
             counts_to_uT(counts, status, lsb, 800.0)

@@ -238,3 +238,27 @@ def test_localize_with_body_models_recovers_their_own_fields(rig, model):
             magrs.pose_errors(dip.pose, near)[0].mean()
             > 10 * magrs.pose_errors(magrs.localize(bd, rig, model="exact").pose, near)[0].mean()
         )
+
+
+def test_a_loose_ftol_does_not_end_the_solve_at_its_first_step():
+    """The LM's unevaluated final step is capped at 1e-8 of the cost whatever ``ftol`` is (found by
+    review: with ``ftol=1e-4`` every frame stopped after one lightly damped step, 4.9 mm median
+    error, reported converged); with ``ftol=1e-4`` the poses stay near the default solve's."""
+    from magrs import _core
+    from magrs.solve import source as src
+
+    rig = magrs.Rig.default()
+    rng = np.random.default_rng(1)
+    ws = rig.workspace
+    p = rng.uniform(ws.min_mm, ws.max_mm, (40, 3))
+    u = rng.normal(size=(40, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    b = magrs.simulate(rig, np.hstack([p, u]), noise=True, seed=2)
+    _, sigma, rng_uT = src.noise_and_range(rig, None, True)
+    kw = dict(src.source_kwargs(rig, "dipole"), sigma_uT=sigma, range_uT=rng_uT, rotations=rig.rotations,
+              workspace=ws.as_array())  # fmt: skip
+    tight = _core.localize(rig.sensor_positions, b, **kw)
+    loose = _core.localize(rig.sensor_positions, b, **kw, ftol=1e-4)
+    d = np.linalg.norm(loose["pose"][:, :3] - tight["pose"][:, :3], axis=1)
+    err = np.linalg.norm(tight["pose"][:, :3] - p, axis=1)
+    assert np.median(d) < 0.1 * np.median(err) and d.max() < 0.5

@@ -266,6 +266,30 @@ def test_step_keeps_identities_through_glitches_and_crossings() -> None:
     assert not any(steps[i].fit_ok for i in bad)
 
 
+def test_step_keeps_identities_through_dropped_frames() -> None:
+    """A frame with every reading missing (a dropout) or too few of them is a glitch too: the track
+    keeps its identities (found by review: one all-NaN frame restarted the track cold, and the two
+    identical magnets came back swapped for 44 of the next 45 frames); the time is checked as for one."""
+    rig = dataclasses.replace(RIG, magnets=[RIG.magnet] * 2)
+    n = 50
+    s = np.linspace(-1.0, 1.0, n)
+    truth = np.zeros((n, 2, 6))
+    truth[:, 0, 0], truth[:, 1, 0], truth[:, 0, 1], truth[:, 1, 1] = 40 * s, -40 * s, 5.0, -5.0
+    truth[:, :, 2], truth[:, 0, 5], truth[:, 1, 3] = 100.0, 1.0, 1.0
+    b = magrs.simulate(rig, truth, noise=True, seed=4)
+    dropped = [5, 30]
+    b[5] = np.nan
+    b[30, 3:] = np.nan  # too few sensors left for two magnets
+    tr = magrs.Tracker(rig, n_magnets=2, init=truth[0])
+    steps = [tr.step(f) for f in b]
+    good = np.setdiff1d(np.arange(n), dropped)
+    assert all(not steps[i].present for i in dropped)
+    err = np.linalg.norm(np.stack([s.pose for s in steps])[good, :, :3] - truth[good, :, :3], axis=-1)
+    assert err.max() < 2.0  # identities as given by init (a swap: 10-80 mm)
+    with pytest.raises(magrs.MagrsError, match="t_s"):
+        tr.step(b[0], t_s=float("nan"))
+
+
 def test_step_flags_a_magnet_outside_the_workspace() -> None:
     hi = RIG.workspace.as_array()[1]
     inside = _unit(TWO[0])

@@ -215,9 +215,12 @@ class Acquisition:
         ta = time.perf_counter() if t_arrival is None else t_arrival
         if not isinstance(data, (bytes, bytearray)):
             try:
-                data = memoryview(data).tobytes()  # a memoryview, an array of bytes (not an int)
+                view = memoryview(data)  # a memoryview, an array of bytes (not an int)
             except (TypeError, ValueError):
                 raise MagrsError(f"data: expected bytes, got {type(data).__name__}") from None
+            if view.itemsize != 1:
+                raise MagrsError(f"data: expected bytes, got a buffer of {view.itemsize}-byte items")
+            data = view.tobytes()
         self.counters.bytes += len(data)
         return [self._frame(p) for p in self.decoder.feed(data, ta) if self._fits(p)]
 

@@ -663,7 +663,11 @@ def convert_counts(
     try:
         lsb = float(lsb_uT)
     except (TypeError, ValueError):
-        raise MagrsError(f"lsb_uT: expected a number of uT per count, got {lsb_uT!r}") from None
+        lsb = math.nan
+    if not (math.isfinite(lsb) and lsb > 0.0):
+        raise MagrsError(f"lsb_uT: expected a finite number of uT per count > 0, got {lsb_uT!r}")
+    if c.ndim != 2 or st.shape != (c.shape[0],):
+        raise MagrsError(f"counts, status: expected shapes (N, 3) and (N,), got {c.shape} and {st.shape}")
     return _core.counts_to_uT(c, st, lsb, range_for(range_uT, c.shape), integer=integer)
 
 

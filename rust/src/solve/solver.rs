@@ -118,6 +118,11 @@ impl Termination {
 /// that of the state before the step.
 pub const FINAL_STEP_FTOL: f64 = 1e4;
 
+/// The most the final-step test takes of the cost, whatever `ftol`: a loose
+/// `ftol` (1e-4, say) must not end the solve at its first lightly damped step
+/// (found by review: 4.9 mm median error at `ftol = 1e-4` without this cap).
+pub const FINAL_STEP_MAX: f64 = 1e-8;
+
 /// Solver settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LmOptions {
@@ -242,8 +247,9 @@ where
         // more than `FINAL_STEP_FTOL · ftol` of it: the minimum is reached; the step
         // is taken with its cost but without its linearisation (its error is second
         // order in the step), unless it does not lower the cost.
-        if predicted <= FINAL_STEP_FTOL * opts.ftol * cost && 2.0 * mu * scaled <= gauss_newton {
+        if predicted <= (FINAL_STEP_FTOL * opts.ftol).min(FINAL_STEP_MAX) * cost && 2.0 * mu * scaled <= gauss_newton {
             let cost_n = problem.cost(&xn);
+            evaluations += 1;
             return if cost_n.is_finite() && cost_n <= cost {
                 report(xn, cost_n, iterations, evaluations, Termination::CostTolerance, jtj)
             } else {
