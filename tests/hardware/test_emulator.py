@@ -194,21 +194,33 @@ def _pty_full(fd: int) -> bool:
     return n >= 4000  # Linux holds 4 KiB or more unread before the writer has to wait
 
 
+def _signalled_emulators(runs: int, seed: int, longest_s: float, send):  # type: ignore[no-untyped-def]
+    """``runs`` times: a ``magrs emulate`` at 1 kHz read by a live reader for a random 0.05 s to
+    ``longest_s``, then ``send(process, rng)``; yields each process's exit status (5 s at most)."""
+    import random
+
+    rng = random.Random(seed)
+    for _ in range(runs):
+        with emulator("--rate", "1000") as (p, port):
+            with SerialReader(port) as rd:
+                t_end = time.monotonic() + rng.uniform(0.05, longest_s)
+                while time.monotonic() < t_end:
+                    rd.read()
+                expected = send(p, rng)
+                yield p.wait(timeout=5), expected
+
+
 def test_emulate_stops_on_sigterm_at_any_moment_of_its_loop():
     """SIGTERM at 25 random moments of a running ``magrs emulate`` (read by a live reader): each run
     ends within 5 s, with exit status 0. Its handler sets the stop event while the main thread may be
     anywhere in its pacing, port-waiting or write loops (none of which may hold the event's lock)."""
-    import random
 
-    rng = random.Random(3)
-    for _ in range(25):
-        with emulator("--rate", "1000") as (p, port):
-            with SerialReader(port) as rd:
-                t_end = time.monotonic() + rng.uniform(0.05, 0.4)
-                while time.monotonic() < t_end:
-                    rd.read()
-                p.terminate()
-                assert p.wait(timeout=5) == 0  # (stopped within the reader's settle time: no summary)
+    def send(p, rng):  # type: ignore[no-untyped-def]
+        p.terminate()
+        return (0,)  # (stopped within the reader's settle time: no summary)
+
+    for status, expected in _signalled_emulators(25, 3, 0.4, send):
+        assert status in expected
 
 
 def test_emulate_stops_on_two_quick_signals():
@@ -216,20 +228,16 @@ def test_emulate_stops_on_two_quick_signals():
     random moments of a running, read ``magrs emulate``: each run ends within 5 s (the second
     handler may run inside the first one's ``stop.set()``: a lock there would hang), with exit
     status 0, or the second signal's default outcome when it came after the handlers were restored."""
-    import random
     import signal
 
-    rng = random.Random(7)
-    for _ in range(15):
-        with emulator("--rate", "1000") as (p, port):
-            with SerialReader(port) as rd:
-                t_end = time.monotonic() + rng.uniform(0.05, 0.3)
-                while time.monotonic() < t_end:
-                    rd.read()
-                p.send_signal(signal.SIGINT)
-                time.sleep(rng.uniform(0.0, 0.002))
-                second = rng.choice([signal.SIGINT, signal.SIGTERM])
-                p.send_signal(second)
-                # 0, or the second signal's own outcome once the handlers are restored: killed
-                # by it, or the CLI's 130 for a KeyboardInterrupt
-                assert p.wait(timeout=5) in (0, 130, -second)
+    def send(p, rng):  # type: ignore[no-untyped-def]
+        p.send_signal(signal.SIGINT)
+        time.sleep(rng.uniform(0.0, 0.002))
+        second = rng.choice([signal.SIGINT, signal.SIGTERM])
+        p.send_signal(second)
+        # 0, or the second signal's own outcome once the handlers are restored: killed by it,
+        # or the CLI's 130 for a KeyboardInterrupt
+        return (0, 130, -second)
+
+    for status, expected in _signalled_emulators(15, 7, 0.3, send):
+        assert status in expected

@@ -161,69 +161,59 @@ mod tests {
         m
     }
 
-    #[test]
-    fn dipole_pose_columns_match_eval() {
-        // the fused columns against the default ones built from `eval` (and so
-        // against the central differences that check `eval` below)
-        struct ViaEval;
-        impl Source for ViaEval {
-            fn field(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> Vector3<f64> {
-                Dipole.field(r, u, k)
-            }
-            fn eval(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> FieldEval {
-                Dipole.eval(r, u, k)
-            }
+    /// A source whose `pose_columns` is the trait's default, built from `eval`.
+    struct ViaEval<'a, S: Source>(&'a S);
+    impl<S: Source> Source for ViaEval<'_, S> {
+        fn field(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> Vector3<f64> {
+            self.0.field(r, u, k)
         }
-        for (r, u) in [
-            (Vector3::new(12.0, -30.0, -95.0), Vector3::new(0.3, 0.4, 0.866)),
-            (Vector3::new(-0.5, 70.0, -20.0), Vector3::new(-0.9, 0.1, 0.2)),
-            (Vector3::new(3.0, 2.0, 1.0), Vector3::new(0.0, 0.0, 1.0)),
-        ] {
-            let u = u.normalize();
+        fn eval(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> FieldEval {
+            self.0.eval(r, u, k)
+        }
+    }
+
+    /// `src.pose_columns` against the default columns from `src.eval` (and so against
+    /// the central differences that check `eval` below) at each `(r, u)`, within `tol`.
+    fn assert_columns_match_eval<S: Source>(src: &S, cases: &[([f64; 3], [f64; 3])], tol: f64, what: &str) {
+        for (r, u) in cases {
+            let r = Vector3::from(*r);
+            let u = Vector3::from(*u).normalize();
             let (e1, e2) = tangent_basis(&u);
-            let k = 2.53e8;
-            let (b, c) = Dipole.pose_columns(&r, &u, k, &e1, &e2);
-            let (b0, c0) = ViaEval.pose_columns(&r, &u, k, &e1, &e2);
-            assert!((b - b0).norm() <= 1e-12 * b0.norm());
+            let (b, c) = src.pose_columns(&r, &u, 2.53e8, &e1, &e2);
+            let (b0, c0) = ViaEval(src).pose_columns(&r, &u, 2.53e8, &e1, &e2);
+            assert!((b - b0).norm() <= 1e-12 * b0.norm(), "{what}");
             for j in 0..6 {
-                assert!((c[j] - c0[j]).norm() <= 1e-12 * c0[j].norm().max(1e-300), "column {j}");
+                assert!(
+                    (c[j] - c0[j]).norm() <= tol * c0[j].norm().max(1e-300),
+                    "{what} column {j}"
+                );
             }
         }
     }
 
     #[test]
+    fn dipole_pose_columns_match_eval() {
+        let cases = [
+            ([12.0, -30.0, -95.0], [0.3, 0.4, 0.866]),
+            ([-0.5, 70.0, -20.0], [-0.9, 0.1, 0.2]),
+            ([3.0, 2.0, 1.0], [0.0, 0.0, 1.0]),
+        ];
+        assert_columns_match_eval(&Dipole, &cases, 1e-12, "dipole");
+    }
+
+    #[test]
     fn body_pose_columns_match_eval() {
-        struct ViaEval(BodySource);
-        impl Source for ViaEval {
-            fn field(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> Vector3<f64> {
-                self.0.field(r, u, k)
-            }
-            fn eval(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> FieldEval {
-                self.0.eval(r, u, k)
-            }
-        }
+        let cases = [
+            ([12.0, -30.0, -95.0], [0.3, 0.4, 0.866]),
+            ([-0.5, 20.0, -8.0], [-0.9, 0.1, -0.2]),
+            ([3.0, 2.0, 9.0], [0.0, 0.0, 1.0]),
+        ];
         for model in ["exact", "octupole"] {
             let src = match AnySource::from_name(model, "ring", 2.0, 5.0, 3.0).unwrap() {
                 AnySource::Body(b) => b,
                 AnySource::Dipole(_) => unreachable!(),
             };
-            for (r, u) in [
-                (Vector3::new(12.0, -30.0, -95.0), Vector3::new(0.3, 0.4, 0.866)),
-                (Vector3::new(-0.5, 20.0, -8.0), Vector3::new(-0.9, 0.1, -0.2)),
-                (Vector3::new(3.0, 2.0, 9.0), Vector3::new(0.0, 0.0, 1.0)),
-            ] {
-                let u = u.normalize();
-                let (e1, e2) = tangent_basis(&u);
-                let (b, c) = src.pose_columns(&r, &u, 2.53e8, &e1, &e2);
-                let (b0, c0) = ViaEval(src).pose_columns(&r, &u, 2.53e8, &e1, &e2);
-                assert!((b - b0).norm() <= 1e-12 * b0.norm(), "{model}");
-                for j in 0..6 {
-                    assert!(
-                        (c[j] - c0[j]).norm() <= 1e-10 * c0[j].norm().max(1e-300),
-                        "{model} column {j}"
-                    );
-                }
-            }
+            assert_columns_match_eval(&src, &cases, 1e-10, model);
         }
     }
 
