@@ -18,7 +18,10 @@ diagnose the file it reads back.
 Scenarios: 1-6 effects each over wide ranges (background 20-65 uT any
 direction, gradients, offsets up to 100 uT, gains +-10 %, misalignment up
 to 5 deg, turned sensors, position errors up to 2 mm, plate depth 5-80 mm and
-strength 0.1-0.9, local iron 20-150 mm from the nearest sensor, tilt up to 5
+strength 0.1-0.9, local iron 20-150 mm from the nearest sensor (held only
+when the field the magnet induces in it reaches chi-square OBSERVABLE_CHI2 =
+100 over the recording; weaker iron is listed as ``weak`` in the row, not
+expected, and a claim of it is not scored), tilt up to 5
 deg in the FORMAT 1a magnet frame, marker offsets up to 10 mm, moment scale
 0.85-1.15, lag up to 20 ms, drift, time skew); time-dependent effects only in
 moving (trajectory) recordings; effects whose catalogue term magrs does not
@@ -60,6 +63,11 @@ OUTSIDE = ("nonlinear_response", "crosstalk", "iron_moving_with_magnet")
 #: Effects that only move the magnet against the reference frame: blind data cannot see them.
 FRAME_EFFECTS = {"array_pose", "marker_offset", "magnetization_tilt", "time_lag"}
 TIME_EFFECTS = ("time_lag", "offset_drift", "sensor_time_skew")
+#: A local iron object counts as held only when the part of its field that the magnet induces
+#: carries at least this chi-square over the recording (noise-free signal / sigma, summed over all
+#: readings): an induced dipole falls as r^-6 and one 150 mm away is often below the noise. 100 is
+#: about twice the BIC penalty of the term's 4 parameters (4 ln n, n ~ 1e4-1e6 readings).
+OBSERVABLE_CHI2 = 100.0
 
 
 # ---------------------------------------------------------------- rotations (own)
@@ -151,6 +159,8 @@ class Scenario:
     outside: Optional[dict[str, Any]] = None
     truth: set[str] = field(default_factory=set)
     rate_hz: float = 50.0
+    #: held effects too weak to observe: name -> chi-square of their signal (not in the truth; a claim is no error)
+    weak: dict[str, float] = field(default_factory=dict)
 
 
 def _unit(rng: np.random.Generator, n: Optional[int] = None) -> np.ndarray:
@@ -400,6 +410,29 @@ def array_field(sc: Scenario, ref: Optional[np.ndarray], n_frames: int) -> np.nd
     return b.reshape(n_frames, n, 3)
 
 
+def iron_signal_chi2(sc: Scenario, ref: np.ndarray, n_frames: int, repeats: int) -> float:
+    """Chi-square of the field the magnet induces in the local iron, over the
+    recording (``ref`` (T, N, 6) as for :func:`array_field`; each of its frames
+    stands for ``repeats`` readings); the ambient-driven part is static and not counted."""
+    rig, li = sc.rig, sc.effects["local_iron"]
+    q = np.asarray(li["position_mm"], dtype=float)
+    centre, axis, mvec = _magnet_terms(sc, ref.reshape(-1, 6))
+    bq = body_uT(rig.magnet, np.broadcast_to(q, centre.shape), centre, axis, mvec)
+    s = rig.sensor_positions + sc.effects.get("sensor_position", {}).get("delta_mm", 0.0)
+    obs = np.broadcast_to(s, (n_frames, rig.n_sensors, 3)).reshape(-1, 3)
+    b = dipole_uT(obs, q, li["chi_volume_mm3"] * 1e-9 * bq * 1e-6 / MU0).reshape(n_frames, rig.n_sensors, 3)
+    return float((b**2 / rig.noise_uT_axes**2).sum()) * repeats
+
+
+def _mark_weak(sc: Scenario, ref: np.ndarray, n_frames: int, repeats: int) -> None:
+    """Move held effects too weak to observe from the truth to ``sc.weak``."""
+    if "local_iron" in sc.effects:
+        chi2 = iron_signal_chi2(sc, ref, n_frames, repeats)
+        if chi2 < OBSERVABLE_CHI2:
+            sc.weak["local_iron"] = chi2
+            sc.truth.discard("local_iron")
+
+
 def response(sc: Scenario, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Readings (T, N, 3) in each sensor's own axes, noise-free, of the array-axes field ``b``."""
     rig, fx = sc.rig, sc.effects
@@ -469,13 +502,16 @@ def recording(sc: Scenario, blind: bool) -> Recording:
     if sc.dynamic:
         traj = trajectory(rig, rng)
         pose = traj(t)
-        clean = response(sc, array_field(sc, traj(_sensor_times(sc, t)), FRAMES), t)
+        ref_t = traj(_sensor_times(sc, t))
+        clean = response(sc, array_field(sc, ref_t, FRAMES), t)
+        _mark_weak(sc, ref_t, FRAMES, 1)
         config = None
     else:
         configs = static_poses(rig, rng)
         g = len(configs)
         ref = np.broadcast_to(configs[:, None], (g, n, 6))
         clean = np.repeat(response(sc, array_field(sc, ref, g), t[::50]), 50, axis=0)
+        _mark_weak(sc, ref, g, 50)
         if "offset_drift" in sc.effects:  # not drawn for static recordings
             raise AssertionError("drift in a static recording")
         pose, config = np.repeat(configs, 50, axis=0), np.repeat(np.arange(g, dtype=np.int64), 50)
@@ -510,7 +546,9 @@ def score(sc: Scenario, rep: dict[str, Any], blind: bool) -> dict[str, Any]:
     truth = sc.truth - (FRAME_EFFECTS if blind else set())
     claimed = {e["name"] for e in rep["effects"]}
     pairs = [set(p) for p in rep.get("confounded", [])]
-    tp = {c for c in claimed if c in truth or _partner_in(pairs, c, truth - claimed)}
+    # an effect held but too weak to observe (sc.weak) is not expected, and a claim of it counts neither way
+    scored = claimed - set(sc.weak)
+    tp = {c for c in scored if c in truth or _partner_in(pairs, c, truth - claimed)}
     # a reported confounded group counts for whichever member is true: a held effect confounded with a
     # claimed one is found (offsets and a gradient both held: static readings cannot tell them apart)
     found = {t for t in truth if t in claimed or _partner_in(pairs, t, claimed)}
@@ -524,8 +562,9 @@ def score(sc: Scenario, rep: dict[str, Any], blind: bool) -> dict[str, Any]:
         "truth": sorted(truth),
         "claimed": sorted(claimed),
         "tp": sorted(tp),
-        "fp": sorted(claimed - tp),
+        "fp": sorted(scored - tp),
         "fn": sorted(truth - found),
+        "weak": dict(sc.weak),
         "unexplained_ok": un_ok,
     }
 
