@@ -49,6 +49,7 @@ from ..rig import Rig
 from . import blind as _blind
 from ._blas import one_blas_thread
 from .data import Data, prepare
+from .dispersion import retest_claims
 from .locate import locate
 from .model import Model
 from .outcome import calibrated_model, confounded, effect_entries, heldout_localization, unexplained, weighted_residuals
@@ -96,6 +97,9 @@ class Diagnosis:
     #: The selection search's account (``expansions``, ``fits``, ``seconds``, ``stopped``: why it
     #: stopped, e.g. its time or fit budget, :attr:`.select.Settings.time_budget_s`).
     search: dict[str, Any] = field(default_factory=dict)
+    #: Accepted terms not claimed (``{"name", "params", "evidence", "reason"}``): with a significant misfit
+    #: left, their gain scaled by it does not pass (:mod:`.dispersion`); they stay in the calibrated model.
+    not_claimed: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -117,6 +121,8 @@ class Diagnosis:
         d["rejected"] = self.rejected
         if self.search:
             d["search"] = self.search
+        if self.not_claimed:
+            d["not_claimed"] = self.not_claimed
         if self.gauge:
             d["gauge"] = self.gauge
         if self.n_magnets > 1:
@@ -339,7 +345,8 @@ def _diagnose(
     ctx.search["seconds"] = round(time.perf_counter() - ctx.t0, 3)
     simplify(ctx, st)
     st = validate_final(ctx, st)
-    return _report(ctx, st, rec, data_all, hold, loc, before, nominal_pred)
+    not_claimed = retest_claims(ctx, st)
+    return _report(ctx, st, rec, data_all, hold, loc, before, nominal_pred, not_claimed)
 
 
 def _report(
@@ -351,8 +358,10 @@ def _report(
     loc: dict[str, Any],
     before: dict[str, float],
     nominal_pred: np.ndarray,
+    not_claimed: list[dict[str, Any]],
 ) -> Diagnosis:
-    """The report step: the fit after, what stays unexplained, the calibrated model, held-out localisation."""
+    """The report step: the fit after, what stays unexplained, the calibrated model (every accepted
+    term), held-out localisation; the effects claimed are the accepted terms less ``not_claimed``."""
     data = st.model.data
     final_pred = st.model.predict(st.accepted)
     after = fit_figures(data, final_pred, st.chi2 / ctx.dof(st.n_par))
@@ -363,14 +372,16 @@ def _report(
         localization = heldout_localization(rec, ctx.rig, ctx.nominal, data_all, hold, model_doc)
     z = weighted_residuals(data, final_pred)
     n_unknowns = st.n_par + ctx.n_nuis
+    out = {e["name"] for e in not_claimed}
+    claimed = [t for t in st.accepted if t.name not in out]
     return Diagnosis(
         noise_floor_uT=float(np.median(data.sigma)),
         before=before,
         after=after,
-        effects=effect_entries(st.accepted),
+        effects=effect_entries(claimed),
         confounded=[
             pair
-            for pair in confounded({e.name for e in st.accepted})
+            for pair in confounded({e.name for e in claimed})
             if data.n_magnets == 1 or not any(CATALOGUE[n].magnet_dependent for n in pair)
         ],
         unexplained=unexplained(
@@ -386,6 +397,7 @@ def _report(
         n_magnets=data.n_magnets,
         not_tried=magnet_terms_not_tried(data.n_magnets),
         search=dict(ctx.search),
+        not_claimed=not_claimed,
         figures={
             "before_z": loc,
             "after_map": np.sqrt((z * z).sum(axis=0) / np.maximum((data.w > 0).sum(axis=0), 1)),

@@ -110,12 +110,17 @@ def _evidence(e: dict[str, Any]) -> str:
     return f"&Delta;BIC {ev.get('delta_bic', 0):.0f}"
 
 
+def _left_out(name: str) -> str:
+    """What physics a catalogue term stands for, in plain language ("" for an unknown name)."""
+    cls = CATALOGUE.get(name)
+    return cls.what_was_left_out() if cls is not None else ""
+
+
 def _effect_rows(d: Any) -> str:
     """One table row per effect found, with what physics was left out (from its catalogue class)."""
     out = []
     for e in d.effects:
-        cls = CATALOGUE.get(e["name"])
-        left_out = cls.what_was_left_out() if cls is not None else ""
+        left_out = _left_out(e["name"])
         out.append(
             f"<tr><td>{html.escape(e['name'])}</td><td>{html.escape(left_out)}</td><td>{_evidence(e)}</td>"
             f"<td>{e['evidence'].get('rms_drop_uT', 0):.3f}</td><td>{html.escape(str(e['sensors'] or 'all'))}</td>"
@@ -151,6 +156,22 @@ def _magnets_html(d: Any) -> str:
     )
 
 
+def _not_claimed_html(d: Any) -> str:
+    """The accepted terms not claimed (:mod:`.dispersion`): they may be absorbing the unexplained residual."""
+    items = getattr(d, "not_claimed", [])
+    if not items:
+        return ""
+    li = "".join(
+        f"<li>{html.escape(e['name'])} ({html.escape(_left_out(e['name']))}): {html.escape(e['reason'])}</li>"
+        for e in items
+    )
+    return (
+        "<h2>Not claimed: may be absorbing the unexplained residual</h2>"
+        "<p>These terms lower the misfit and stay in the calibrated model, but judged against the misfit that "
+        f"stays (not the noise) their gain is not significant, so they are not named as physics left out.</p><ul>{li}</ul>"
+    )
+
+
 def html_report(d: Any) -> str:
     """The report page for a :class:`magrs.diagnose.Diagnosis`."""
     figs = _figures(d)
@@ -183,5 +204,5 @@ img{{max-width:100%}}.bad{{color:#a00}}</style></head><body>
 <th>RMS drop (uT, configuration means)</th><th>sensors</th><th>parameters</th></tr>
 {rows}</table><p>Confounded (not separable by these data): {html.escape(conf)}.</p>
 <h2>Unexplained</h2><p class="{"bad" if un["significant"] else ""}">{html.escape(un["description"] or "nothing significant left: the residual is consistent with noise")}</p>
-<h2>Candidates not accepted</h2><ul>{rej or "<li>none</li>"}</ul>
+{_not_claimed_html(d)}<h2>Candidates not accepted</h2><ul>{rej or "<li>none</li>"}</ul>
 <h2>Figures</h2>{img}</body></html>"""

@@ -78,6 +78,9 @@ class Settings:
     #: far is then simplified and reported, with ``search.stopped`` saying why.
     time_budget_s: float = 120.0
     max_fits: int = 40
+    #: Above this chi2/dof of the selected model every accepted term is tested again with its
+    #: chi-square gain scaled by the misfit that stays (:mod:`.dispersion`).
+    dispersion_min: float = 1.5
 
 
 @dataclass

@@ -1,0 +1,79 @@
+"""Claims judged against the misfit that stays (issue 12): with an effect
+outside the catalogue (a compressive, non-linear response at two sensors of a
+10-sensor board, added by hand to readings of magrs's own simulator) a term
+that only soaks up part of the misfit is not claimed, while the true terms
+stay claimed."""
+
+import dataclasses
+import json
+
+import numpy as np
+
+import magrs
+from magrs.diagnose import diagnose
+from magrs.diagnose.dispersion import concentrated_sensors
+from magrs.physics import effects as fx
+from magrs.physics.datasets import measured_like
+
+#: The sensors given a non-linear response, and its size (compression c (b / range)^2, as in the
+#: independent benchmark's ``nonlinear_response``).
+BENT = (2, 7)
+C = 0.1
+
+
+def ten_sensor_board() -> magrs.Rig:
+    """An irregular 10-sensor board over 60 x 60 mm (MLX90393-like sensors, a 10 x 10 mm cylinder)."""
+    pos = np.column_stack([np.random.default_rng(7).uniform(-30, 30, (10, 2)), np.zeros(10)])
+    return magrs.Rig(
+        sensor_positions=pos,
+        sensor=magrs.rig.SensorModel("MLX90393", range_uT=4900.0, lsb_uT=0.15, noise_uT=0.4),
+        magnet=magrs.rig.Magnet("cylinder", 0.0, 5.0, 10.0, 1.35),
+        workspace=magrs.rig.Workspace((-40.0, -40.0, 40.0), (40.0, 40.0, 110.0)),
+        name="board-10",
+    )
+
+
+def test_a_term_soaking_up_an_outside_misfit_is_not_claimed(tmp_path):
+    rig = ten_sensor_board()
+    gain = fx.SensorGain.random(rig, 0.05, seed=2)
+    # the exact magnet body (finite size) and real gains, then a response outside the catalogue at two sensors
+    m = measured_like(rig, [gain], seed=6, n_configs=150, repeats=8)
+    b = m.recording.B.copy()
+    for i in BENT:
+        b[:, i] = b[:, i] * (1.0 - C * (b[:, i] / rig.sensor.range_uT) ** 2)
+    d = diagnose(dataclasses.replace(m.recording, B=b))
+
+    claimed = {e["name"]: e for e in d.effects}
+    out = {e["name"]: e for e in d.not_claimed}
+    # the true terms stay claimed, and what the re-test found for them is in their evidence
+    assert {"finite_magnet_size", "sensor_gain"} <= set(claimed), (claimed.keys(), out.keys())
+    assert claimed["sensor_gain"]["evidence"]["quasi_delta_bic"] > 25.0
+    good = [i for i in range(rig.n_sensors) if i not in BENT]
+    got = np.asarray(claimed["sensor_gain"]["params"]["gain"])
+    assert np.abs(got[good] - gain.gain[good]).max() < 0.01
+    # sensor positions soak up part of the compression (and pass plain BIC by far): not claimed
+    assert "sensor_position" in out and "sensor_position" not in claimed
+    assert "may be absorbing the unexplained residual" in out["sensor_position"]["reason"]
+    ev = out["sensor_position"]["evidence"]
+    assert ev["quasi_delta_bic"] <= 25.0 < ev["delta_bic"]
+    assert not any("sensor_position" in pair for pair in d.confounded)
+    # the model stays wrong and says where; the calibrated model keeps every accepted term
+    assert d.after["chi2_per_dof"] > 1.5 and d.unexplained["significant"]
+    assert set(BENT) <= set(d.unexplained["sensors"])
+    assert "sensor_position" in {e["name"] for e in d.model.spec["effects"]}
+    paths = d.write(tmp_path)
+    rep = json.loads(paths["report"].read_text())
+    assert [e["name"] for e in rep["not_claimed"]] == [e["name"] for e in d.not_claimed]
+    assert "sensor_position" not in {e["name"] for e in rep["effects"]}
+    assert "Not claimed: may be absorbing the unexplained residual" in paths["html"].read_text()
+
+
+def test_the_concentrated_sensors_are_those_beyond_the_noise_band():
+    rig = ten_sensor_board()
+    rng = np.random.default_rng(3)
+    w = np.ones((200, rig.n_sensors, 3))
+    data = type("D", (), {"w": w, "n_residuals": w.size})()
+    z = rng.normal(size=w.shape)
+    z[:, 4] *= 3.0  # chi2/dof 9 at sensor 4
+    z[:, 6] *= 1.1  # 1.21: inside the band (1 + 5 sqrt(2/600) = 1.29)
+    assert np.flatnonzero(concentrated_sensors(data, z, 0)).tolist() == [4]  # type: ignore[arg-type]
