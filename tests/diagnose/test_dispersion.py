@@ -47,12 +47,12 @@ def test_a_term_soaking_up_an_outside_misfit_is_not_claimed(tmp_path):
     out = {e["name"]: e for e in d.not_claimed}
     # the true terms stay claimed, and what the re-test found for them is in their evidence
     assert {"finite_magnet_size", "sensor_gain"} <= set(claimed), (claimed.keys(), out.keys())
-    assert claimed["sensor_gain"]["evidence"]["quasi_delta_bic"] > 25.0
     good = [i for i in range(rig.n_sensors) if i not in BENT]
     got = np.asarray(claimed["sensor_gain"]["params"]["gain"])
     assert np.abs(got[good] - gain.gain[good]).max() < 0.01
     # sensor positions soak up part of the compression (and pass plain BIC by far): not claimed
-    assert "sensor_position" in out and "sensor_position" not in claimed
+    assert "sensor_position" not in claimed and "sensor_position" in out
+    assert claimed["sensor_gain"]["evidence"]["quasi_delta_bic"] > 25.0
     assert "may be absorbing the unexplained residual" in out["sensor_position"]["reason"]
     ev = out["sensor_position"]["evidence"]
     assert ev["quasi_delta_bic"] <= 25.0 < ev["delta_bic"]
