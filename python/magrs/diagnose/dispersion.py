@@ -37,6 +37,7 @@ ones (saturation, faulty axes) and turned sensors are not re-tested. With
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -114,11 +115,20 @@ def retest_claims(ctx: Context, st: State) -> list[dict[str, Any]]:
     """The accepted terms that do not pass the quasi-likelihood re-test (see
     the module docs), as report.json ``not_claimed`` entries, weakest first;
     empty when the selected model fits to ``dispersion_min``. ``st`` is not
-    changed; every re-tested term gets ``quasi_delta_bic`` in its evidence."""
+    changed; every re-tested term gets ``quasi_delta_bic`` in its evidence,
+    and the report's ``search`` the seconds the re-test took (``retest_seconds``)."""
     phi0 = st.chi2 / ctx.dof(st.n_par)
     claimed = {t.name for t in st.accepted if _tested(t)}
     if phi0 <= ctx.settings.dispersion_min or not claimed:
         return []
+    t0 = time.perf_counter()
+    out = _retest(ctx, st, phi0, claimed)
+    ctx.search["retest_seconds"] = round(time.perf_counter() - t0, 3)
+    return out
+
+
+def _retest(ctx: Context, st: State, phi0: float, claimed: set[str]) -> list[dict[str, Any]]:
+    """The re-test of the ``claimed`` terms of ``st`` (χ²/dof ``phi0``): readings kept, refit, elimination."""
     data = st.model.data
     out = concentrated_sensors(data, st.model.wres(st.accepted), st.n_par + ctx.n_nuis)
     if out.sum() > data.rig.n_sensors / 2:
