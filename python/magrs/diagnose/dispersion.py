@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -46,9 +46,7 @@ from ..errors import MagrsError
 from ..physics.effects import FaultySensor, Saturation, SensorOrientation
 from .data import Data
 from .model import Model, Term, copy_terms
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .select import Context, State
+from .select import Context, State, _gn_solve
 
 #: Why a term moved out by the re-test is not claimed (report.json ``not_claimed``).
 NOT_CLAIMED = (
@@ -91,8 +89,6 @@ def _tested(t: Term) -> bool:
 def _drop_estimates(model: Model, terms: list[Term], claimed: set[str]) -> dict[str, float]:
     """Δχ² of dropping each claimed term of ``terms`` (the rest refit by one
     Gauss–Newton step from the fit of ``terms``) over ``model``'s data."""
-    from .select import _gn_solve
-
     r, j = model.jacobian(terms)
     a = j.T @ j
     out, col = {}, 0
