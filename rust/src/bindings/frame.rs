@@ -154,9 +154,10 @@ pub(super) struct FrameSolver {
     opts: LocalizeOptions,
     /// `sigma_ref²`: the chi-square is `cost / sigma_ref²`.
     sigma_ref2: f64,
-    /// The null model's orthonormal basis `U` (3N, r) stored by columns (`Uᵀ`
-    /// row-major: r rows of 3N, weighted readings), or empty: the answer's
-    /// `|w|² − |Uᵀw|²`, `w = b / σ`.
+    /// The null model's orthonormal basis `U` (3N, r ≤ [`NULL_LANES`]) scaled by
+    /// `1 / σ` per row, rows padded with zeros to [`NULL_LANES`] columns
+    /// (`U_ij / σ_i` at `i · NULL_LANES + j`), or empty: the answer's
+    /// `|w|² − |Uᵀw|²`, `w = b / σ`, in one pass over the readings.
     null_basis: Vec<f64>,
     /// `1 / σ` per component (3N,), sensor-major.
     null_inv_sigma: Vec<f64>,
@@ -272,7 +273,18 @@ impl FrameSolver {
                     }
                     .into());
                 }
-                solver.null_basis = u.t().iter().copied().collect(); // Uᵀ row-major
+                if u.ncols() > NULL_LANES {
+                    return Err(Error::Shape {
+                        arg: "null_basis",
+                        expected: format!("({}, r <= {NULL_LANES})", 3 * n),
+                        got: format!("{:?}", u.shape()),
+                    }
+                    .into());
+                }
+                solver.null_basis = vec![0.0; 3 * n * NULL_LANES];
+                for ((i, j), v) in u.indexed_iter() {
+                    solver.null_basis[i * NULL_LANES + j] = v * inv[i];
+                }
                 solver.null_inv_sigma = inv.iter().copied().collect();
             }
             _ => {
@@ -421,19 +433,9 @@ fn pose_and_covariance<'py>(
     (pose.into_pyarray(py), cov.into_pyarray(py))
 }
 
-/// `a · b` with four partial sums (the compiler may then use packed operations).
-#[inline]
-fn dot4(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0f64; 4];
-    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
-    let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
-    for (x, y) in ca.zip(cb) {
-        for k in 0..4 {
-            acc[k] += x[k] * y[k];
-        }
-    }
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
-}
+/// Columns of the null basis the core takes (the null model's background and
+/// gradient have at most 3 + 5 unknowns); its rows are padded to this.
+const NULL_LANES: usize = 8;
 
 impl FrameSolver {
     /// The frame (N, 3) as vectors, its shape checked.
@@ -513,24 +515,26 @@ impl FrameSolver {
     /// The null chi-square `|w|² − |Uᵀw|²` of a frame (`w = b / σ`; NaN
     /// without a basis or with a non-finite component).
     fn quadratic(&self, readings: &[Vector3<f64>]) -> f64 {
-        let m = 3 * readings.len();
-        if self.null_basis.is_empty() || m == 0 {
+        if self.null_basis.is_empty() || readings.is_empty() {
             return f64::NAN;
         }
-        let mut buf = [0.0f64; 192];
-        let mut heap = Vec::new();
-        let w: &mut [f64] = if m <= buf.len() {
-            &mut buf[..m]
-        } else {
-            heap.resize(m, 0.0);
-            &mut heap
-        };
-        let comps = readings.iter().flat_map(|v| v.iter().copied());
-        for ((wk, b), inv) in w.iter_mut().zip(comps).zip(&self.null_inv_sigma) {
-            *wk = b * inv;
+        // Uᵀw by rows: every weighted reading times its padded row of U / σ (8 lanes, vectorised)
+        let mut proj = [0.0f64; NULL_LANES];
+        let mut ww = [0.0f64; 3];
+        let rows = self.null_basis.chunks_exact(3 * NULL_LANES);
+        let inv = self.null_inv_sigma.chunks_exact(3);
+        for ((b, row), inv) in readings.iter().zip(rows).zip(inv) {
+            for a in 0..3 {
+                let w = b[a] * inv[a];
+                ww[a] += w * w;
+                let u = &row[a * NULL_LANES..(a + 1) * NULL_LANES];
+                for j in 0..NULL_LANES {
+                    proj[j] += b[a] * u[j];
+                }
+            }
         }
-        let ww = dot4(w, w);
-        let pp: f64 = self.null_basis.chunks_exact(m).map(|u| dot4(u, w).powi(2)).sum();
+        let ww = ww[0] + ww[1] + ww[2];
+        let pp: f64 = proj.iter().map(|p| p * p).sum();
         if ww.is_finite() {
             (ww - pp).max(0.0)
         } else {

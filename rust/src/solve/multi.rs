@@ -39,8 +39,7 @@ use crate::error::{Error, Result};
 use crate::geometry::{exp_map, tangent_basis, PoseState};
 use crate::physics::fields::{dipole_matrix, Dipole, Source};
 
-/// Initial LM damping of a warm-started (tracked) frame.
-pub const WARM_DAMPING: f64 = 1e-5;
+pub use super::localize::WARM_DAMPING;
 
 /// The most magnets one solve takes (permutation matching is exhaustive).
 pub const MAX_MAGNETS: usize = 8;
