@@ -71,9 +71,7 @@ def test_step_with_a_calibrated_model_equals_the_batch():
     np.testing.assert_allclose(pl, pg, atol=1e-10, equal_nan=True)
     batch = magrs.Tracker(rig, model=model).localize(b)
     np.testing.assert_array_equal(fl[:, :3], np.column_stack([batch.present, batch.fit_ok, batch.outside]))
-    # the same minima as the batch's cold solves, within the LM's stop (the final step is taken
-    # unevaluated when the next one would lower the cost by <= 1e-8 of it: 1e-5 mm here, 0.05 mm CRB)
-    np.testing.assert_allclose(pl, batch.pose, atol=1e-4)
+    np.testing.assert_allclose(pl, batch.pose, atol=1e-6)
     assert fl[:, 0].all() and magrs.pose_errors(pl, truth)[0].max() < 0.5
 
 

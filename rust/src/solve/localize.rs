@@ -854,15 +854,6 @@ pub fn validate_axes(axes: &SensorAxes, n: usize) -> Result<()> {
     Ok(())
 }
 
-/// Initial LM damping of a warm-started (tracked) frame, one magnet or K: the
-/// start is within the motion of one frame, so the first step is nearly
-/// Gauss–Newton (paper rig's 5 × 5, patch and MLX board: 3.0–3.5 -> 2.4–2.7
-/// linearisations per tracked frame with [`super::solver::EXTRAPOLATED_DAMPING`]'s
-/// test). One magnet: only when the pose alone is fitted; with the strength free
-/// a poor start (a jump) can trade distance for strength (the r³ degeneracy) and
-/// run away at this damping, so those keep the default.
-pub const WARM_DAMPING: f64 = 1e-5;
-
 /// Warm start from `x0` (the previous frame's solution, with its RMS
 /// residual `prev_rms`, or a given start), falling back to the multi-start
 /// when the solve fails or its residual is abnormal (above
@@ -879,11 +870,7 @@ fn localize_warm<S: Source>(
     if !opts.unknowns.strength {
         x0.strength = opts.strength;
     }
-    let mut warm_opts = *opts;
-    if !opts.unknowns.strength && !opts.unknowns.background {
-        warm_opts.lm.initial_damping = opts.lm.initial_damping.min(WARM_DAMPING);
-    }
-    let warm = localize_from(source, frame, x0, &warm_opts, used);
+    let warm = localize_from(source, frame, x0, opts, used);
     let limit = opts.restart_rms.max(3.0 * prev_rms.unwrap_or(0.0));
     if warm.converged() && warm.rms <= limit {
         return warm;

@@ -39,7 +39,8 @@ use crate::error::{Error, Result};
 use crate::geometry::{exp_map, tangent_basis, PoseState};
 use crate::physics::fields::{dipole_matrix, Dipole, Source};
 
-pub use super::localize::WARM_DAMPING;
+/// Initial LM damping of a warm-started (tracked) frame.
+pub const WARM_DAMPING: f64 = 1e-5;
 
 /// The most magnets one solve takes (permutation matching is exhaustive).
 pub const MAX_MAGNETS: usize = 8;

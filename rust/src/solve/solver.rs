@@ -19,9 +19,7 @@
 //!   never end in convergence;
 //! * termination: relative cost reduction `≤ ftol` (or a predicted one `≤
 //!   FINAL_STEP_FTOL · ftol` for a nearly undamped step, taken unevaluated:
-//!   [`FINAL_STEP_FTOL`]; or the same bound on the next step's reduction
-//!   extrapolated at the last step's contraction: [`EXTRAPOLATED_DAMPING`]),
-//!   relative step `≤ xtol`,
+//!   [`FINAL_STEP_FTOL`]), relative step `≤ xtol`,
 //!   scaled gradient (cosine between `r` and the columns of `J`) `≤ gtol`, the
 //!   iteration cap, or a stall when the damping overflows.
 
@@ -125,20 +123,6 @@ pub const FINAL_STEP_FTOL: f64 = 1e4;
 /// (found by review: 4.9 mm median error at `ftol = 1e-4` without this cap).
 pub const FINAL_STEP_MAX: f64 = 1e-8;
 
-/// The extrapolated final-step test: after two accepted steps with predicted
-/// reductions `p₁` then `p₂`, the step is contracting by `q² = p₂ / p₁`, so the
-/// step after it would predict about `p₂ q²`. When that is within the final-step
-/// bound, `p₂`'s step is taken unevaluated as the last (it leaves the state as
-/// close to the minimum as the plain test does): the Gauss–Newton step from the
-/// second point of a tracked frame usually qualifies, so such a frame ends after
-/// two linearisations instead of three. Only for a step whose damping share of
-/// the predicted reduction is at most this (a damped step is shorter than its
-/// contraction says). Against solves to `ftol = 1e-17` on 2,000 noisy tracked
-/// frames of the paper 5 × 5, the patch and the MLX board: poses within 9e-6,
-/// 4e-6 and 3e-5 mm (1e-4 to 3e-4 of their Cramér–Rao bounds; the plain test
-/// alone: 9e-8 to 7e-7 mm).
-pub const EXTRAPOLATED_DAMPING: f64 = 1e-2;
-
 /// Solver settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LmOptions {
@@ -224,7 +208,6 @@ where
     let mut mu = opts.initial_damping;
     let mut nu = 2.0;
     let mut iterations = 0;
-    let mut last_predicted: Option<f64> = None; // of the last step, when it was accepted
     loop {
         if gradient_small(&jtj, &jtr, cost, opts.gtol) {
             return report(x, cost, iterations, evaluations, Termination::GradientTolerance, jtj);
@@ -264,13 +247,7 @@ where
         // more than `FINAL_STEP_FTOL · ftol` of it: the minimum is reached; the step
         // is taken with its cost but without its linearisation (its error is second
         // order in the step), unless it does not lower the cost.
-        let tol = (FINAL_STEP_FTOL * opts.ftol).min(FINAL_STEP_MAX) * cost;
-        let damping = 2.0 * mu * scaled;
-        // the next step's predicted reduction at the contraction of the last one (q² = pred / last)
-        let next = last_predicted.map_or(f64::INFINITY, |last| predicted * (predicted / last));
-        if (predicted <= tol && damping <= gauss_newton)
-            || (next <= tol && damping <= EXTRAPOLATED_DAMPING * gauss_newton)
-        {
+        if predicted <= (FINAL_STEP_FTOL * opts.ftol).min(FINAL_STEP_MAX) * cost && 2.0 * mu * scaled <= gauss_newton {
             let cost_n = problem.cost(&xn);
             evaluations += 1;
             return if cost_n.is_finite() && cost_n <= cost {
@@ -296,7 +273,6 @@ where
             update_scale(&mut scale, &jtj);
             mu *= (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
             nu = 2.0;
-            last_predicted = Some(predicted);
             if small_cost {
                 return report(x, cost, iterations, evaluations, Termination::CostTolerance, jtj);
             }
@@ -311,7 +287,6 @@ where
             }
             mu *= nu;
             nu *= 2.0;
-            last_predicted = None;
         }
     }
 }
