@@ -377,14 +377,25 @@ def _ambient(sc: Scenario, at_mm: np.ndarray) -> np.ndarray:
     return b
 
 
+def _true_positions(sc: Scenario) -> np.ndarray:
+    """(N, 3) mm: where the sensors really are (the nominal positions plus ``sensor_position``)."""
+    return sc.rig.sensor_positions + sc.effects.get("sensor_position", {}).get("delta_mm", 0.0)
+
+
+def _induced_uT(sc: Scenario, obs_mm: np.ndarray, b_at_iron_uT: np.ndarray) -> np.ndarray:
+    """(P, 3) uT at ``obs_mm`` of the local iron's dipole induced by the field (P, 3) at it."""
+    li = sc.effects["local_iron"]
+    m = li["chi_volume_mm3"] * 1e-9 * b_at_iron_uT * 1e-6 / MU0
+    return dipole_uT(obs_mm, np.asarray(li["position_mm"], dtype=float), m)
+
+
 def array_field(sc: Scenario, ref: Optional[np.ndarray], n_frames: int) -> np.ndarray:
     """True field (T, N, 3), uT, array axes, at the true sensing points; ``ref``
     (T, N, 6): the reference pose each sensor sees, None: the magnet removed."""
     rig, fx = sc.rig, sc.effects
     n = rig.n_sensors
     s_nom = rig.sensor_positions
-    s = s_nom + fx["sensor_position"]["delta_mm"] if "sensor_position" in fx else s_nom
-    obs = np.broadcast_to(s, (n_frames, n, 3)).reshape(-1, 3)
+    obs = np.broadcast_to(_true_positions(sc), (n_frames, n, 3)).reshape(-1, 3)
     b = np.broadcast_to(_ambient(sc, s_nom), (n_frames, n, 3)).reshape(-1, 3).copy()
     if ref is not None:
         centre, axis, mvec = _magnet_terms(sc, ref.reshape(-1, 6))
@@ -405,8 +416,7 @@ def array_field(sc: Scenario, ref: Optional[np.ndarray], n_frames: int) -> np.nd
         if ref is not None:
             centre, axis, mvec = _magnet_terms(sc, ref.reshape(-1, 6))
             bq += body_uT(rig.magnet, np.broadcast_to(q, centre.shape), centre, axis, mvec)
-        m = fx["local_iron"]["chi_volume_mm3"] * 1e-9 * bq * 1e-6 / MU0
-        b += dipole_uT(obs, q, m)
+        b += _induced_uT(sc, obs, bq)
     return b.reshape(n_frames, n, 3)
 
 
@@ -418,9 +428,8 @@ def iron_signal_chi2(sc: Scenario, ref: np.ndarray, n_frames: int, repeats: int)
     q = np.asarray(li["position_mm"], dtype=float)
     centre, axis, mvec = _magnet_terms(sc, ref.reshape(-1, 6))
     bq = body_uT(rig.magnet, np.broadcast_to(q, centre.shape), centre, axis, mvec)
-    s = rig.sensor_positions + sc.effects.get("sensor_position", {}).get("delta_mm", 0.0)
-    obs = np.broadcast_to(s, (n_frames, rig.n_sensors, 3)).reshape(-1, 3)
-    b = dipole_uT(obs, q, li["chi_volume_mm3"] * 1e-9 * bq * 1e-6 / MU0).reshape(n_frames, rig.n_sensors, 3)
+    obs = np.broadcast_to(_true_positions(sc), (n_frames, rig.n_sensors, 3)).reshape(-1, 3)
+    b = _induced_uT(sc, obs, bq).reshape(n_frames, rig.n_sensors, 3)
     return float((b**2 / rig.noise_uT_axes**2).sum()) * repeats
 
 

@@ -9,28 +9,17 @@ import json
 
 import numpy as np
 
-import magrs
 from magrs.diagnose import diagnose
 from magrs.diagnose.dispersion import concentrated_sensors
 from magrs.physics import effects as fx
 from magrs.physics.datasets import measured_like
 
+from .test_concentration import ten_sensor_board
+
 #: The sensors given a non-linear response, and its size (compression c (b / range)^2, as in the
 #: independent benchmark's ``nonlinear_response``).
 BENT = (2, 7)
 C = 0.1
-
-
-def ten_sensor_board() -> magrs.Rig:
-    """An irregular 10-sensor board over 60 x 60 mm (MLX90393-like sensors, a 10 x 10 mm cylinder)."""
-    pos = np.column_stack([np.random.default_rng(7).uniform(-30, 30, (10, 2)), np.zeros(10)])
-    return magrs.Rig(
-        sensor_positions=pos,
-        sensor=magrs.rig.SensorModel("MLX90393", range_uT=4900.0, lsb_uT=0.15, noise_uT=0.4),
-        magnet=magrs.rig.Magnet("cylinder", 0.0, 5.0, 10.0, 1.35),
-        workspace=magrs.rig.Workspace((-40.0, -40.0, 40.0), (40.0, 40.0, 110.0)),
-        name="board-10",
-    )
 
 
 def test_a_term_soaking_up_an_outside_misfit_is_not_claimed(tmp_path):

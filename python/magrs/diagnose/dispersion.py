@@ -44,8 +44,8 @@ import numpy as np
 
 from ..errors import MagrsError
 from ..physics.effects import FaultySensor, Saturation, SensorOrientation
-from .data import Data
 from .model import Model, Term, copy_terms
+from .outcome import concentrated_sensors
 from .select import Context, State, _gn_solve
 
 #: Why a term moved out by the re-test is not claimed (report.json ``not_claimed``).
@@ -61,25 +61,6 @@ EXEMPT = (FaultySensor, Saturation, SensorOrientation)
 #: Weight (relative) of the readings of the sensors left out of the re-test: small enough that their
 #: misfit counts for nothing, not zero, so that per-sensor parameters there keep a defined fit.
 LEFT_OUT_WEIGHT = 1e-3
-
-
-def concentrated_sensors(data: Data, z: np.ndarray, n_unknowns: int) -> np.ndarray:
-    """The sensors (N,) bool whose χ²/dof stays beyond the noise band of
-    :func:`.outcome.unexplained` (where the unexplained residual lives).
-
-    Parameters
-    ----------
-    data : Data
-        The fitted data (weights (G, N, 3)).
-    z : ndarray (G, N, 3)
-        Weighted residuals of the selected model, noise sigmas.
-    n_unknowns : int
-        Fitted unknowns (parameters and blind poses), for the dof correction.
-    """
-    dof_s = np.maximum((data.w > 0).sum(axis=(0, 2)), 1)
-    chi_s = (z**2).sum(axis=(0, 2)) / dof_s / max(1.0 - n_unknowns / max(data.n_residuals, 1), 0.05)
-    band = np.maximum(1.0 + 5.0 * np.sqrt(2.0 / dof_s), 1.5)
-    return np.asarray(chi_s > band)
 
 
 def _tested(t: Term) -> bool:

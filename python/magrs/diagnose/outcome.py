@@ -44,6 +44,31 @@ def confounded(names: set[str]) -> list[list[str]]:
     ]
 
 
+def concentrated_sensors(data: Data, z: np.ndarray, n_unknowns: int) -> np.ndarray:
+    """The sensors (N,) bool whose χ²/dof stays beyond the noise band
+    ``max(1 + 5 sqrt(2 / dof), 1.5)`` (where an unexplained residual lives).
+
+    Parameters
+    ----------
+    data : Data
+        The fitted data (weights (G, N, 3)).
+    z : ndarray (G, N, 3)
+        Weighted residuals of the selected model, noise sigmas.
+    n_unknowns : int
+        Fitted unknowns (parameters and blind poses), for the dof correction.
+    """
+    chi_s, band = _sensor_chi2(data, z, n_unknowns)
+    return np.asarray(chi_s > band)
+
+
+def _sensor_chi2(data: Data, z: np.ndarray, n_unknowns: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each sensor's χ²/dof (N,) (dof-corrected for ``n_unknowns``) and its noise band (N,)."""
+    dof_s = np.maximum((data.w > 0).sum(axis=(0, 2)), 1)
+    # a sensor's expected chi2/dof under noise alone, after fitting n_unknowns
+    chi_s = (z**2).sum(axis=(0, 2)) / dof_s / max(1.0 - n_unknowns / max(data.n_residuals, 1), 0.05)
+    return chi_s, np.maximum(1.0 + 5.0 * np.sqrt(2.0 / dof_s), 1.5)
+
+
 def unexplained(
     data: Data, final_pred: np.ndarray, chi2_per_dof: float, n_unknowns: int, chi2_target: float
 ) -> dict[str, Any]:
@@ -52,11 +77,8 @@ def unexplained(
     ``n_unknowns`` counts every fitted unknown (parameters and blind poses).
     """
     z = weighted_residuals(data, final_pred)
-    dof_s = np.maximum((data.w > 0).sum(axis=(0, 2)), 1)
-    # a sensor's expected chi2/dof under noise alone, after fitting n_unknowns
-    chi_s = (z**2).sum(axis=(0, 2)) / dof_s / max(1.0 - n_unknowns / max(data.n_residuals, 1), 0.05)
-    band = 1.0 + 5.0 * np.sqrt(2.0 / dof_s)
-    flagged = np.flatnonzero(chi_s > np.maximum(band, 1.5))
+    chi_s, band = _sensor_chi2(data, z, n_unknowns)
+    flagged = np.flatnonzero(chi_s > band)
     significant = bool(chi2_per_dof > max(chi2_target, 1.3) or len(flagged) > 0)
     out: dict[str, Any] = {"significant": significant, "rms_uT": 0.0, "sensors": [], "description": ""}
     if not significant:
