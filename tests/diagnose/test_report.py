@@ -80,3 +80,26 @@ def test_every_catalogue_effect_says_what_physics_was_left_out():
     for name, cls in fx.CATALOGUE.items():
         words = cls.what_was_left_out()
         assert len(words) > 20 and name not in words, name
+
+
+def test_per_axis_rails_clip_each_axis_at_its_own_rail(tmp_path):
+    # x and y rail at 3000 uT, z at 7900 uT (an MLX90393-like board whose z range exceeds x and y): z readings
+    # between the two rails are valid and must not be predicted clipped at the lower rail (that left ~1e6
+    # chi2/dof and ~90 uT RMS at every sensor of the MLX board)
+    rig = dataclasses.replace(magrs.Rig.mlx_board(), sensor_range_uT=[3000.0, 3000.0, 7900.0])
+    rec = measured_like(rig, [], seed=1, n_configs=96, repeats=10).recording
+    rails = rig.range_uT_axes
+    at_rail = np.abs(rec.B) >= rails - 0.51 * rig.lsb_uT_axes
+    between = (np.abs(rec.B[..., 2]) > 3000.0) & ~at_rail[..., 2]
+    assert at_rail[..., :2].sum() > 0 and between.sum() > 100  # x/y readings at their rail, z readings above it
+    path = tmp_path / "rec.h5"
+    magrs.write_recording(path, rec)
+    d = diagnose(magrs.read_recording(path))
+    sat = [e for e in d.effects if e["name"] == "saturation"]
+    assert len(sat) == 1 and sat[0]["evidence"]["clipped_readings"] == int(at_rail.sum())
+    assert d.after["chi2_per_dof"] < 1.3 and not d.unexplained["significant"]
+    # the calibrated model leaves out each axis at its own rail, not every axis at the lowest one
+    w = d.model.weights(rec.B)
+    assert np.all(w[at_rail] == 0) and np.all(w[..., 2][between] > 0)
+    page = d.write(tmp_path / "out")["html"].read_text()
+    assert f"{int(at_rail.sum())} readings at &plusmn;3000 to 7900 uT" in page

@@ -48,6 +48,10 @@ class Data:
     #: values of ``group_of_frame``; kept configurations are a subset of the
     #: recording's, reordered by time). None: ``arange(G)``.
     group_ids: Optional[np.ndarray] = None
+    #: True when the clipped readings are those at their own axis's rail
+    #: (``rig.range_uT_axes``, which may differ per axis and sensor); then
+    #: ``clip_uT`` is only the lowest rail reached, not a level of every axis.
+    clip_at_rails: bool = False
 
     def subset(self, idx: np.ndarray) -> Data:
         """The configurations ``idx`` (every per-frame item unchanged)."""
@@ -114,6 +118,15 @@ class _ConfigStats:
     ss_within: np.ndarray  # sum of squared deviations from the mean, uT^2
 
 
+def rail_mask(b: np.ndarray, rig: Rig) -> np.ndarray:
+    """Readings ``b`` (T, N, 3), uT, at their own axis's rail (bool, same
+    shape): ``|b| >= range - 0.51 LSB``, per sensor and axis
+    (``rig.range_uT_axes``, ``rig.lsb_uT_axes``); False where not finite."""
+    tol = np.maximum(rig.lsb_uT_axes, 1e-9) * 0.51
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(b) & (np.abs(b) >= rig.range_uT_axes[None] - tol[None])
+
+
 def clip_level(b: np.ndarray, rig: Rig, config: Optional[np.ndarray] = None) -> tuple[Optional[float], np.ndarray]:
     """The clip level of the readings ``b`` (T, N, 3), uT, and the mask of clipped readings.
 
@@ -130,7 +143,7 @@ def clip_level(b: np.ndarray, rig: Rig, config: Optional[np.ndarray] = None) -> 
     ab = np.where(finite, np.abs(b), 0.0)
     rng = rig.range_uT_axes
     tol = np.maximum(rig.lsb_uT_axes, 1e-9) * 0.51
-    rail = finite & (ab >= rng[None] - tol[None])
+    rail = rail_mask(b, rig)
     if rail.any():
         return float(np.min(np.broadcast_to(rng, b.shape)[rail])), rail
     top = float(ab.max()) if ab.size else 0.0
@@ -258,6 +271,7 @@ def prepare(rec: Recording, rig: Rig, max_groups: int, max_frames_moving: Option
         time_span_s=float(rec.t.max() - rec.t.min()) if len(rec.t) else 0.0,
         orientations=_orientations(rec, first[order]),
         group_ids=order,
+        clip_at_rails=bool(clipped.any() and rail_mask(b, rig)[clipped].all()),
     )
 
 

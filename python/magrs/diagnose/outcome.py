@@ -131,7 +131,9 @@ def calibrated_model(model: Model, accepted: list[Term]) -> CalibratedModel:
         spec=model.spec(accepted),  # type: ignore[arg-type]
         noise_uT=model.data.sigma,
         masked_axes=tuple((int(i), int(a)) for i, a in masked),
-        clip_uT=model.data.clip_uT,
+        # readings at their own axis's rail are left out by the rig's per-axis ranges; a number here
+        # would clip every axis at the lowest rail reached
+        clip_uT=None if model.data.clip_at_rails else model.data.clip_uT,
         reference_frame=any(e.effect.sets_reference_frame for e in accepted),
         nominal=model.nominal,
     )

@@ -106,7 +106,9 @@ def _evidence(e: dict[str, Any]) -> str:
     """The evidence cell of an effect: ΔBIC, or how many readings reached the rail."""
     ev = e["evidence"]
     if "clipped_readings" in ev:
-        return f"{ev['clipped_readings']:.0f} readings at &plusmn;{float(e['params'].get('range_uT', 0)):.0f} uT"
+        top = float(e["params"].get("range_uT", 0))
+        low = f"{float(ev['lowest_rail_uT']):.0f} to " if "lowest_rail_uT" in ev else ""
+        return f"{ev['clipped_readings']:.0f} readings at &plusmn;{low}{top:.0f} uT"
     return f"&Delta;BIC {ev.get('delta_bic', 0):.0f}"
 
 

@@ -270,8 +270,18 @@ def add_discrete_terms(ctx: Context, st: State, nominal_pred: np.ndarray) -> Non
         # reported only where readings reach the rail (or a common pinned level), with how many
         sensors = [int(i) for i in np.flatnonzero(data.clipped_per_sensor)]
         evidence = {"clipped_readings": float(data.n_clipped)}
+        level = data.clip_uT
+        if data.clip_at_rails:
+            # each axis clips at its own rail (an MLX90393's z at 7900 uT, x and y at 4900 uT); the core's
+            # term clips every axis at one level, so it takes the highest rail of its sensors: a lower one
+            # would clip predictions of valid readings below their own rail (the readings at a rail are
+            # left out of the fit by their weights, whatever the term predicts there)
+            rails = data.rig.range_uT_axes[sensors]
+            level = float(rails.max())
+            if float(rails.min()) < level:
+                evidence["lowest_rail_uT"] = float(rails.min())
         st.accepted.append(
-            Term(Saturation, {"range_uT": data.clip_uT, "sensors": sensors}, [], evidence=evidence, sensors=sensors)
+            Term(Saturation, {"range_uT": level, "sensors": sensors}, [], evidence=evidence, sensors=sensors)
         )
         st.chi2 = st.model.chi2(st.accepted)  # the saturation term changes the baseline
     if add_turns(ctx, st, nominal_pred):
