@@ -11,6 +11,7 @@ __all__ = [
     "LookupTable",
     "MagrsError",
     "ModelSolver",
+    "StepResult",
     "__version__",
     "calibrate",
     "check_model",
@@ -228,6 +229,8 @@ class FrameSolver:
         tests: Optional[tuple[int, float, float, float, float, Sequence[float], Sequence[float], float]] = None,
         null_design: Optional[npt.NDArray[np.float64]] = None,
         enough: Optional[tuple[int, float]] = None,
+        restart_floor_uT: float = 3.0,
+        bounded: bool = False,
     ) -> FrameSolver: ...
     def solve(
         self, frame: npt.NDArray[np.float64], init: Optional[npt.NDArray[np.float64]], restart_rms_uT: float
@@ -249,6 +252,19 @@ class FrameSolver:
         ``enough`` (min_components, range_uT), any other frame: ``()`` with too few usable
         components, else pose, residual_uT, covariance, converged, chi2, n_used, null
         chi-square and null rank (the caller's thresholds). None: take the general path."""
+    def track(
+        self, frame_uT: npt.NDArray[np.float64], prev: Optional[npt.NDArray[np.float64]], prev_rms_uT: float
+    ) -> Optional[
+        Union[
+            tuple[StepResult, Optional[npt.NDArray[np.float64]], float],
+            tuple[npt.NDArray[np.float64], float, npt.NDArray[np.float64], bool, float, int, float, int],
+            tuple[()],
+        ]
+    ]:
+        """``step`` with the track's bookkeeping (``Tracker.step``): a float64 frame (N, 3) uT
+        from ``prev`` (6,) or None, restarted above ``max(restart_floor_uT, 3 x prev_rms_uT)``.
+        A complete frame: (StepResult, the next start (6,) or None, its RMS); any other answer
+        as ``step`` gives it; None also for a magnet outside the box when ``bounded``."""
 
 @final
 class ModelSolver:
@@ -257,7 +273,20 @@ class ModelSolver:
     the JSON). ``jacobian``: ``"analytic"`` (the model's pose Jacobian, default) or
     ``"finite_difference"`` (forward differences, the reference path)."""
 
-    def __new__(cls, model_json: str, *, max_iterations: int = 100, jacobian: str = "analytic") -> ModelSolver: ...
+    def __new__(
+        cls,
+        model_json: str,
+        *,
+        max_iterations: int = 100,
+        jacobian: str = "analytic",
+        null_basis: Optional[npt.NDArray[np.float64]] = None,
+        null_inv_sigma: Optional[npt.NDArray[np.float64]] = None,
+        tests: Optional[tuple[int, float, float, float, float, Sequence[float], Sequence[float], float]] = None,
+        null_background_uT: Optional[npt.NDArray[np.float64]] = None,
+        full_weights: Optional[npt.NDArray[np.float64]] = None,
+        clip_at_uT: float = ...,
+        bounded: bool = False,
+    ) -> ModelSolver: ...
     @property
     def n_sensors(self) -> int: ...
     def localize(
@@ -299,6 +328,50 @@ class ModelSolver:
         """One frame (N, 3) uT with weights (N, 3) from ``init`` (6,) in the reference frame,
         on the calling thread: pose (6,), residual_uT, covariance (6, 6), converged, chi2
         (the weighted cost), n_used, NaN."""
+
+    def step(
+        self, frame_uT: npt.NDArray[np.float64], prev: npt.NDArray[np.float64], t_s: float = 0.0
+    ) -> Optional[tuple[StepResult, Optional[npt.NDArray[np.float64]], float]]:
+        """One warm frame (N, 3) uT at ``t_s`` from ``prev`` (6,) in the reference frame, with
+        the full weights, tested in the core (the ``tests`` it was built with): (StepResult,
+        the next start (6,) or None, its RMS). None: no tests, a component not below
+        ``clip_at_uT``, or a magnet outside the box when ``bounded`` (the caller's path)."""
+
+@final
+class StepResult:
+    """One frame of ``magrs.Tracker.step``: pose (6,) mm + unit axis (NaN without a
+    solution or a magnet; (K, 6) for K magnets), residual_uT, covariance (6, 6) (or
+    (K, 6, 6)), converged, fit_ok, present, outside, covariance_joint (6K, 6K) or None.
+    Immutable."""
+
+    def __new__(
+        cls,
+        pose: npt.NDArray[np.float64],
+        residual_uT: float,
+        covariance: npt.NDArray[np.float64],
+        converged: bool,
+        fit_ok: bool = False,
+        present: bool = False,
+        outside: bool = False,
+        covariance_joint: Optional[npt.NDArray[np.float64]] = None,
+    ) -> StepResult: ...
+    @property
+    def pose(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def residual_uT(self) -> float: ...
+    @property
+    def covariance(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def converged(self) -> bool: ...
+    @property
+    def fit_ok(self) -> bool: ...
+    @property
+    def present(self) -> bool: ...
+    @property
+    def outside(self) -> bool: ...
+    @property
+    def covariance_joint(self) -> Optional[npt.NDArray[np.float64]]: ...
+    def __reduce__(self) -> tuple[type[StepResult], tuple[object, ...]]: ...
 
 # ---- PIRNet lookup-table compensation (rust/src/lut.rs) ----
 @final

@@ -42,7 +42,6 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass
 from typing import Any, Callable, Optional, Union
 
 import numpy as np
@@ -64,57 +63,10 @@ from .solve.source import localize_source
 PathLike = Union[str, "os.PathLike[str]"]
 
 
-@dataclass(frozen=True)
-class StepResult:
-    """One frame of :meth:`Tracker.step`.
-
-    Attributes
-    ----------
-    pose : ndarray, shape (6,)
-        Centre x, y, z (mm) and unit north-pole axis; NaN when no solution.
-    residual_uT : float
-        RMS of measured minus modelled readings (of the base physics).
-    covariance : ndarray, shape (6, 6)
-        Cramér–Rao covariance of the base physics' solution.
-    converged : bool
-        The solver stopped on its convergence test (it says nothing about the
-        fit being good: ``fit_ok``, or a magnet being there: ``present``).
-    fit_ok : bool
-        The residual passes the chi-square test against the noise floor
-        (:mod:`magrs.solve.detect`).
-    present : bool
-        A magnet is detected (``pose`` and ``covariance`` are NaN when False).
-    outside : bool
-        The solved centre lies outside the rig's workspace box (with
-        ``bounded=True`` the pose was then kept on the box).
-    covariance_joint : ndarray, shape (6K, 6K), optional
-        K > 1 magnets: the joint Cramér–Rao bound (``pose`` is then (K, 6),
-        ``covariance`` (K, 6, 6)); None for one magnet.
-    """
-
-    pose: np.ndarray
-    residual_uT: float
-    covariance: np.ndarray
-    converged: bool
-    fit_ok: bool = False
-    present: bool = False
-    outside: bool = False
-    covariance_joint: Optional[np.ndarray] = None
-
-
-_new_object = object.__new__
-
-
-def _stepped(pose: np.ndarray, rms: float, cov: np.ndarray, converged: bool, fit_ok: bool, present: bool,
-             outside: bool) -> StepResult:  # fmt: skip
-    """``StepResult(pose, rms, cov, converged, fit_ok, present, outside)`` for the per-frame path:
-    the fields set in the instance's dict (a frozen dataclass' ``__init__`` sets each through
-    ``object.__setattr__``: 2.2 us against 0.7 us here); the same object, equal and frozen."""
-    r = _new_object(StepResult)
-    d = r.__dict__
-    d["pose"], d["residual_uT"], d["covariance"], d["converged"] = pose, rms, cov, converged
-    d["fit_ok"], d["present"], d["outside"], d["covariance_joint"] = fit_ok, present, outside, None
-    return r
+StepResult = _core.StepResult
+"""One frame of :meth:`Tracker.step` (``pose``, ``residual_uT``, ``covariance``, ``converged``,
+``fit_ok``, ``present``, ``outside``, ``covariance_joint``; immutable): built in the core, so that
+the lean per-frame paths return it from one core call (its docstring has the fields)."""
 
 
 def _no_step() -> StepResult:
@@ -229,6 +181,7 @@ class Tracker:
                 fit_background=self.fit_background,
                 min_components=self.min_components,
                 tests=self._tests,
+                bounded=self.bounded,
             )
         self._cal: Optional[CalibratedStep] = None
         self._given_model = self.model  # what batch re-fits start from
@@ -605,10 +558,12 @@ class Tracker:
         """
         lean = self._lean  # one magnet, a source model, no correction: no model, no time terms
         if lean is not None:
-            b = frame_array(frame_uT, self._n_sensors)
             if t_s is not None:
                 _step_time(t_s)  # checked, not used
-            return self._step_source(lean, b)
+            try:  # a float64 (N, 3) array goes to the core as it is
+                return self._step_source(lean, frame_uT)
+            except TypeError:  # anything else is converted (or refused by name) here
+                return self._step_source(lean, frame_array(frame_uT, self._n_sensors))
         if self.model is not None and (self.fit_background or self.fit_strength) and not self._refitted:
             name = "fit_background" if self.fit_background else "fit_strength"
             raise MagrsError(f"{name}: with a calibrated model it is fitted on a batch; call Tracker.refit(B) first")
@@ -618,6 +573,10 @@ class Tracker:
             return self._multi_step(b)
         cal = self._calibrated_step()
         if cal is not None and self._prev is not None:
+            out = cal.solver.step(b, self._prev, 0.0 if t is None else float(t[0])) if cal.fast else None
+            if out is not None:  # a complete warm frame, solved, tested and booked in one core call
+                done, self._prev, self._prev_rms = out
+                return done
             return self._step_calibrated(cal, b, t)
         if not self.raw_readings:
             b = np.where(np.abs(b) < self.rig.sensor.range_uT, b, np.nan) - self._background(None)
@@ -631,41 +590,44 @@ class Tracker:
         ok = bool(np.all(np.isfinite(base)))
         self._prev = base.copy() if ok else None
         self._prev_rms = float(res.residual_uT[0]) if ok else math.nan
-        return self._step_result(self._correct(b[None], t, res), b, t)
+        done = self._step_result(self._correct(b[None], t, res), b, t)
+        if not done.present and self.model is not None:  # as in _lean_result: the next frame is solved cold
+            self._prev, self._prev_rms = None, math.nan
+        return done
 
     def _calibrated_step(self) -> Optional[CalibratedStep]:
         """The lean per-frame path of a calibrated model without a correction (rebuilt after a re-fit)."""
         if self.model is None or self.correction != "none":
             return None
         if self._cal is None or self._cal.model is not self.model:
-            self._cal = CalibratedStep(self.model, self.min_components)
+            bg = self._known_background(None, 1, None)
+            self._cal = CalibratedStep(self.model, self.min_components, self._tests, bg, self.bounded)
         return self._cal
 
     def _step_source(self, lean: SourceStep, b: np.ndarray) -> StepResult:
         """:meth:`step` of a source model without a correction (``_core.FrameSolver``): a
-        complete frame solved and tested in one core call, any other by the general path."""
-        rms0 = self._prev_rms
-        floor = lean.restart_floor_uT  # lean.restart_uT(rms0), inline
-        out = lean.solver.step(b, self._prev, floor if rms0 != rms0 or rms0 * 3.0 < floor else 3.0 * rms0)
+        complete frame solved, tested and booked in one core call (``track``), a frame with
+        unused components solved there and tested here, any other by the general path."""
+        out = lean.solver.track(b, self._prev, self._prev_rms)
+        if out is not None and len(out) == 3:
+            res, self._prev, self._prev_rms = out
+            return res
         if out is not None and len(out) == 8:  # unused components: the tests here, at its degrees of freedom
             pose, rms, cov, converged, chi2, n_used, chi2_null, k0 = out
-            tested = (False, False, False) if pose[0] != pose[0] else self._tests.assess_partial(
-                chi2, n_used, chi2_null, k0, pose)  # fmt: skip
-            out = (pose, rms, cov, converged, *tested)
-        if out is not None and len(out) == 7:
-            pose, rms, cov, converged, fit_ok, present, outside = out
-            if present and not (outside and self.bounded):
-                self._prev, self._prev_rms = pose.copy(), rms
-                return _stepped(pose, rms, cov, converged, fit_ok, True, outside)
             if pose[0] != pose[0]:  # NaN: no solution
                 self._prev, self._prev_rms = None, math.nan
                 return StepResult(pose, rms, cov, converged)
+            fit_ok, present, outside = self._tests.assess_partial(chi2, n_used, chi2_null, k0, pose)
+            if present and not (outside and self.bounded):
+                self._prev, self._prev_rms = pose.copy(), rms
+                return StepResult(pose, rms, cov, converged, fit_ok, True, outside)
             if not present:
                 self._prev, self._prev_rms = pose, rms
                 return StepResult(np.full(6, np.nan), rms, np.full((6, 6), np.nan), converged, fit_ok, False, False)
         elif out is not None:  # (): too few usable components
             self._prev = None
             return _no_step()
+        rms0 = self._prev_rms
         prev = None if self._prev is None else self._prev[None]
         ans, used = lean.solve_checked(b, prev, rms0)
         if ans is None:  # too few usable components
@@ -713,8 +675,10 @@ class Tracker:
         if outside and self.bounded:
             return self._step_result(full(), b, t)
         if not present:
+            if self.model is not None:  # no multi-start on a calibrated warm frame: the next one is solved cold
+                self._prev, self._prev_rms = None, math.nan
             return StepResult(np.full(6, np.nan), rms, np.full((6, 6), np.nan), converged, fit_ok, False, outside)
-        return _stepped(pose, rms, cov, converged, fit_ok, True, outside)
+        return StepResult(pose, rms, cov, converged, fit_ok, True, outside)
 
     def _step_result(self, res: Localization, b: np.ndarray, t: Optional[np.ndarray]) -> StepResult:
         """The StepResult of one solved frame, with its per-frame answers (the lean path of :meth:`_attach`)."""

@@ -191,3 +191,70 @@ def test_the_one_call_path_on_saturation_patterns_of_a_magnet_close_above_the_ar
         general.reset()
         assert (s_fast.present, s_fast.fit_ok, s_fast.outside) == (s_gen.present, s_gen.fit_ok, s_gen.outside)
     assert partial >= 60
+
+
+@pytest.mark.parametrize("bounded", [False, True])
+def test_a_calibrated_frame_tested_in_the_core_equals_the_python_tests(bounded):
+    """A complete warm frame of a calibrated model solved and tested in one core call
+    (``ModelSolver.step``) gives the flags, poses and track of the Python tests, for a magnet
+    inside, outside the workspace and absent (the model's own background subtracted)."""
+    rig = magrs.Rig.default()
+    terms = [fx.BackgroundField([20.0, -8.0, 35.0]), fx.SensorOffset(np.arange(75.0).reshape(25, 3) * 0.1),
+             fx.SensorGain(np.linspace(0.95, 1.05, 75).reshape(25, 3))]  # fmt: skip
+    model = magrs.CalibratedModel(rig=rig, spec=fx.model_spec(rig, "dipole", terms), noise_uT=np.full((25, 3), 0.3))
+    inside = trajectory(10, seed=4)
+    outside = inside.copy()
+    outside[:, 2] = 150.0 + np.linspace(0.0, 40.0, 10)  # above the workspace (z <= 140 mm), in range
+    far = inside.copy()
+    far[:, 2] = 5000.0
+    truth = np.concatenate([inside, outside, far, inside])
+    b = magrs.simulate(rig, truth, effects=terms, noise=True, seed=9)
+    fast = magrs.Tracker(rig, model=model, bounded=bounded, init=truth[0])
+    slow = magrs.Tracker(rig, model=model, bounded=bounded, init=truth[0])
+    assert fast._calibrated_step().fast
+    slow._calibrated_step().fast = False  # the Python tests of every frame
+    cal = fast._calibrated_step()
+    assert len(cal.solver.step(b[0], truth[0])) == 3  # one core call
+    pf, ff, rf = _answers([fast.step(f) for f in b])
+    ps, fs, rs = _answers([slow.step(f) for f in b])
+    np.testing.assert_array_equal(ff, fs)
+    np.testing.assert_allclose(pf, ps, atol=1e-10, equal_nan=True)
+    np.testing.assert_allclose(rf, rs, rtol=1e-10, equal_nan=True)
+    present, outside_flag = ff[:, 0], ff[:, 2]
+    assert present[:20].all() and not present[20:30].any() and present[30:].all()
+    assert outside_flag[10:20].all() and not outside_flag[:10].any()
+    if bounded:  # kept on the box by the bounded re-solve
+        assert (pf[10:20, 2] <= rig.workspace.as_array()[1, 2] + 1e-9).all()
+
+
+def test_a_model_with_time_terms_or_masked_axes_is_tested_in_python():
+    """The core's one-call test assumes a background fixed in time and every component used."""
+    rig = magrs.Rig.default()
+    drift = magrs.CalibratedModel(rig=rig, spec=fx.model_spec(rig, "dipole", [fx.OffsetDrift([0.01, 0.0, -0.01])]),
+                                  noise_uT=0.3)  # fmt: skip
+    assert not magrs.Tracker(rig, model=drift)._calibrated_step().fast
+    faulty = magrs.CalibratedModel(rig=rig, spec=fx.model_spec(rig, "dipole", [fx.FaultySensor(3, 1, "dead")]),
+                                   noise_uT=0.3, masked_axes=[(3, 1)])  # fmt: skip
+    tr = magrs.Tracker(rig, model=faulty, init=trajectory(1)[0])
+    assert not tr._calibrated_step().fast
+    f = magrs.simulate(rig, trajectory(1), effects=[])[0]
+    assert tr.step(f).present
+
+
+def test_step_result_is_immutable_pickles_and_reads_back():
+    import pickle
+
+    rig = magrs.Rig.default()
+    res = magrs.Tracker(rig).step(magrs.simulate(rig, trajectory(1))[0])
+    assert type(res) is magrs.StepResult is magrs._core.StepResult
+    assert res.present and res.fit_ok and res.pose.shape == (6,) and res.covariance.shape == (6, 6)
+    with pytest.raises(AttributeError):
+        res.pose = np.zeros(6)
+    back = pickle.loads(pickle.dumps(res))
+    np.testing.assert_array_equal(back.pose, res.pose)
+    assert (back.residual_uT, back.present, back.outside, back.covariance_joint) == (res.residual_uT, True, False, None)
+    assert repr(res).startswith("StepResult(pose=array([") and "present=True" in repr(res)
+    own = magrs.StepResult(np.zeros(6), 0.5, np.eye(6), np.bool_(True))  # numpy bools are taken
+    assert own.converged is True and own.fit_ok is False and own.covariance_joint is None
+    res.pose[0] += 1.0  # the caller's copy: the track's own start is another array
+    assert magrs.Tracker(rig)._prev is None

@@ -30,14 +30,24 @@ def test_record_survives_port_loss_with_a_valid_file(tmp_path):
     rd = SerialReader(name, rig=rig)
     os.close(slave)
 
-    def feed():
+    unplug = threading.Event()
+
+    def feed():  # the only thread that writes to or closes `master` (another could reuse its number)
+        write = writer(master)
+
+        def until_unplugged(data):
+            if unplug.is_set():
+                raise OSError("unplugged")
+            write(data)
+
         with contextlib.suppress(OSError):  # the plug gets pulled under it
-            emu.stream(writer(master), frames=5000)
+            emu.stream(until_unplugged, frames=5000)
+        os.close(master)
 
     def pull_the_plug():  # mid-stream, once some frames are in
         while rd.counters.frames < 300:
             time.sleep(0.01)
-        os.close(master)
+        unplug.set()
 
     for fn in (feed, pull_the_plug):
         threading.Thread(target=fn, daemon=True).start()

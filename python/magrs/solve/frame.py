@@ -64,7 +64,11 @@ class SourceStep:
     tests : FrameTests, optional
         The pipeline's frame tests (:class:`magrs.solve.detect.FrameTests`): the
         core then returns the null chi-square of a complete frame, and
-        :meth:`step` tracks a complete frame with the tests in one call.
+        ``solver.track`` tracks a complete frame with the tests in one call
+        (the :class:`~magrs.pipeline.StepResult`, the next start and its RMS).
+    bounded : bool
+        The Tracker keeps poses in the workspace box: ``solver.track`` leaves a
+        magnet outside it to the caller's bounded re-solve.
 
     Attributes
     ----------
@@ -81,6 +85,7 @@ class SourceStep:
         fit_background: bool,
         min_components: int,
         tests: Optional[FrameTests] = None,
+        bounded: bool = False,
     ) -> None:
         n = rig.n_sensors
         self.n_sensors = n
@@ -114,7 +119,8 @@ class SourceStep:
             null["tests"] = tests.whole_frame_args()
             null["null_design"] = tests.null.design
             null["enough"] = (self.min_components, self.range_uT)
-        self.solver = _core.FrameSolver(self.positions, **self.kwargs, **null)
+        track: dict[str, Any] = {"restart_floor_uT": self.restart_floor_uT, "bounded": bool(bounded)}
+        self.solver = _core.FrameSolver(self.positions, **self.kwargs, **null, **track)
         self._abs = np.empty((n, 3))
 
     def check(self, b: np.ndarray) -> tuple[bool, Optional[np.ndarray]]:
@@ -183,12 +189,26 @@ class CalibratedStep:
     model : CalibratedModel
         Read once: its spec (as the core's JSON), weights, clipping and masked axes.
     min_components : int
+    tests : FrameTests, optional
+        The pipeline's frame tests; with ``background_uT`` (N, 3), the model's readings
+        without the magnet, ``solver.step`` then solves and tests a warm frame whose
+        every component has its full weight in one core call (a model without time
+        terms and without masked components: ``fast``).
+    bounded : bool
+        The Tracker keeps poses in the workspace box (``solver.step`` leaves a magnet
+        outside it to the caller).
     """
 
-    def __init__(self, model: CalibratedModel, min_components: int) -> None:
+    def __init__(
+        self,
+        model: CalibratedModel,
+        min_components: int,
+        tests: Optional[FrameTests] = None,
+        background_uT: Optional[np.ndarray] = None,
+        bounded: bool = False,
+    ) -> None:
         self.model = model
         self.spec_json = model.spec_json
-        self.solver = _core.ModelSolver(self.spec_json, max_iterations=100)  # parsed and composed once
         self.min_components = int(min_components)
         w = model.weights(np.zeros((1, model.n_sensors, 3)))[0]
         w.setflags(write=False)
@@ -197,6 +217,18 @@ class CalibratedStep:
         self.clip_at_uT = self._all_weighted_below(model, w)  # below this nothing is left out
         self.zero_t = np.zeros(1)
         self.time_terms = any(e in ("offset_drift", "time_lag") for e in model.effect_names)
+        self.fast = (
+            tests is not None and background_uT is not None and not self.time_terms
+            and self.n_full == w.size >= self.min_components and self.clip_at_uT > 0.0
+        )  # fmt: skip
+        track: dict[str, Any] = {}
+        if self.fast:
+            assert tests is not None and background_uT is not None
+            track = {"null_basis": tests.null.basis, "null_inv_sigma": tests.null.inv_sigma,
+                     "tests": tests.whole_frame_args(), "full_weights": np.ascontiguousarray(w),
+                     "null_background_uT": np.ascontiguousarray(background_uT, dtype=np.float64),
+                     "clip_at_uT": self.clip_at_uT, "bounded": bool(bounded)}  # fmt: skip
+        self.solver = _core.ModelSolver(self.spec_json, max_iterations=100, **track)  # parsed and composed once
 
     @staticmethod
     def _all_weighted_below(model: CalibratedModel, w_full: np.ndarray) -> float:

@@ -15,6 +15,9 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use super::localize::{results_dict, rotation_matrices, workspace_box, ScalarOrAxes};
+use super::step::{
+    frame_vectors, start_pose, tracked, whole_frame_tests, Flags, NullTest, TestsArg, Tracked, WholeFrameTests,
+};
 use super::{guarded, poses, run_batch, vectors2, vectors3};
 use crate::error::Error;
 use crate::geometry::PoseState;
@@ -76,72 +79,6 @@ enum Stepped<'py> {
     NotEnough(()),
 }
 
-/// The per-frame tests of `magrs.solve.detect.FrameTests` for a frame whose
-/// every component is used (thresholds fixed once, as `assess_one` does).
-#[derive(Debug, Clone, Copy)]
-struct WholeFrameTests {
-    /// Unknowns of the magnet model (5 + strength + 3 background).
-    n_unknowns: usize,
-    /// Chi-square above which the fit fails.
-    fit: f64,
-    /// Null chi-square up to which the background alone explains the frame.
-    reject: f64,
-    /// Chi-square improvement a magnet must bring over the null.
-    ratio: f64,
-    /// The largest null chi-square a magnet out of range can cause.
-    far_ceiling: f64,
-    /// The workspace box `[lo, hi]` (mm).
-    workspace: [[f64; 3]; 2],
-    /// Centre (mm) and squared radius (mm²) of the detection range.
-    centre: Vector3<f64>,
-    radius2: f64,
-}
-
-impl WholeFrameTests {
-    /// `(fit_ok, present, outside)` of a solved frame.
-    fn assess(&self, chi2: f64, n_used: usize, chi2_null: f64, c: &Vector3<f64>) -> (bool, bool, bool) {
-        let fit_ok = n_used <= self.n_unknowns || chi2 <= self.fit;
-        if chi2_null <= self.reject || (chi2_null - chi2 <= self.ratio && (fit_ok || chi2_null <= self.far_ceiling)) {
-            return (fit_ok, false, false);
-        }
-        let [lo, hi] = self.workspace;
-        let inside = (0..3).all(|k| lo[k] <= c[k] && c[k] <= hi[k]);
-        if !inside && (c - self.centre).norm_squared() > self.radius2 {
-            return (fit_ok, false, false);
-        }
-        (fit_ok, true, !inside)
-    }
-}
-
-/// `tests=` of `FrameSolver`: n_unknowns, fit, reject, ratio and far-ceiling
-/// thresholds, workspace (lo, hi), range centre, range radius² (mm²).
-type TestsArg = (usize, f64, f64, f64, f64, [f64; 6], [f64; 3], f64);
-
-fn whole_frame_tests(t: TestsArg) -> Result<WholeFrameTests, Error> {
-    let (n_unknowns, fit, reject, ratio, far_ceiling, w, c, radius2) = t;
-    let finite = [reject, ratio, far_ceiling, radius2]
-        .iter()
-        .chain(&w)
-        .chain(&c)
-        .all(|v| v.is_finite());
-    if !finite || fit.is_nan() {
-        return Err(Error::Invalid {
-            arg: "tests",
-            message: "thresholds, box and range must be finite (the fit threshold may be +inf)".into(),
-        });
-    }
-    Ok(WholeFrameTests {
-        n_unknowns,
-        fit,
-        reject,
-        ratio,
-        far_ceiling,
-        workspace: [[w[0], w[1], w[2]], [w[3], w[4], w[5]]],
-        centre: Vector3::new(c[0], c[1], c[2]),
-        radius2,
-    })
-}
-
 /// A source-model localiser for one frame per call (see `magrs._core.localize`
 /// for the arguments; they are fixed when it is built).
 #[pyclass(name = "FrameSolver", module = "magrs._core", frozen)]
@@ -154,15 +91,14 @@ pub(super) struct FrameSolver {
     opts: LocalizeOptions,
     /// `sigma_ref²`: the chi-square is `cost / sigma_ref²`.
     sigma_ref2: f64,
-    /// The null model's orthonormal basis `U` (3N, r ≤ [`NULL_LANES`]) scaled by
-    /// `1 / σ` per row, rows padded with zeros to [`NULL_LANES`] columns
-    /// (`U_ij / σ_i` at `i · NULL_LANES + j`), or empty: the answer's
-    /// `|w|² − |Uᵀw|²`, `w = b / σ`, in one pass over the readings.
-    null_basis: Vec<f64>,
-    /// `1 / σ` per component (3N,), sensor-major.
-    null_inv_sigma: Vec<f64>,
+    /// The null chi-square of a complete frame (empty: NaN).
+    null: NullTest,
     /// The tests of `step` (None: `step` declines every frame).
     tests: Option<WholeFrameTests>,
+    /// `track`: the restart threshold's floor (uT) and whether the tracker
+    /// keeps its poses in the box (a magnet outside is then the caller's).
+    restart_floor_uT: f64,
+    bounded: bool,
     /// The null model's weighted design (3N, p) row-major, or empty: with it
     /// `step` solves frames with unused components too.
     null_design: Vec<f64>,
@@ -180,7 +116,8 @@ impl FrameSolver {
         fit_strength = false, fit_background = false, sigma_uT = ScalarOrAxes::Scalar(0.3),
         range_uT = ScalarOrAxes::Scalar(f64::INFINITY), rotations = None,
         workspace = None, grid = (5, 5, 3), n_starts = 3, max_iterations = 100, null_basis = None,
-        null_inv_sigma = None, tests = None, null_design = None, enough = None
+        null_inv_sigma = None, tests = None, null_design = None, enough = None,
+        restart_floor_uT = 3.0, bounded = false
     ))]
     fn new(
         sensor_positions: PyReadonlyArray2<'_, f64>,
@@ -204,6 +141,8 @@ impl FrameSolver {
         tests: Option<TestsArg>,
         null_design: Option<PyReadonlyArray2<'_, f64>>,
         enough: Option<(usize, f64)>,
+        restart_floor_uT: f64,
+        bounded: bool,
     ) -> PyResult<Self> {
         let source = AnySource::from_name(model, shape, inner_radius_mm, outer_radius_mm, length_mm)?;
         let sensors = vectors2("sensor_positions", &sensor_positions.as_array())?;
@@ -243,9 +182,10 @@ impl FrameSolver {
             range_axes,
             opts,
             sigma_ref2: sigma_ref * sigma_ref,
-            null_basis: Vec::new(),
-            null_inv_sigma: Vec::new(),
+            null: NullTest::new(n, null_basis, null_inv_sigma)?,
             tests: tests.map(whole_frame_tests).transpose()?,
+            restart_floor_uT,
+            bounded,
             null_design: Vec::new(),
             enough,
         };
@@ -260,40 +200,6 @@ impl FrameSolver {
                 .into());
             }
             solver.null_design = d.iter().copied().collect();
-        }
-        match (null_basis, null_inv_sigma) {
-            (None, None) => {}
-            (Some(u), Some(inv)) => {
-                let (u, inv) = (u.as_array(), inv.as_array());
-                if u.nrows() != 3 * n || inv.len() != 3 * n {
-                    return Err(Error::Shape {
-                        arg: "null_basis",
-                        expected: format!("({}, r) and null_inv_sigma ({},)", 3 * n, 3 * n),
-                        got: format!("{:?} and {:?}", u.shape(), inv.shape()),
-                    }
-                    .into());
-                }
-                if u.ncols() > NULL_LANES {
-                    return Err(Error::Shape {
-                        arg: "null_basis",
-                        expected: format!("({}, r <= {NULL_LANES})", 3 * n),
-                        got: format!("{:?}", u.shape()),
-                    }
-                    .into());
-                }
-                solver.null_basis = vec![0.0; 3 * n * NULL_LANES];
-                for ((i, j), v) in u.indexed_iter() {
-                    solver.null_basis[i * NULL_LANES + j] = v * inv[i];
-                }
-                solver.null_inv_sigma = inv.iter().copied().collect();
-            }
-            _ => {
-                return Err(Error::Invalid {
-                    arg: "null_basis",
-                    message: "null_basis and null_inv_sigma go together".into(),
-                }
-                .into())
-            }
         }
         // everything but the frame checked now (a frame of zeros: enough readings)
         let zeros = vec![Vector3::zeros(); n];
@@ -329,7 +235,7 @@ impl FrameSolver {
             fr.converged(),
             fr.cost / self.sigma_ref2,
             fr.n_used,
-            self.quadratic(&readings),
+            self.null.chi2(&readings, None),
         ))
     }
 
@@ -351,11 +257,107 @@ impl FrameSolver {
         prev: Option<PyReadonlyArray1<'py, f64>>,
         restart_rms_uT: f64,
     ) -> PyResult<Option<Stepped<'py>>> {
+        let readings = self.readings(&frame)?;
+        let init = prev.map(|p| prev_pose(&p, self.opts.strength)).transpose()?;
+        let Some(out) = self.outcome(py, &readings, init.as_deref(), restart_rms_uT)? else {
+            return Ok(None);
+        };
+        Ok(Some(match out {
+            Outcome::Decided(fr, (fit_ok, present, outside)) => {
+                let (pose, cov) = pose_and_covariance(py, &fr);
+                Stepped::Decided((pose, fr.rms, cov, fr.converged(), fit_ok, present, outside))
+            }
+            Outcome::Partial(fr, null, rank) => {
+                let (pose, cov) = pose_and_covariance(py, &fr);
+                let chi2 = fr.cost / self.sigma_ref2;
+                Stepped::Partial((pose, fr.rms, cov, fr.converged(), chi2, fr.n_used, null, rank))
+            }
+            Outcome::NotEnough => Stepped::NotEnough(()),
+        }))
+    }
+
+    /// `step` with the track's bookkeeping, for `Tracker.step`: frame
+    /// `frame_uT` (N, 3) from `prev` (6,) or None, the restart threshold
+    /// `max(restart_floor_uT, 3 × prev_rms_uT)` (the floor when NaN). A
+    /// complete frame: `(StepResult, next start (6,) or None, its RMS)` (the
+    /// result's pose and covariance NaN without a magnet; None as the start
+    /// when the track restarts). Any other answer of `step` as `step` gives
+    /// it, and None also for a magnet outside the box of a `bounded` solver
+    /// (the caller's bounded re-solve).
+    #[pyo3(signature = (frame_uT, prev, prev_rms_uT))]
+    fn track<'py>(
+        &self,
+        py: Python<'py>,
+        frame_uT: Bound<'py, PyArray2<f64>>,
+        prev: Option<Bound<'py, PyArray1<f64>>>,
+        prev_rms_uT: f64,
+    ) -> PyResult<Option<TrackOut<'py>>> {
+        let readings = frame_vectors(&frame_uT, self.sensors.len())?;
+        let init = prev.map(|p| start_pose(&p, self.opts.strength)).transpose()?;
+        let floor = self.restart_floor_uT;
+        let restart = if prev_rms_uT.is_nan() || 3.0 * prev_rms_uT < floor {
+            floor
+        } else {
+            3.0 * prev_rms_uT
+        };
+        let Some(out) = self.outcome(py, &readings, init.as_deref(), restart)? else {
+            return Ok(None);
+        };
+        Ok(match out {
+            Outcome::Decided(fr, flags) => tracked(py, &fr, flags, self.bounded, true)?.map(TrackOut::Done),
+            Outcome::Partial(fr, null, rank) => {
+                let (pose, cov) = pose_and_covariance(py, &fr);
+                let chi2 = fr.cost / self.sigma_ref2;
+                Some(TrackOut::Stepped(Stepped::Partial((
+                    pose,
+                    fr.rms,
+                    cov,
+                    fr.converged(),
+                    chi2,
+                    fr.n_used,
+                    null,
+                    rank,
+                ))))
+            }
+            Outcome::NotEnough => Some(TrackOut::Stepped(Stepped::NotEnough(()))),
+        })
+    }
+}
+
+/// What the core did with a tracked frame (before it becomes Python objects).
+enum Outcome {
+    /// Solved and tested: `(fit_ok, present, outside)`.
+    Decided(FrameResult, Flags),
+    /// Solved with unused components: the null chi-square and rank of the used ones.
+    Partial(FrameResult, f64, usize),
+    /// Too few usable components.
+    NotEnough,
+}
+
+/// `FrameSolver.track`'s answer.
+#[derive(IntoPyObject)]
+enum TrackOut<'py> {
+    /// A complete frame, solved, tested and booked (a 3-tuple).
+    Done(Tracked<'py>),
+    /// What `step` returns for any other frame.
+    Stepped(Stepped<'py>),
+}
+
+impl FrameSolver {
+    /// A frame solved from `init` (else multi-start) and tested (see
+    /// `step`); None: the general path's (no tests, an infinite value, a
+    /// null fit whose rank cannot be told).
+    fn outcome(
+        &self,
+        py: Python<'_>,
+        readings: &[Vector3<f64>],
+        init: Option<&[PoseState]>,
+        restart_rms_uT: f64,
+    ) -> PyResult<Option<Outcome>> {
         let Some(tests) = self.tests else {
             return Ok(None);
         };
-        let readings = self.readings(&frame)?;
-        let axes = self.batch(&readings).axes;
+        let axes = self.batch(readings).axes;
         let usable = |i: usize, a: usize, v: f64| axes.usable(self.opts.range, i, a, v);
         // one pass: every component usable? any infinite? how many within `enough`'s range?
         let (mut all_usable, mut infinite, mut n_in) = (true, false, 0usize);
@@ -373,7 +375,7 @@ impl FrameSolver {
                 return Ok(None); // the general path says what is wrong
             }
             if n_in < min_components {
-                return Ok(Some(Stepped::NotEnough(())));
+                return Ok(Some(Outcome::NotEnough));
             }
         }
         let mut partial_null = None;
@@ -384,29 +386,21 @@ impl FrameSolver {
             let used: Vec<bool> = (0..3 * readings.len())
                 .map(|k| usable(k / 3, k % 3, readings[k / 3][k % 3]))
                 .collect();
-            partial_null = match self.partial_null(&readings, &used) {
+            partial_null = match self.partial_null(readings, &used) {
                 None => return Ok(None),
                 some => some,
             };
         }
-        let init = prev.map(|p| prev_pose(&p, self.opts.strength)).transpose()?;
-        let fr = self.solve_one(py, &readings, init.as_deref(), restart_rms_uT)?;
-        let (pose, cov) = pose_and_covariance(py, &fr);
-        let chi2 = fr.cost / self.sigma_ref2;
-        let conv = fr.converged();
+        let fr = self.solve_one(py, readings, init, restart_rms_uT)?;
         if let Some((null, rank)) = partial_null {
-            return Ok(Some(Stepped::Partial((
-                pose, fr.rms, cov, conv, chi2, fr.n_used, null, rank,
-            ))));
+            return Ok(Some(Outcome::Partial(fr, null, rank)));
         }
         let c = fr.state.position;
         if !(c.iter().chain(fr.state.axis.iter()).all(|v| v.is_finite())) {
-            return Ok(Some(Stepped::Decided((pose, fr.rms, cov, conv, false, false, false))));
+            return Ok(Some(Outcome::Decided(fr, (false, false, false))));
         }
-        let (fit_ok, present, outside) = tests.assess(chi2, fr.n_used, self.quadratic(&readings), &c);
-        Ok(Some(Stepped::Decided((
-            pose, fr.rms, cov, conv, fit_ok, present, outside,
-        ))))
+        let flags = tests.assess(fr.cost / self.sigma_ref2, fr.n_used, self.null.chi2(readings, None), &c);
+        Ok(Some(Outcome::Decided(fr, flags)))
     }
 }
 
@@ -432,10 +426,6 @@ fn pose_and_covariance<'py>(
     let cov = Array2::from_shape_fn((6, 6), |(i, j)| c6[(i, j)]);
     (pose.into_pyarray(py), cov.into_pyarray(py))
 }
-
-/// Columns of the null basis the core takes (the null model's background and
-/// gradient have at most 3 + 5 unknowns); its rows are padded to this.
-const NULL_LANES: usize = 8;
 
 impl FrameSolver {
     /// The frame (N, 3) as vectors, its shape checked.
@@ -488,7 +478,7 @@ impl FrameSolver {
         }
         let comps: Vec<f64> = readings.iter().flat_map(|v| v.iter().copied()).collect();
         let a = DMatrix::<f64>::from_fn(rows.len(), p, |r, j| self.null_design[rows[r] * p + j]);
-        let w = DVector::<f64>::from_iterator(rows.len(), rows.iter().map(|&k| comps[k] * self.null_inv_sigma[k]));
+        let w = DVector::<f64>::from_iterator(rows.len(), rows.iter().map(|&k| comps[k] * self.null.inv_sigma[k]));
         let ww = w.norm_squared();
         let svd = a.svd(true, false);
         let u = svd.u?;
@@ -512,36 +502,6 @@ impl FrameSolver {
         Some((chi2.max(0.0), rank))
     }
 
-    /// The null chi-square `|w|² − |Uᵀw|²` of a frame (`w = b / σ`; NaN
-    /// without a basis or with a non-finite component).
-    fn quadratic(&self, readings: &[Vector3<f64>]) -> f64 {
-        if self.null_basis.is_empty() || readings.is_empty() {
-            return f64::NAN;
-        }
-        // Uᵀw by rows: every weighted reading times its padded row of U / σ (8 lanes, vectorised)
-        let mut proj = [0.0f64; NULL_LANES];
-        let mut ww = [0.0f64; 3];
-        let rows = self.null_basis.chunks_exact(3 * NULL_LANES);
-        let inv = self.null_inv_sigma.chunks_exact(3);
-        for ((b, row), inv) in readings.iter().zip(rows).zip(inv) {
-            for a in 0..3 {
-                let w = b[a] * inv[a];
-                ww[a] += w * w;
-                let u = &row[a * NULL_LANES..(a + 1) * NULL_LANES];
-                for j in 0..NULL_LANES {
-                    proj[j] += b[a] * u[j];
-                }
-            }
-        }
-        let ww = ww[0] + ww[1] + ww[2];
-        let pp: f64 = proj.iter().map(|p| p * p).sum();
-        if ww.is_finite() {
-            (ww - pp).max(0.0)
-        } else {
-            f64::NAN
-        }
-    }
-
     fn batch<'a>(&'a self, readings: &'a [Vector3<f64>]) -> Batch<'a> {
         Batch {
             sensors: &self.sensors,
@@ -563,6 +523,20 @@ impl FrameSolver {
 pub(super) struct ModelSolver {
     model: ForwardModel,
     opts: ModelLocalizeOptions,
+    /// What `step` needs (None: `step` declines every frame).
+    track: Option<ModelTrack>,
+}
+
+/// `ModelSolver.step`'s fixed part: the tests of a complete frame, the null
+/// chi-square of the readings less the model's known background, the
+/// weights of a frame whose every component is below `clip_at_uT`.
+struct ModelTrack {
+    null: NullTest,
+    tests: WholeFrameTests,
+    background: Vec<Vector3<f64>>,
+    weights: Vec<Vector3<f64>>,
+    clip_at_uT: f64,
+    bounded: bool,
 }
 
 /// The Jacobian of a name (`"analytic"` or `"finite_difference"`).
@@ -580,8 +554,23 @@ fn jacobian_of(name: &str) -> Result<ModelJacobian, Error> {
 #[pymethods]
 impl ModelSolver {
     #[new]
-    #[pyo3(signature = (model_json, *, max_iterations = 100, jacobian = "analytic"))]
-    fn new(model_json: &str, max_iterations: usize, jacobian: &str) -> PyResult<Self> {
+    #[pyo3(signature = (
+        model_json, *, max_iterations = 100, jacobian = "analytic", null_basis = None, null_inv_sigma = None,
+        tests = None, null_background_uT = None, full_weights = None, clip_at_uT = f64::NEG_INFINITY,
+        bounded = false
+    ))]
+    fn new(
+        model_json: &str,
+        max_iterations: usize,
+        jacobian: &str,
+        null_basis: Option<PyReadonlyArray2<'_, f64>>,
+        null_inv_sigma: Option<PyReadonlyArray1<'_, f64>>,
+        tests: Option<TestsArg>,
+        null_background_uT: Option<PyReadonlyArray2<'_, f64>>,
+        full_weights: Option<PyReadonlyArray2<'_, f64>>,
+        clip_at_uT: f64,
+        bounded: bool,
+    ) -> PyResult<Self> {
         let model = ForwardModel::from_json(model_json)?;
         if model.n_magnets() > 1 {
             return Err(Error::Invalid {
@@ -608,7 +597,28 @@ impl ModelSolver {
             jacobian: jacobian_of(jacobian)?,
             parallel: true,
         };
-        Ok(ModelSolver { model, opts })
+        let n = model.n_sensors();
+        let null = NullTest::new(n, null_basis, null_inv_sigma)?;
+        let track = match (tests, null_background_uT, full_weights) {
+            (None, None, None) => None,
+            (Some(t), Some(bg), Some(w)) if !null.is_empty() => Some(ModelTrack {
+                null,
+                tests: whole_frame_tests(t)?,
+                background: sensor_vectors("null_background_uT", &bg, n)?,
+                weights: sensor_vectors("full_weights", &w, n)?,
+                clip_at_uT,
+                bounded,
+            }),
+            _ => {
+                return Err(Error::Invalid {
+                    arg: "tests",
+                    message: "tests, null_basis, null_inv_sigma, null_background_uT and full_weights go together"
+                        .into(),
+                }
+                .into())
+            }
+        };
+        Ok(ModelSolver { model, opts, track })
     }
 
     /// Number of sensors of the model.
@@ -806,6 +816,64 @@ impl ModelSolver {
             f64::NAN,
         ))
     }
+
+    /// One warm frame `frame_uT` (N, 3) at time `t_s` from `prev` (6,) in the
+    /// model's reference frame, solved with the full weights and tested in
+    /// the core (the `tests` given when it was built): `(StepResult, next
+    /// start (6,) or None, its RMS)` as `FrameSolver.track` gives them, but
+    /// a frame without a magnet restarts the track (the next frame is solved
+    /// cold: a warm solve here has no multi-start to fall back on). None
+    /// (the caller's general path): no tests, a component not below
+    /// `clip_at_uT` (or not finite), or a magnet outside the box of a
+    /// `bounded` solver.
+    #[pyo3(signature = (frame_uT, prev, t_s = 0.0))]
+    fn step<'py>(
+        &self,
+        py: Python<'py>,
+        frame_uT: Bound<'py, PyArray2<f64>>,
+        prev: Bound<'py, PyArray1<f64>>,
+        t_s: f64,
+    ) -> PyResult<Option<Tracked<'py>>> {
+        let Some(tk) = &self.track else {
+            return Ok(None);
+        };
+        let r = frame_vectors(&frame_uT, self.model.n_sensors())?;
+        if !r.iter().all(|b| b.iter().all(|v| v.abs() < tk.clip_at_uT)) {
+            return Ok(None);
+        }
+        let x0 = start_pose(&prev, 1.0)?;
+        let opts = ModelLocalizeOptions {
+            parallel: false,
+            ..self.opts
+        };
+        let res = py.allow_threads(|| {
+            guarded("ModelSolver.step", || {
+                localize_with_model_opts(&self.model, &r, &tk.weights, &x0, &[t_s], &opts)
+            })
+        })?;
+        let fr = &res[0];
+        let c = fr.state.position;
+        let flags = if c.iter().chain(fr.state.axis.iter()).all(|v| v.is_finite()) {
+            tk.tests
+                .assess(fr.cost, fr.n_used, tk.null.chi2(&r, Some(&tk.background)), &c)
+        } else {
+            (false, false, false)
+        };
+        tracked(py, fr, flags, tk.bounded, false)
+    }
+}
+
+/// An (N, 3) array of per-sensor vectors, its shape checked.
+fn sensor_vectors(arg: &'static str, a: &PyReadonlyArray2<'_, f64>, n: usize) -> Result<Vec<Vector3<f64>>, Error> {
+    let v = vectors2(arg, &a.as_array())?;
+    if v.len() != n {
+        return Err(Error::Shape {
+            arg,
+            expected: format!("({n}, 3)"),
+            got: format!("{:?}", a.as_array().shape()),
+        });
+    }
+    Ok(v)
 }
 
 fn shape_err(len: usize) -> Error {

@@ -33,6 +33,7 @@ mod frame;
 mod localize;
 mod lut;
 mod multi;
+mod step;
 mod wire;
 
 create_exception!(
@@ -211,6 +212,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(wire::counts_to_uT, m)?)?;
     m.add_class::<frame::FrameSolver>()?;
     m.add_class::<frame::ModelSolver>()?;
+    m.add_class::<step::StepResult>()?;
     m.add_function(wrap_pyfunction!(multi::localize_multi, m)?)?;
     m.add_function(wrap_pyfunction!(fields::simulate_model, m)?)?;
     m.add_function(wrap_pyfunction!(calibrate::check_model, m)?)?;
