@@ -3,7 +3,7 @@
 //! `counts_to_uT` (the packet's counts in microtesla, saturation and status counts).
 
 use numpy::ndarray::{Array1, Array2};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
 
@@ -52,18 +52,21 @@ pub(super) fn cobs_decode<'py>(py: Python<'py>, segment: &[u8]) -> (Option<Bound
     }
 }
 
-/// Counts of a packet: the wire's int16, or float64 (text lines).
+/// Counts of a packet: the wire's int16, or float64 (text lines). Read by
+/// copy (a per-frame call: no borrow bookkeeping of the arrays).
 #[derive(FromPyObject)]
 pub(super) enum CountsArg<'py> {
-    I16(PyReadonlyArray2<'py, i16>),
-    F64(PyReadonlyArray2<'py, f64>),
+    I16(Bound<'py, PyArray2<i16>>),
+    F64(Bound<'py, PyArray2<f64>>),
 }
 
-/// One full-scale range, or one per component (N, 3).
+/// One per component (N, 3), or one full-scale range. The array is tried
+/// first: a failed float conversion of an array costs NumPy an exception
+/// (several microseconds per frame), a failed array downcast of a float does not.
 #[derive(FromPyObject)]
 pub(super) enum RangeArg<'py> {
+    Axes(Bound<'py, PyArray2<f64>>),
     Scalar(f64),
-    Axes(PyReadonlyArray2<'py, f64>),
 }
 
 /// `(B (n, 3) uT, saturated (n, 3), sensors skipped, not ready, saturated)`.
@@ -83,19 +86,25 @@ type Converted<'py> = (
 pub(super) fn counts_to_uT<'py>(
     py: Python<'py>,
     counts: CountsArg<'py>,
-    status: PyReadonlyArray1<'py, u8>,
+    status: Bound<'py, PyArray1<u8>>,
     lsb_uT: f64,
     range_uT: RangeArg<'py>,
     integer: bool,
 ) -> PyResult<Converted<'py>> {
     let (c, shape): (Vec<f64>, _) = match &counts {
-        CountsArg::I16(a) => (a.as_array().iter().map(|&v| v as f64).collect(), a.as_array().dim()),
-        CountsArg::F64(a) => (a.as_array().iter().copied().collect(), a.as_array().dim()),
+        CountsArg::I16(a) => (
+            a.to_owned_array().iter().map(|&v| v as f64).collect(),
+            (a.shape()[0], a.shape()[1]),
+        ),
+        CountsArg::F64(a) => (
+            a.to_owned_array().iter().copied().collect(),
+            (a.shape()[0], a.shape()[1]),
+        ),
     };
-    let status: Vec<u8> = status.as_array().iter().copied().collect();
+    let status: Vec<u8> = status.to_owned_array().to_vec();
     let range: Vec<f64> = match &range_uT {
         RangeArg::Scalar(r) => vec![*r],
-        RangeArg::Axes(a) => a.as_array().iter().copied().collect(),
+        RangeArg::Axes(a) => a.to_owned_array().iter().copied().collect(),
     };
     let n = shape.0;
     if shape.1 != 3 || status.len() != n || !(range.len() == 1 || range.len() == 3 * n) {
