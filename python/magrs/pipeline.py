@@ -83,13 +83,18 @@ _FAR_POSE = np.array([[0.0, 0.0, 1e7, 0.0, 0.0, 1.0]])
 
 def _step_time(t_s: Any) -> np.ndarray:
     """A live frame's time (1,) s, else a MagrsError."""
+    return np.array([_check_time(t_s)])
+
+
+def _check_time(t_s: Any) -> float:
+    """A live frame's time in s (finite), else a MagrsError."""
     try:
         t = float(t_s)
     except (TypeError, ValueError):
         raise MagrsError("frame_uT, t_s: expected an (N, 3) array of uT and a time in s") from None
     if not math.isfinite(t):
         raise MagrsError(f"t_s: expected a finite frame time in s, got {t_s!r}")
-    return np.array([t])
+    return t
 
 
 def _flag(name: str, value: Any) -> bool:
@@ -559,7 +564,7 @@ class Tracker:
         lean = self._lean  # one magnet, a source model, no correction: no model, no time terms
         if lean is not None:
             if t_s is not None:
-                _step_time(t_s)  # checked, not used
+                _check_time(t_s)  # checked, not used
             try:  # a float64 (N, 3) array goes to the core as it is
                 return self._step_source(lean, frame_uT)
             except TypeError:  # anything else is converted (or refused by name) here

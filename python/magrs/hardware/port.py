@@ -229,11 +229,12 @@ class Acquisition:
         if not (math.isfinite(p.lsb_uT) and p.lsb_uT > 0):
             self.counters.bad_lsb += 1
             return False
+        n = len(p.status)  # p.n_sensors, without the property's call
         if self.n_sensors is None:
-            self.n_sensors = p.n_sensors
-        elif p.n_sensors != self.n_sensors:
+            self.n_sensors = n
+        elif n != self.n_sensors:
             self.counters.sensor_mismatch += 1
-            self.mismatch_n = p.n_sensors
+            self.mismatch_n = n
             return False
         return True
 
