@@ -9,8 +9,9 @@ import json
 
 import numpy as np
 
+import magrs
 from magrs.diagnose import diagnose
-from magrs.diagnose.dispersion import concentrated_sensors
+from magrs.diagnose.dispersion import concentrated_sensors, dominant_sensors
 from magrs.physics import effects as fx
 from magrs.physics.datasets import measured_like
 
@@ -66,3 +67,36 @@ def test_the_concentrated_sensors_are_those_beyond_the_noise_band():
     z[:, 4] *= 3.0  # chi2/dof 9 at sensor 4
     z[:, 6] *= 1.1  # 1.21: inside the band (1 + 5 sqrt(2/600) = 1.29)
     assert np.flatnonzero(concentrated_sensors(data, z, 0)).tolist() == [4]  # type: ignore[arg-type]
+
+
+def test_the_sensors_holding_the_misfit_stand_out_by_orders_of_magnitude():
+    rig = ten_sensor_board()
+    rng = np.random.default_rng(4)
+    w = np.ones((200, rig.n_sensors, 3))
+    data = type("D", (), {"w": w, "rig": rig})()
+    base = rng.normal(size=w.shape) * 9.0  # every sensor beyond the noise band (chi2/dof ~ 81) ...
+    z = base.copy()
+    z[:, [3, 8]] *= 12.0  # ... and two hold a hundred times more
+    assert np.flatnonzero(dominant_sensors(data, z)).tolist() == [3, 8]  # type: ignore[arg-type]
+    z = base.copy()
+    z[:, :6] *= 12.0  # six of ten: the misfit is spread over the array, none is left out
+    assert not dominant_sensors(data, z).any()  # type: ignore[arg-type]
+
+
+def test_a_gain_far_below_any_real_sensor_tolerance_is_not_claimed(tmp_path):
+    # per-axis gains of 1 +- 0.02 % (RMS): with readings of hundreds to thousands of uT and 20 repeats the fit
+    # finds them at many sigma, but no real sensor is calibrated that well: a gain that small takes up a small
+    # misfit that scales with the field; kept in the calibrated model, not claimed
+    rig = magrs.Rig.default()
+    tiny = fx.SensorGain(1.0 + np.random.default_rng(8).normal(0.0, 2e-4, (rig.n_sensors, 3)))
+    real = fx.SensorGain.random(rig, 0.02, seed=9)
+    for gain, claimed_as in ((tiny, False), (real, True)):
+        m = measured_like(rig, [gain], seed=10, n_configs=120, repeats=20)
+        d = diagnose(m.recording)
+        claimed = {e["name"] for e in d.effects}
+        out = {e["name"]: e for e in d.not_claimed}
+        assert ("sensor_gain" in claimed) is claimed_as, (claimed, out.keys())
+        assert "sensor_gain" in {e["name"] for e in d.model.spec["effects"]}  # in the model either way
+        if not claimed_as:
+            assert "immaterial (RMS gain deviation" in out["sensor_gain"]["reason"]
+            assert d.after["chi2_per_dof"] < 1.3 and not d.unexplained["significant"]

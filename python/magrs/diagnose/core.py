@@ -49,7 +49,7 @@ from ..rig import Rig
 from . import blind as _blind
 from ._blas import one_blas_thread
 from .data import Data, prepare
-from .dispersion import retest_claims
+from .dispersion import immaterial_claims, retest_claims
 from .locate import locate
 from .model import Model
 from .outcome import calibrated_model, confounded, effect_entries, heldout_localization, unexplained, weighted_residuals
@@ -346,6 +346,9 @@ def _diagnose(
     simplify(ctx, st)
     st = validate_final(ctx, st)
     not_claimed = retest_claims(ctx, st)
+    for entry in immaterial_claims(st, {e["name"] for e in not_claimed}):
+        say(f"  not claimed: {entry['name']} ({entry['reason']})")
+        not_claimed.append(entry)
     return _report(ctx, st, rec, data_all, hold, loc, before, nominal_pred, not_claimed)
 
 

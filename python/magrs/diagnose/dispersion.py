@@ -26,6 +26,16 @@ scale (quasi-likelihood, as QAIC does):
    is moved out first and the others judged again without it (two terms
    sharing one residual are not both moved out for each other).
 
+A claim must also be **material**: a term whose fitted size stays below
+the floor of :data:`MATERIAL` (sensor gains within 0.1 % RMS of 1, below any
+real sensor's sensitivity tolerance) is moved out whatever the misfit
+(:func:`immaterial_claims`). With readings of thousands of uT and 50 repeats,
+such a gain is many sigma "significant", yet it is no sensor that reads a
+few per cent more or less: it takes up a small misfit that scales with the
+field (a local object or an array pose the model holds slightly wrong, part
+of an effect outside the catalogue), often left from a larger gain accepted
+early that the later terms made small.
+
 The terms moved out stay in the calibrated model (model.json: they do lower
 the misfit of the readings) but are not claimed: report.json lists them in
 ``not_claimed`` (``{"name", "params", "evidence", "reason"}``), not in
@@ -38,12 +48,13 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from ..errors import MagrsError
 from ..physics.effects import FaultySensor, Saturation, SensorOrientation
+from .data import Data
 from .model import Model, Term, copy_terms
 from .outcome import concentrated_sensors
 from .select import Context, State, _gn_solve
@@ -53,6 +64,28 @@ NOT_CLAIMED = (
     "not claimed: may be absorbing the unexplained residual (its chi-square gain, scaled by the misfit that "
     "stays, does not pass: quasi-likelihood dBIC {qbic:.1f} with dispersion {phi:.3g}); kept in the calibrated model"
 )
+
+#: Why an immaterial term is not claimed (report.json ``not_claimed``).
+IMMATERIAL = (
+    "not claimed: immaterial ({size}, below the floor {floor:g} of a real {name}); it takes up a small misfit "
+    "that scales with the field; kept in the calibrated model"
+)
+
+
+def _gain_rms(params: dict[str, Any]) -> float:
+    """RMS deviation of the per-axis gains from 1 (relative)."""
+    return float(np.sqrt(np.mean((np.asarray(params["gain"], dtype=float) - 1.0) ** 2)))
+
+
+#: The smallest fitted size of a claim (name -> (size of the fitted parameters, floor, what the size is)):
+#: real sensor axes differ in sensitivity by 0.5-10 % (datasheet tolerances; the benchmarks draw 2-10 %).
+MATERIAL: dict[str, tuple[Callable[[dict[str, Any]], float], float, str]] = {
+    "sensor_gain": (_gain_rms, 1e-3, "RMS gain deviation"),
+}
+
+#: A sensor holds the misfit when its χ²/dof is this many times the median sensor's: the sensors left
+#: out of the re-test when the misfit, beyond the noise band at more than half the array, sits at a few.
+DOMINANT = 10.0
 
 #: Terms the re-test leaves alone: discrete (located by their own tests) or turned sensors.
 EXEMPT = (FaultySensor, Saturation, SensorOrientation)
@@ -107,9 +140,10 @@ def retest_claims(ctx: Context, st: State) -> list[dict[str, Any]]:
 def _retest(ctx: Context, st: State, phi0: float, claimed: set[str]) -> list[dict[str, Any]]:
     """The re-test of the ``claimed`` terms of ``st`` (χ²/dof ``phi0``): readings kept, refit, elimination."""
     data = st.model.data
-    out = concentrated_sensors(data, st.model.wres(st.accepted), st.n_par + ctx.n_nuis)
+    z = st.model.wres(st.accepted)
+    out = concentrated_sensors(data, z, st.n_par + ctx.n_nuis)
     if out.sum() > data.rig.n_sensors / 2:
-        out[:] = False  # spread over the array: every reading, the misfit as the dispersion
+        out = dominant_sensors(data, z)  # beyond the band everywhere: the few that hold most of it, if any
     terms = copy_terms(st.accepted)
     rw, c2 = st.model, st.chi2
     if out.any():
@@ -126,6 +160,39 @@ def _retest(ctx: Context, st: State, phi0: float, claimed: set[str]) -> list[dic
     left = [int(i) for i in np.flatnonzero(out)]
     ctx.say(f"  dispersion re-test: chi2/dof {phi0:.3g}; sensors {left} left out; dispersion {phi:.3g}")
     return _eliminate(ctx, st, rw, terms, c2, phi, claimed)
+
+
+def dominant_sensors(data: Data, z: np.ndarray) -> np.ndarray:
+    """The sensors (N,) bool whose χ²/dof is :data:`DOMINANT` times the median
+    sensor's, when they are at most half the array (else none: the misfit is
+    spread over it). ``z`` (G, N, 3): weighted residuals, noise sigmas.
+
+    An effect outside the catalogue at two sensors of ten (a non-linear
+    response) pulls the shared parameters until every sensor is beyond the
+    noise band; the sensors that hold it still stand out by orders of magnitude.
+    """
+    dof_s = np.maximum((data.w > 0).sum(axis=(0, 2)), 1)
+    chi_s = (z**2).sum(axis=(0, 2)) / dof_s
+    top = chi_s > DOMINANT * max(float(np.median(chi_s)), 1.0)
+    return top if top.sum() <= data.rig.n_sensors / 2 else np.zeros_like(top)
+
+
+def immaterial_claims(st: State, already: set[str]) -> list[dict[str, Any]]:
+    """The accepted terms (not in ``already``) whose fitted size stays below
+    the floor of :data:`MATERIAL`, as report.json ``not_claimed`` entries."""
+    out = []
+    for t in st.accepted:
+        if t.name in already or t.name not in MATERIAL:
+            continue
+        size_of, floor, what = MATERIAL[t.name]
+        params = {k: v for k, v in t.params.items() if not k.startswith("_")}
+        size = size_of(params)
+        if size < floor:
+            reason = IMMATERIAL.format(size=f"{what} {size:.3g}", floor=floor, name=t.name)
+            out.append(
+                {"name": t.name, "params": t.effect.report(params), "evidence": dict(t.evidence), "reason": reason}
+            )
+    return out
 
 
 def _eliminate(
