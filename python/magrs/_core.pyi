@@ -230,7 +230,6 @@ class FrameSolver:
         null_design: Optional[npt.NDArray[np.float64]] = None,
         enough: Optional[tuple[int, float]] = None,
         restart_floor_uT: float = 3.0,
-        bounded: bool = False,
     ) -> FrameSolver: ...
     def solve(
         self, frame: npt.NDArray[np.float64], init: Optional[npt.NDArray[np.float64]], restart_rms_uT: float
@@ -253,7 +252,11 @@ class FrameSolver:
         components, else pose, residual_uT, covariance, converged, chi2, n_used, null
         chi-square and null rank (the caller's thresholds). None: take the general path."""
     def track(
-        self, frame_uT: npt.NDArray[np.float64], prev: Optional[npt.NDArray[np.float64]], prev_rms_uT: float
+        self,
+        frame_uT: npt.NDArray[np.float64],
+        prev: Optional[npt.NDArray[np.float64]],
+        prev_rms_uT: float,
+        bounded: bool,
     ) -> Optional[
         Union[
             tuple[StepResult, Optional[npt.NDArray[np.float64]], float],
@@ -264,7 +267,8 @@ class FrameSolver:
         """``step`` with the track's bookkeeping (``Tracker.step``): a float64 frame (N, 3) uT
         from ``prev`` (6,) or None, restarted above ``max(restart_floor_uT, 3 x prev_rms_uT)``.
         A complete frame: (StepResult, the next start (6,) or None, its RMS); any other answer
-        as ``step`` gives it; None also for a magnet outside the box when ``bounded``."""
+        as ``step`` gives it; None also for a magnet outside the box when ``bounded``. A
+        misaligned frame is a TypeError (convert it)."""
 
 @final
 class ModelSolver:
@@ -285,7 +289,6 @@ class ModelSolver:
         null_background_uT: Optional[npt.NDArray[np.float64]] = None,
         full_weights: Optional[npt.NDArray[np.float64]] = None,
         clip_at_uT: float = ...,
-        bounded: bool = False,
     ) -> ModelSolver: ...
     @property
     def n_sensors(self) -> int: ...
@@ -330,7 +333,7 @@ class ModelSolver:
         (the weighted cost), n_used, NaN."""
 
     def step(
-        self, frame_uT: npt.NDArray[np.float64], prev: npt.NDArray[np.float64], t_s: float = 0.0
+        self, frame_uT: npt.NDArray[np.float64], prev: npt.NDArray[np.float64], t_s: float, bounded: bool
     ) -> Optional[tuple[StepResult, Optional[npt.NDArray[np.float64]], float]]:
         """One warm frame (N, 3) uT at ``t_s`` from ``prev`` (6,) in the reference frame, with
         the full weights, tested in the core (the ``tests`` it was built with): (StepResult,

@@ -186,7 +186,6 @@ class Tracker:
                 fit_background=self.fit_background,
                 min_components=self.min_components,
                 tests=self._tests,
-                bounded=self.bounded,
             )
         self._cal: Optional[CalibratedStep] = None
         self._given_model = self.model  # what batch re-fits start from
@@ -578,7 +577,7 @@ class Tracker:
             return self._multi_step(b)
         cal = self._calibrated_step()
         if cal is not None and self._prev is not None:
-            out = cal.solver.step(b, self._prev, 0.0 if t is None else float(t[0])) if cal.fast else None
+            out = cal.solver.step(b, self._prev, 0.0 if t is None else float(t[0]), self.bounded) if cal.fast else None
             if out is not None:  # a complete warm frame, solved, tested and booked in one core call
                 done, self._prev, self._prev_rms = out
                 return done
@@ -606,14 +605,14 @@ class Tracker:
             return None
         if self._cal is None or self._cal.model is not self.model:
             bg = self._known_background(None, 1, None)
-            self._cal = CalibratedStep(self.model, self.min_components, self._tests, bg, self.bounded)
+            self._cal = CalibratedStep(self.model, self.min_components, self._tests, bg)
         return self._cal
 
     def _step_source(self, lean: SourceStep, b: np.ndarray) -> StepResult:
         """:meth:`step` of a source model without a correction (``_core.FrameSolver``): a
         complete frame solved, tested and booked in one core call (``track``), a frame with
         unused components solved there and tested here, any other by the general path."""
-        out = lean.solver.track(b, self._prev, self._prev_rms)
+        out = lean.solver.track(b, self._prev, self._prev_rms, self.bounded)
         if out is not None and len(out) == 3:
             res, self._prev, self._prev_rms = out
             return res

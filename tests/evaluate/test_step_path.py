@@ -214,7 +214,7 @@ def test_a_calibrated_frame_tested_in_the_core_equals_the_python_tests(bounded):
     assert fast._calibrated_step().fast
     slow._calibrated_step().fast = False  # the Python tests of every frame
     cal = fast._calibrated_step()
-    assert len(cal.solver.step(b[0], truth[0])) == 3  # one core call
+    assert len(cal.solver.step(b[0], truth[0], 0.0, bounded)) == 3  # one core call
     pf, ff, rf = _answers([fast.step(f) for f in b])
     ps, fs, rs = _answers([slow.step(f) for f in b])
     np.testing.assert_array_equal(ff, fs)
@@ -258,3 +258,54 @@ def test_step_result_is_immutable_pickles_and_reads_back():
     assert own.converged is True and own.fit_ok is False and own.covariance_joint is None
     res.pose[0] += 1.0  # the caller's copy: the track's own start is another array
     assert magrs.Tracker(rig)._prev is None
+
+
+def _misaligned(f):
+    """The same values in a float64 array one byte off its alignment."""
+    buf = np.zeros(f.size * 8 + 1, dtype=np.uint8)
+    out = np.frombuffer(buf.data, dtype=np.float64, count=f.size, offset=1).reshape(f.shape)
+    out[...] = f
+    assert not out.flags.aligned
+    return out
+
+
+@pytest.mark.parametrize("calibrated", [False, True])
+def test_the_one_call_paths_read_any_memory_layout(calibrated):
+    """A Fortran-ordered, strided or misaligned frame gives the C-ordered frame's answer
+    (the core once read Fortran order in memory order: a wrong pose, reported present)."""
+    rig = magrs.Rig.default()
+    model = None
+    if calibrated:
+        model = magrs.CalibratedModel(rig=rig, spec=fx.model_spec(rig, "dipole", [fx.BackgroundField([5, 0, 30])]),
+                                      noise_uT=0.3)  # fmt: skip
+    truth = trajectory(6, seed=2)
+    b = magrs.simulate(rig, truth, effects=[] if model is None else [fx.BackgroundField([5, 0, 30])], seed=3)
+    layouts = {
+        "fortran": lambda f: np.asfortranarray(f),
+        "transposed": lambda f: np.ascontiguousarray(f.T).T,
+        "strided": lambda f: np.repeat(f, 2, axis=0)[::2],
+        "misaligned": _misaligned,
+    }
+    ref = magrs.Tracker(rig, model=model, init=truth[0])
+    want = [ref.step(f).pose for f in b]
+    for name, lay in layouts.items():
+        tr = magrs.Tracker(rig, model=model, init=truth[0])
+        got = [tr.step(lay(f)).pose for f in b]
+        np.testing.assert_allclose(got, want, atol=1e-12, err_msg=name)
+    assert magrs.pose_errors(np.array(want), truth)[0].max() < 0.5
+
+
+@pytest.mark.parametrize("calibrated", [False, True])
+def test_bounded_set_after_the_tracker_was_built_is_seen(calibrated):
+    rig = magrs.Rig.default()
+    model = None
+    if calibrated:
+        model = magrs.CalibratedModel(rig=rig, spec=fx.model_spec(rig, "dipole", []), noise_uT=0.3)
+    above = trajectory(3, seed=4)
+    above[:, 2] = 165.0  # above the box (z <= 140 mm)
+    b = magrs.simulate(rig, above, seed=5)
+    tr = magrs.Tracker(rig, model=model, init=above[0])
+    assert tr.step(b[0]).pose[2] == pytest.approx(165.0, abs=1.0)
+    tr.bounded = True
+    s = tr.step(b[1])
+    assert s.outside and s.pose[2] <= rig.workspace.as_array()[1, 2] + 1e-9

@@ -317,3 +317,17 @@ def test_counts_to_uT_and_sleep_reject_bad_values_by_name():
     assert sleep_unless_stopped(stop, float("nan")) is False and sleep_unless_stopped(stop, -1.0) is False
     stop.set()
     assert sleep_unless_stopped(stop, float("nan")) is True
+
+
+def test_the_cores_conversion_refuses_a_range_of_another_layout():
+    """Per-axis ranges are (n, 3): a (3, n) array of as many values is refused, not read row by row."""
+    from magrs import _core
+
+    counts = np.zeros((4, 3), dtype=np.int16)
+    status = np.ones(4, dtype=np.uint8)
+    b, *_ = _core.counts_to_uT(counts, status, 0.1, np.full((4, 3), 500.0), integer=True)
+    assert b.shape == (4, 3)
+    with pytest.raises(magrs.MagrsError, match="range_uT a float or"):
+        _core.counts_to_uT(counts, status, 0.1, np.full((3, 4), 500.0), integer=True)
+    b, *_ = _core.counts_to_uT(counts, status, 0.1, 500.0, integer=True)  # one range for all
+    assert b.shape == (4, 3)

@@ -44,6 +44,8 @@ def frame_array(frame_uT: Any, n_sensors: int) -> np.ndarray:
         b = np.asarray(frame_uT, dtype=np.float64)
     except (TypeError, ValueError):
         raise MagrsError("frame_uT, t_s: expected an (N, 3) array of uT and a time in s") from None
+    if not b.flags.aligned:  # the core reads aligned float64 only
+        b = b.copy()
     if b.shape != (n_sensors, 3):
         raise MagrsError(f"frame_uT: expected shape ({n_sensors}, 3), got {b.shape}")
     return b
@@ -66,9 +68,6 @@ class SourceStep:
         core then returns the null chi-square of a complete frame, and
         ``solver.track`` tracks a complete frame with the tests in one call
         (the :class:`~magrs.pipeline.StepResult`, the next start and its RMS).
-    bounded : bool
-        The Tracker keeps poses in the workspace box: ``solver.track`` leaves a
-        magnet outside it to the caller's bounded re-solve.
 
     Attributes
     ----------
@@ -85,7 +84,6 @@ class SourceStep:
         fit_background: bool,
         min_components: int,
         tests: Optional[FrameTests] = None,
-        bounded: bool = False,
     ) -> None:
         n = rig.n_sensors
         self.n_sensors = n
@@ -119,8 +117,7 @@ class SourceStep:
             null["tests"] = tests.whole_frame_args()
             null["null_design"] = tests.null.design
             null["enough"] = (self.min_components, self.range_uT)
-        track: dict[str, Any] = {"restart_floor_uT": self.restart_floor_uT, "bounded": bool(bounded)}
-        self.solver = _core.FrameSolver(self.positions, **self.kwargs, **null, **track)
+        self.solver = _core.FrameSolver(self.positions, **self.kwargs, **null, restart_floor_uT=self.restart_floor_uT)
         self._abs = np.empty((n, 3))
 
     def check(self, b: np.ndarray) -> tuple[bool, Optional[np.ndarray]]:
@@ -194,9 +191,6 @@ class CalibratedStep:
         without the magnet, ``solver.step`` then solves and tests a warm frame whose
         every component has its full weight in one core call (a model without time
         terms and without masked components: ``fast``).
-    bounded : bool
-        The Tracker keeps poses in the workspace box (``solver.step`` leaves a magnet
-        outside it to the caller).
     """
 
     def __init__(
@@ -205,7 +199,6 @@ class CalibratedStep:
         min_components: int,
         tests: Optional[FrameTests] = None,
         background_uT: Optional[np.ndarray] = None,
-        bounded: bool = False,
     ) -> None:
         self.model = model
         self.spec_json = model.spec_json
@@ -227,7 +220,7 @@ class CalibratedStep:
             track = {"null_basis": tests.null.basis, "null_inv_sigma": tests.null.inv_sigma,
                      "tests": tests.whole_frame_args(), "full_weights": np.ascontiguousarray(w),
                      "null_background_uT": np.ascontiguousarray(background_uT, dtype=np.float64),
-                     "clip_at_uT": self.clip_at_uT, "bounded": bool(bounded)}  # fmt: skip
+                     "clip_at_uT": self.clip_at_uT}  # fmt: skip
         self.solver = _core.ModelSolver(self.spec_json, max_iterations=100, **track)  # parsed and composed once
 
     @staticmethod

@@ -95,10 +95,8 @@ pub(super) struct FrameSolver {
     null: NullTest,
     /// The tests of `step` (None: `step` declines every frame).
     tests: Option<WholeFrameTests>,
-    /// `track`: the restart threshold's floor (uT) and whether the tracker
-    /// keeps its poses in the box (a magnet outside is then the caller's).
+    /// `track`: the restart threshold's floor (uT).
     restart_floor_uT: f64,
-    bounded: bool,
     /// The null model's weighted design (3N, p) row-major, or empty: with it
     /// `step` solves frames with unused components too.
     null_design: Vec<f64>,
@@ -117,7 +115,7 @@ impl FrameSolver {
         range_uT = ScalarOrAxes::Scalar(f64::INFINITY), rotations = None,
         workspace = None, grid = (5, 5, 3), n_starts = 3, max_iterations = 100, null_basis = None,
         null_inv_sigma = None, tests = None, null_design = None, enough = None,
-        restart_floor_uT = 3.0, bounded = false
+        restart_floor_uT = 3.0
     ))]
     fn new(
         sensor_positions: PyReadonlyArray2<'_, f64>,
@@ -142,7 +140,6 @@ impl FrameSolver {
         null_design: Option<PyReadonlyArray2<'_, f64>>,
         enough: Option<(usize, f64)>,
         restart_floor_uT: f64,
-        bounded: bool,
     ) -> PyResult<Self> {
         let source = AnySource::from_name(model, shape, inner_radius_mm, outer_radius_mm, length_mm)?;
         let sensors = vectors2("sensor_positions", &sensor_positions.as_array())?;
@@ -185,7 +182,6 @@ impl FrameSolver {
             null: NullTest::new(n, null_basis, null_inv_sigma)?,
             tests: tests.map(whole_frame_tests).transpose()?,
             restart_floor_uT,
-            bounded,
             null_design: Vec::new(),
             enough,
         };
@@ -282,15 +278,16 @@ impl FrameSolver {
     /// complete frame: `(StepResult, next start (6,) or None, its RMS)` (the
     /// result's pose and covariance NaN without a magnet; None as the start
     /// when the track restarts). Any other answer of `step` as `step` gives
-    /// it, and None also for a magnet outside the box of a `bounded` solver
-    /// (the caller's bounded re-solve).
-    #[pyo3(signature = (frame_uT, prev, prev_rms_uT))]
+    /// it, and None also for a magnet outside the box when `bounded` (the
+    /// caller's bounded re-solve).
+    #[pyo3(signature = (frame_uT, prev, prev_rms_uT, bounded))]
     fn track<'py>(
         &self,
         py: Python<'py>,
         frame_uT: Bound<'py, PyArray2<f64>>,
         prev: Option<Bound<'py, PyArray1<f64>>>,
         prev_rms_uT: f64,
+        bounded: bool,
     ) -> PyResult<Option<TrackOut<'py>>> {
         let readings = frame_vectors(&frame_uT, self.sensors.len())?;
         let init = prev.map(|p| start_pose(&p, self.opts.strength)).transpose()?;
@@ -304,7 +301,7 @@ impl FrameSolver {
             return Ok(None);
         };
         Ok(match out {
-            Outcome::Decided(fr, flags) => tracked(py, &fr, flags, self.bounded, true)?.map(TrackOut::Done),
+            Outcome::Decided(fr, flags) => tracked(py, &fr, flags, bounded, true)?.map(TrackOut::Done),
             Outcome::Partial(fr, null, rank) => {
                 let (pose, cov) = pose_and_covariance(py, &fr);
                 let chi2 = fr.cost / self.sigma_ref2;
@@ -536,7 +533,6 @@ struct ModelTrack {
     background: Vec<Vector3<f64>>,
     weights: Vec<Vector3<f64>>,
     clip_at_uT: f64,
-    bounded: bool,
 }
 
 /// The Jacobian of a name (`"analytic"` or `"finite_difference"`).
@@ -556,8 +552,7 @@ impl ModelSolver {
     #[new]
     #[pyo3(signature = (
         model_json, *, max_iterations = 100, jacobian = "analytic", null_basis = None, null_inv_sigma = None,
-        tests = None, null_background_uT = None, full_weights = None, clip_at_uT = f64::NEG_INFINITY,
-        bounded = false
+        tests = None, null_background_uT = None, full_weights = None, clip_at_uT = f64::NEG_INFINITY
     ))]
     fn new(
         model_json: &str,
@@ -569,7 +564,6 @@ impl ModelSolver {
         null_background_uT: Option<PyReadonlyArray2<'_, f64>>,
         full_weights: Option<PyReadonlyArray2<'_, f64>>,
         clip_at_uT: f64,
-        bounded: bool,
     ) -> PyResult<Self> {
         let model = ForwardModel::from_json(model_json)?;
         if model.n_magnets() > 1 {
@@ -607,7 +601,6 @@ impl ModelSolver {
                 background: sensor_vectors("null_background_uT", &bg, n)?,
                 weights: sensor_vectors("full_weights", &w, n)?,
                 clip_at_uT,
-                bounded,
             }),
             _ => {
                 return Err(Error::Invalid {
@@ -824,15 +817,16 @@ impl ModelSolver {
     /// a frame without a magnet restarts the track (the next frame is solved
     /// cold: a warm solve here has no multi-start to fall back on). None
     /// (the caller's general path): no tests, a component not below
-    /// `clip_at_uT` (or not finite), or a magnet outside the box of a
-    /// `bounded` solver.
-    #[pyo3(signature = (frame_uT, prev, t_s = 0.0))]
+    /// `clip_at_uT` (or not finite), or a magnet outside the box when
+    /// `bounded`.
+    #[pyo3(signature = (frame_uT, prev, t_s, bounded))]
     fn step<'py>(
         &self,
         py: Python<'py>,
         frame_uT: Bound<'py, PyArray2<f64>>,
         prev: Bound<'py, PyArray1<f64>>,
         t_s: f64,
+        bounded: bool,
     ) -> PyResult<Option<Tracked<'py>>> {
         let Some(tk) = &self.track else {
             return Ok(None);
@@ -859,7 +853,7 @@ impl ModelSolver {
         } else {
             (false, false, false)
         };
-        tracked(py, fr, flags, tk.bounded, false)
+        tracked(py, fr, flags, bounded, false)
     }
 }
 

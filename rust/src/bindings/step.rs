@@ -6,10 +6,11 @@
 //! ([`tracked`]: the result, the next frame's start and its restart RMS).
 
 use nalgebra::Vector3;
-use numpy::ndarray::{Array1, Array2, ArrayView2};
+use numpy::ndarray::{Array1, Array2, ArrayView2, Dimension};
 use numpy::{
-    IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods,
+    IntoPyArray, PyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods,
 };
+use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::PyTuple;
 
@@ -263,31 +264,47 @@ pub(super) fn whole_frame_tests(t: TestsArg) -> Result<WholeFrameTests, Error> {
 }
 
 /// A frame `frame_uT` (N, 3) as vectors: its shape checked (named as
-/// `Tracker.step` names it), copied without a borrow of the array.
-pub(super) fn frame_vectors(frame: &Bound<'_, PyArray2<f64>>, n: usize) -> Result<Vec<Vector3<f64>>, Error> {
+/// `Tracker.step` names it), copied without a borrow of the array. A
+/// misaligned array is a `TypeError` (the caller converts it and retries).
+pub(super) fn frame_vectors(frame: &Bound<'_, PyArray2<f64>>, n: usize) -> PyResult<Vec<Vector3<f64>>> {
     let sh = frame.shape();
     if sh[0] != n || sh[1] != 3 {
         return Err(Error::Shape {
             arg: "frame_uT",
             expected: format!("({n}, 3)"),
             got: format!("({}, {})", sh[0], sh[1]),
-        });
+        }
+        .into());
     }
-    let flat = frame
-        .to_vec()
-        .unwrap_or_else(|_| frame.to_owned_array().iter().copied().collect());
+    let flat = c_order(frame).ok_or_else(|| PyTypeError::new_err("frame_uT: a misaligned array"))?;
     Ok(flat.chunks_exact(3).map(|c| Vector3::new(c[0], c[1], c[2])).collect())
 }
 
+/// The elements of an array in C (row-major) order, copied: straight from
+/// memory when it is C-contiguous, else element by element (`to_vec` alone
+/// would give a Fortran-ordered array in memory order). None: misaligned
+/// (its elements cannot be read as `f64` references).
+fn c_order<D: Dimension>(a: &Bound<'_, PyArray<f64, D>>) -> Option<Vec<f64>> {
+    if a.as_raw_array().as_ptr() as usize % std::mem::align_of::<f64>() != 0 {
+        return None;
+    }
+    if a.is_c_contiguous() {
+        if let Ok(v) = a.to_vec() {
+            return Some(v);
+        }
+    }
+    Some(a.to_owned_array().iter().copied().collect())
+}
+
 /// A start pose (6,) (without a borrow of the array) as the one-row pose list of the core.
-pub(super) fn start_pose(p: &Bound<'_, PyArray1<f64>>, strength: f64) -> Result<Vec<PoseState>, Error> {
-    let v = p.to_vec().unwrap_or_else(|_| p.to_owned_array().to_vec());
+pub(super) fn start_pose(p: &Bound<'_, PyArray1<f64>>, strength: f64) -> PyResult<Vec<PoseState>> {
+    let v = c_order(p).ok_or_else(|| PyTypeError::new_err("prev: a misaligned array"))?;
     let row = ArrayView2::from_shape((1, v.len()), &v).map_err(|_| Error::Shape {
         arg: "prev",
         expected: "(6,)".into(),
         got: format!("({},)", v.len()),
     })?;
-    poses("prev", &row, strength)
+    Ok(poses("prev", &row, strength)?)
 }
 
 /// A tracked frame: its result, the next frame's start (None: the track

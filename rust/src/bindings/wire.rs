@@ -107,7 +107,11 @@ pub(super) fn counts_to_uT<'py>(
         RangeArg::Axes(a) => a.to_owned_array().iter().copied().collect(),
     };
     let n = shape.0;
-    if shape.1 != 3 || status.len() != n || !(range.len() == 1 || range.len() == 3 * n) {
+    let range_ok = match &range_uT {
+        RangeArg::Scalar(_) => true,
+        RangeArg::Axes(a) => a.shape() == [n, 3],
+    };
+    if shape.1 != 3 || status.len() != n || !range_ok {
         return Err(Error::Shape {
             arg: "counts",
             expected: format!("counts (n, 3), status (n,), range_uT a float or (n, 3); n = {n}"),
