@@ -234,3 +234,26 @@ def test_a_replaced_range_applies_to_the_next_binary_packet():
     acq.range_uT = 200.0
     f = acq.feed(packet(1))[0]
     assert f.B[0].tolist() == [200.0, 200.0, 200.0] and f.saturated.all()
+
+
+def test_busy_poll_reads_every_frame_and_times_out_like_the_sleeping_wait():
+    """``busy_poll``: bytes waited for by polling (no sleep) give the same frames through a real
+    pty, and an idle port still returns after ``timeout``."""
+    rig = magrs.Rig.default()
+    master, slave, name = open_pty()
+    emu = Emulator(rig, seed=2, rate_hz=2000)
+    emitted = []
+    with SerialReader(name, protocol="binary", rig=rig, busy_poll=True, timeout=0.02) as rd:
+        t0 = time.monotonic()
+        assert rd.read() == [] and 0.015 < time.monotonic() - t0 < 1.0  # nothing sent: back after the timeout
+        keep = {"frames": 300, "realtime": False, "on_frame": lambda f, ok: emitted.append(f)}
+        th = threading.Thread(target=emu.stream, args=(writer(master),), kwargs=keep)
+        th.start()
+        got = []
+        t_end = time.monotonic() + 30
+        while len(got) < 300 and time.monotonic() < t_end:
+            got += rd.read()
+        th.join()
+    os.close(master)
+    os.close(slave)
+    assert [f.seq for f in got] == [f.seq for f in emitted]

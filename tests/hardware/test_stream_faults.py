@@ -161,7 +161,7 @@ def test_track_keeps_going_past_misfit_packets(tmp_path):
     master, slave, name = open_pty()
     out = tmp_path / "poses.csv"
     p = subprocess.Popen(
-        magrs_cmd("track", name, "--out", str(out), "--stall-timeout", "1.5", "--no-display"),
+        magrs_cmd("track", name, "--out", str(out), "--stall-timeout", "1.5", "--no-display", "--busy-poll"),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -16,9 +16,12 @@ from ..hardware import latency_stats, track
 from ..rig import Rig
 
 
-def serial_latency(seconds: float, rate_hz: float = 200.0, protocol: str = "binary") -> dict[str, float]:
+def serial_latency(
+    seconds: float, rate_hz: float = 200.0, protocol: str = "binary", busy_poll: bool = False
+) -> dict[str, float]:
     """Packet-to-pose latency statistics (us: ``mean``, ``p50``, ``p99``, ``max``) and
-    ``lost`` frames of ``seconds`` of emulated frames at ``rate_hz`` through a pseudo-terminal."""
+    ``lost`` frames of ``seconds`` of emulated frames at ``rate_hz`` through a pseudo-terminal
+    (``busy_poll``: the reader waits for bytes without sleeping)."""
     n = max(1, round(seconds * rate_hz))
     exe = shutil.which("magrs")
     cmd = [exe] if exe else [sys.executable, "-m", "magrs.cli"]
@@ -29,7 +32,7 @@ def serial_latency(seconds: float, rate_hz: float = 200.0, protocol: str = "bina
         line = emu.stdout.readline()
         if not line.startswith("PORT "):
             raise MagrsError(f"--serial: the emulator did not start ({line.strip() or 'no output'})")
-        res = track(line.split()[1], Rig.default(), frames=n, protocol=protocol)
+        res = track(line.split()[1], Rig.default(), frames=n, protocol=protocol, busy_poll=busy_poll)
     finally:
         emu.terminate()
         emu.wait(timeout=10)
@@ -40,5 +43,12 @@ def serial_latency(seconds: float, rate_hz: float = 200.0, protocol: str = "bina
 
 
 def serial_row(seconds: float) -> Callable[[], dict[str, float]]:
-    """The ``serial=`` callable of :func:`magrs.evaluate.bench.run`."""
-    return lambda: serial_latency(seconds)
+    """The ``serial=`` callable of :func:`magrs.evaluate.bench.run`: the default reader, then
+    the busy-polling one (``busy_``-prefixed figures)."""
+
+    def both() -> dict[str, float]:
+        stats = serial_latency(seconds)
+        stats.update({f"busy_{k}": v for k, v in serial_latency(seconds, busy_poll=True).items()})
+        return stats
+
+    return both

@@ -175,6 +175,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         json_out=sys.stdout if args.json else None,
         display=_display(args),
         view=args.view,
+        busy_poll=args.busy_poll,
     )
     info = sys.stderr if args.json else sys.stdout
     lat = latency_stats(res.latency_us)
@@ -260,6 +261,8 @@ def add_serial_commands(sub: Any) -> None:
     tr.add_argument("--json", action="store_true", help="one JSON object per frame on stdout")
     tr.add_argument("--view", action="store_true", help="live 3D view (matplotlib)")
     tr.add_argument("--no-display", action="store_true", help="no live status line on the terminal")
+    tr.add_argument("--busy-poll", action="store_true",
+                    help="wait for bytes without sleeping: lower latency, one core kept busy")  # fmt: skip
     tr.add_argument("--magnets", type=int, metavar="K",
                     help="K magnets at once (default: the rig's count; source models only; docs/multi.md)")  # fmt: skip
     tr.set_defaults(func=cmd_track)

@@ -364,6 +364,10 @@ def _serial_rows(stats: dict[str, float], rows: list[dict[str, Any]]) -> list[di
     return [
         _row("serial packet-to-pose (pty, 200 Hz), mean (vs Tracker.step)", stats["mean"], step, "<= 200 us"),
         _row("serial packet-to-pose, p99 (vs Tracker.step)", stats["p99"], step, "<= 500 us"),
+    ] + [
+        _row(f"serial packet-to-pose, busy poll, {k} (vs Tracker.step)", stats[f"busy_{k}"], step, t)
+        for k, t in (("mean", "<= 200 us"), ("p99", "<= 500 us"))
+        if f"busy_{k}" in stats
     ]
 
 

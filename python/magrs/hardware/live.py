@@ -339,6 +339,7 @@ def track(
     view: bool = False,
     on_pose: Optional[Callable[[TrackedPose, Frame], None]] = None,
     reader: Optional[SerialReader] = None,
+    busy_poll: bool = False,
 ) -> RunResult:
     """Live poses from a port through the pipeline: one warm-started solve per frame.
 
@@ -389,7 +390,7 @@ def track(
     pipe = live_pipeline(rig, tracker, model=model, lut=lut, pirnet=pirnet, calibrated=calibrated, n_magnets=n_magnets)
     outs = _Outputs(rig, pipe, out=out, json_out=json_out, display=display, view=view, on_pose=on_pose)
     rd = reader or SerialReader(port, **_reader_options(protocol, baudrate, rig, stall_timeout, reconnect,
-                                                        reconnect_timeout))  # fmt: skip
+                                                        reconnect_timeout), busy_poll=busy_poll)  # fmt: skip
 
     def on_frames(fr: list[Frame]) -> None:
         for f in fr:

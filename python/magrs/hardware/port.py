@@ -304,6 +304,10 @@ class SerialReader:
         (0.1 s doubling to 2 s) instead of raising.
     reconnect_timeout : float, optional
         Give up reconnecting after this long (s); default: keep trying until stopped.
+    busy_poll : bool
+        Wait for bytes by polling without sleeping (up to ``timeout`` per :meth:`read`):
+        lower packet-to-pose latency where the process would otherwise wake on a cold
+        CPU, at the cost of one core kept busy. Ports with a file descriptor only.
     """
 
     def __init__(
@@ -317,6 +321,7 @@ class SerialReader:
         stall_timeout: Optional[float] = None,
         reconnect: bool = False,
         reconnect_timeout: Optional[float] = None,
+        busy_poll: bool = False,
     ) -> None:
         if protocol not in PROTOCOLS:
             raise MagrsError(f"protocol: expected one of {', '.join(PROTOCOLS)}, got {protocol!r}")
@@ -334,6 +339,7 @@ class SerialReader:
         self.counters = self.acq.counters
         self.baudrate = int(baudrate)
         self.timeout = float(timeout)
+        self.busy_poll = bool(busy_poll)
         self.stall_timeout = stall_timeout
         self.reconnect = bool(reconnect)
         self.reconnect_timeout = reconnect_timeout
@@ -413,7 +419,7 @@ class SerialReader:
             if self._port is None:
                 raise serial.SerialException("port is closed")
             if self._fd is not None:
-                ready, _, _ = select.select([self._fd], [], [], self.timeout)
+                ready = self._readable(self._fd)
                 data = self._port.read(65536) if ready else b""
                 if ready and not data:
                     raise serial.SerialException("device reports readiness to read but returned no data")
@@ -433,6 +439,16 @@ class SerialReader:
             self._queue.extend(self.acq.feed(data, now))
         elif self.stall_timeout is not None and now - self._last_data > self.stall_timeout:
             self._lost(f"stalled (no data for {self.stall_timeout:g} s)")
+
+    def _readable(self, fd: int) -> bool:
+        """Whether ``fd`` has bytes within ``timeout`` (polled without sleeping with ``busy_poll``)."""
+        if not self.busy_poll:
+            return bool(select.select([fd], [], [], self.timeout)[0])
+        t_end = time.perf_counter() + self.timeout
+        while not select.select([fd], [], [], 0.0)[0]:
+            if time.perf_counter() >= t_end:
+                return False
+        return True
 
     def _lost(self, why: str) -> None:
         if not (self.reconnect and self._owned):
