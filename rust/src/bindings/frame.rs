@@ -250,26 +250,13 @@ impl FrameSolver {
         &self,
         py: Python<'py>,
         frame: PyReadonlyArray2<'py, f64>,
-        prev: Option<PyReadonlyArray1<'py, f64>>,
+        prev: Option<Bound<'py, PyArray1<f64>>>,
         restart_rms_uT: f64,
     ) -> PyResult<Option<Stepped<'py>>> {
         let readings = self.readings(&frame)?;
-        let init = prev.map(|p| prev_pose(&p, self.opts.strength)).transpose()?;
-        let Some(out) = self.outcome(py, &readings, init.as_deref(), restart_rms_uT)? else {
-            return Ok(None);
-        };
-        Ok(Some(match out {
-            Outcome::Decided(fr, (fit_ok, present, outside)) => {
-                let (pose, cov) = pose_and_covariance(py, &fr);
-                Stepped::Decided((pose, fr.rms, cov, fr.converged(), fit_ok, present, outside))
-            }
-            Outcome::Partial(fr, null, rank) => {
-                let (pose, cov) = pose_and_covariance(py, &fr);
-                let chi2 = fr.cost / self.sigma_ref2;
-                Stepped::Partial((pose, fr.rms, cov, fr.converged(), chi2, fr.n_used, null, rank))
-            }
-            Outcome::NotEnough => Stepped::NotEnough(()),
-        }))
+        let init = prev.map(|p| start_pose(&p, self.opts.strength)).transpose()?;
+        let out = self.outcome(py, &readings, init.as_deref(), restart_rms_uT)?;
+        Ok(out.map(|o| o.into_stepped(py, self.sigma_ref2)))
     }
 
     /// `step` with the track's bookkeeping, for `Tracker.step`: frame
@@ -302,21 +289,7 @@ impl FrameSolver {
         };
         Ok(match out {
             Outcome::Decided(fr, flags) => tracked(py, &fr, flags, bounded, true)?.map(TrackOut::Done),
-            Outcome::Partial(fr, null, rank) => {
-                let (pose, cov) = pose_and_covariance(py, &fr);
-                let chi2 = fr.cost / self.sigma_ref2;
-                Some(TrackOut::Stepped(Stepped::Partial((
-                    pose,
-                    fr.rms,
-                    cov,
-                    fr.converged(),
-                    chi2,
-                    fr.n_used,
-                    null,
-                    rank,
-                ))))
-            }
-            Outcome::NotEnough => Some(TrackOut::Stepped(Stepped::NotEnough(()))),
+            other => Some(TrackOut::Stepped(other.into_stepped(py, self.sigma_ref2))),
         })
     }
 }
@@ -329,6 +302,24 @@ enum Outcome {
     Partial(FrameResult, f64, usize),
     /// Too few usable components.
     NotEnough,
+}
+
+impl Outcome {
+    /// The answer of `FrameSolver.step` (`sigma_ref2`: the chi-square is `cost / sigma_ref2`).
+    fn into_stepped(self, py: Python<'_>, sigma_ref2: f64) -> Stepped<'_> {
+        match self {
+            Outcome::Decided(fr, (fit_ok, present, outside)) => {
+                let (pose, cov) = pose_and_covariance(py, &fr);
+                Stepped::Decided((pose, fr.rms, cov, fr.converged(), fit_ok, present, outside))
+            }
+            Outcome::Partial(fr, null, rank) => {
+                let (pose, cov) = pose_and_covariance(py, &fr);
+                let chi2 = fr.cost / sigma_ref2;
+                Stepped::Partial((pose, fr.rms, cov, fr.converged(), chi2, fr.n_used, null, rank))
+            }
+            Outcome::NotEnough => Stepped::NotEnough(()),
+        }
+    }
 }
 
 /// `FrameSolver.track`'s answer.
@@ -399,17 +390,6 @@ impl FrameSolver {
         let flags = tests.assess(fr.cost / self.sigma_ref2, fr.n_used, self.null.chi2(readings, None), &c);
         Ok(Some(Outcome::Decided(fr, flags)))
     }
-}
-
-/// A start pose (6,) as the one-row pose list of the core.
-fn prev_pose(p: &PyReadonlyArray1<'_, f64>, strength: f64) -> Result<Vec<PoseState>, Error> {
-    let p = p.as_array();
-    let row = p.view().into_shape_with_order((1, p.len())).map_err(|_| Error::Shape {
-        arg: "prev",
-        expected: "(6,)".into(),
-        got: format!("{:?}", p.shape()),
-    })?;
-    poses("prev", &row, strength)
 }
 
 /// The pose (6,) and covariance (6, 6) of a solved frame as numpy arrays.
