@@ -7,6 +7,7 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "BinaryStream",
     "FrameSolver",
     "LookupTable",
     "MagrsError",
@@ -192,6 +193,26 @@ def counts_to_uT(
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_], int, int, int]:
     """Counts (n, 3) to uT by the rules of ``magrs.hardware.protocol.counts_to_uT``:
     ``(B (n, 3), saturated (n, 3), sensors skipped, not ready, saturated)``."""
+
+@final
+class BinaryStream:
+    """The binary v1 stream decoder (bounded buffer, sync discards), converting each
+    packet to uT in the same call when a range is given."""
+
+    def __new__(cls, max_segment: int) -> BinaryStream: ...
+    def feed(
+        self, data: bytes, range_uT: Union[float, npt.NDArray[np.float64], None] = None
+    ) -> tuple[list[tuple[Any, ...]], int, int, int]:
+        """``(packets, sync_discards, crc_failures, framing_errors)``; each packet
+        ``(seq, t_us, lsb_uT, counts, status)``, with a range also ``B, saturated,
+        skipped, not_ready, saturated sensors``."""
+    def resync(self) -> None: ...
+    @property
+    def locked(self) -> bool: ...
+    @property
+    def buffered(self) -> int: ...
+    @property
+    def max_segment(self) -> int: ...
 
 # ---- one live frame per call (rust/src/bindings/frame.rs) ----
 @final

@@ -208,6 +208,110 @@ pub fn counts_to_ut(
     summary
 }
 
+/// What a stream of bytes held, segment by segment, since the last call of
+/// [`BinaryStream::feed`]: the failures counted the way `magrs.hardware.Counters`
+/// does (the first failing segment after opening or [`BinaryStream::resync`]
+/// is a sync discard: a stream joined mid-packet).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct StreamFaults {
+    pub sync_discards: usize,
+    pub crc_failures: usize,
+    pub framing_errors: usize,
+}
+
+/// The binary v1 stream decoder: splits bytes at `0x00` into COBS segments
+/// with a bounded buffer (a run longer than `max_segment` bytes is one framing
+/// error, skipped up to the next `0x00`) and decodes each (empty segments,
+/// from consecutive delimiters, are skipped).
+#[derive(Debug, Clone)]
+pub struct BinaryStream {
+    buf: Vec<u8>,
+    scratch: Vec<u8>,
+    discarding: bool,
+    lenient: bool,
+    /// A packet has been decoded (protocol auto-detection uses it).
+    pub locked: bool,
+    pub max_segment: usize,
+}
+
+impl BinaryStream {
+    pub fn new(max_segment: usize) -> Self {
+        BinaryStream {
+            buf: Vec::new(),
+            scratch: Vec::new(),
+            discarding: false,
+            lenient: true,
+            locked: false,
+            max_segment,
+        }
+    }
+
+    /// Bytes of a partial segment held.
+    pub fn buffered(&self) -> usize {
+        self.buf.len()
+    }
+
+    /// Forget any partial segment: the next one may be joined mid-way.
+    pub fn resync(&mut self) {
+        self.buf.clear();
+        self.discarding = false;
+        self.lenient = true;
+    }
+
+    fn fail(&mut self, crc: bool, faults: &mut StreamFaults) {
+        if self.lenient {
+            faults.sync_discards += 1;
+        } else if crc {
+            faults.crc_failures += 1;
+        } else {
+            faults.framing_errors += 1;
+        }
+        self.lenient = false;
+    }
+
+    fn segment(&mut self, faults: &mut StreamFaults, on_packet: &mut impl FnMut(Packet)) {
+        if self.buf.is_empty() {
+            return;
+        }
+        match decode_packet(&self.buf, &mut self.scratch) {
+            Ok(p) => {
+                self.lenient = false;
+                self.locked = true;
+                on_packet(p);
+            }
+            Err(e) => self.fail(e == WireError::Crc, faults),
+        }
+        self.buf.clear();
+    }
+
+    /// Consume `data`: each packet it completes goes to `on_packet`, in order;
+    /// the segments that are not packets are counted in the returned faults.
+    pub fn feed(&mut self, data: &[u8], mut on_packet: impl FnMut(Packet)) -> StreamFaults {
+        let mut faults = StreamFaults::default();
+        let mut rest = data;
+        loop {
+            let z = rest.iter().position(|&b| b == 0);
+            let run = &rest[..z.unwrap_or(rest.len())];
+            if !self.discarding {
+                self.buf.extend_from_slice(run);
+                if self.buf.len() > self.max_segment {
+                    self.fail(false, &mut faults); // runaway: one framing error, skip to the next 0x00
+                    self.buf.clear();
+                    self.discarding = true;
+                }
+            }
+            let Some(z) = z else { break };
+            if self.discarding {
+                self.discarding = false;
+            } else {
+                self.segment(&mut faults, &mut on_packet);
+            }
+            rest = &rest[z + 1..];
+        }
+        faults
+    }
+}
+
 /// `bytes` as Python writes it (`b'MX'`, `b'\x00\xff'`), for the messages.
 fn py_bytes(b: &[u8]) -> String {
     let mut s = String::from("b'");
@@ -317,6 +421,51 @@ mod tests {
         assert!(
             matches!(decode_packet(&[3, 1, 0], &mut scratch), Err(WireError::Framing(m)) if m.contains("zero byte inside"))
         );
+    }
+
+    #[test]
+    fn stream_splits_chunks_bounds_runaways_and_counts_faults_once() {
+        let wire = |seq| {
+            let mut w = cobs_encode(&packet_bytes(4, seq));
+            w.push(0);
+            w
+        };
+        let mut stream = Vec::new();
+        stream.extend_from_slice(&[9, 9, 9]); // joined mid-packet: a sync discard
+        stream.push(0);
+        stream.extend(wire(1));
+        stream.push(0); // an empty segment: nothing
+        let mut bad = wire(2);
+        bad[10] ^= 0x01;
+        stream.extend(bad); // CRC
+        stream.extend(wire(3));
+        for chunk in [1, 2, 7, 64, stream.len()] {
+            let mut s = BinaryStream::new(2048);
+            let mut seqs = Vec::new();
+            let mut total = StreamFaults::default();
+            for c in stream.chunks(chunk) {
+                let f = s.feed(c, |p| seqs.push(p.seq));
+                total.sync_discards += f.sync_discards;
+                total.crc_failures += f.crc_failures;
+                total.framing_errors += f.framing_errors;
+            }
+            assert_eq!(seqs, vec![1, 3], "chunk {chunk}");
+            let want = StreamFaults {
+                sync_discards: 1,
+                crc_failures: 1,
+                framing_errors: 0,
+            };
+            assert_eq!(total, want, "chunk {chunk}");
+            assert!(s.locked);
+        }
+        let mut s = BinaryStream::new(64);
+        s.feed(&wire(5), |_| {});
+        let f = s.feed(&[7u8; 500], |_| panic!("no packet in a runaway"));
+        assert_eq!(f.framing_errors, 1);
+        assert!(s.buffered() <= 64);
+        let mut got = Vec::new();
+        let f = s.feed(&[[7u8; 10].as_slice(), &[0], &wire(6)].concat(), |p| got.push(p.seq));
+        assert_eq!((got, f), (vec![6], StreamFaults::default()));
     }
 
     #[test]

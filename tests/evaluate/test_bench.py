@@ -40,5 +40,5 @@ def test_serial_row_through_a_pseudo_terminal(tmp_path):
     assert main([*argv, "--serial", "0.3", "--json", str(out)]) == 0
     rows = {r["name"]: r for r in json.loads(out.read_text())["rows"]}
     assert any(n.startswith("serial packet-to-pose") for n in rows)
-    busy = [r for n, r in rows.items() if n.startswith("serial packet-to-pose, busy poll")]
+    busy = [r for n, r in rows.items() if n.startswith("serial packet-to-pose") and "busy poll" in n]
     assert len(busy) == 2 and all(r["us"] > 0 for r in busy)  # the busy-polling reader beside the default one

@@ -25,6 +25,7 @@ from magrs.hardware.protocol import (
     encode_packet,
     packet_payload,
     packet_size,
+    range_for,
 )
 
 serial = pytest.importorskip("serial")
@@ -115,7 +116,7 @@ def test_runaway_stream_is_bounded_and_resynchronises():
     rng = np.random.default_rng(0)
     for _ in range(200):  # 1.6 MB without a delimiter
         assert dec.feed(rng.integers(1, 256, size=8192, dtype=np.uint8).tobytes()) == []
-        assert len(dec._buf) <= 2048
+        assert dec.buffered <= 2048
     assert c.framing_errors + c.sync_discards == 1
     pk = dec.feed(b"\x00" + encode_packet(7, 1, 0.1, np.zeros((2, 3), np.int16)))
     assert [p.seq for p in pk] == [7]
@@ -331,3 +332,50 @@ def test_the_cores_conversion_refuses_a_range_of_another_layout():
         _core.counts_to_uT(counts, status, 0.1, np.full((3, 4), 500.0), integer=True)
     b, *_ = _core.counts_to_uT(counts, status, 0.1, 500.0, integer=True)  # one range for all
     assert b.shape == (4, 3)
+
+
+@given(
+    st.lists(st.tuples(st.integers(1, 12), st.integers(0, 2**32 - 1), st.integers(0, 3)), min_size=1, max_size=6),
+    st.integers(1, 97),
+    st.booleans(),
+)
+def test_the_one_call_stream_path_equals_segment_decoding_and_the_reference_conversion(items, chunk, per_axis):
+    """Acquisition's binary path (the core decodes and converts a whole read in one call) gives
+    the packets, readings and counters of decoding each segment alone and converting with the
+    independent reference, however the stream is chunked, with corrupt and foreign packets between."""
+    from magrs.hardware.port import Acquisition
+
+    rng = np.random.default_rng(len(items) * 7 + chunk)
+    n_stream = next((n for n, _s, f in items if f != 1), 1)  # the first frame decides the sensor count
+    range_uT = rng.uniform(50.0, 3000.0, size=(n_stream, 3)) if per_axis else 800.0
+    stream, want = b"", []
+    for n, seed, fault in items:
+        r = np.random.default_rng(seed)
+        counts = r.integers(-32768, 32768, size=(n, 3)).astype(np.int16)
+        counts[r.random((n, 3)) < 0.2] = 32767
+        status = r.choice(np.array([0, 1, 2, 3, 4, 5, 7], dtype=np.uint8), size=n)
+        payload = packet_payload(seed, seed ^ 0x5A5A, 0.15, counts, status)
+        if fault == 1:  # a wrong CRC: one failure, no frame
+            payload = payload[:-1] + bytes([payload[-1] ^ 0x10])
+        stream += cobs_encode(payload) + b"\x00"
+        if fault != 1 and n == n_stream:
+            rb, rsat = _reference_counts_to_uT(counts, status, float(np.float32(0.15)), range_for(range_uT, (n, 3)))
+            want.append((seed, counts, rb, rsat))
+    acq = Acquisition("binary", range_uT=range_uT)
+    got = [f for i in range(0, len(stream), chunk) for f in acq.feed(stream[i : i + chunk])]
+    assert [f.seq for f in got] == [w[0] for w in want]
+    for f, (_seq, counts, rb, rsat) in zip(got, want):
+        np.testing.assert_array_equal(f.packet.counts, counts)
+        np.testing.assert_array_equal(f.saturated, rsat)
+        np.testing.assert_array_equal(f.B, rb)
+    # the same counters as decoding each segment on its own
+    ref = Counters()
+    for seg in stream.split(b"\x00")[:-1]:
+        try:
+            decode_packet(seg)
+        except PacketError as e:
+            ref.crc_failures += e.kind == "crc"
+            ref.framing_errors += e.kind == "framing"
+    c = acq.counters
+    assert c.crc_failures + c.framing_errors + c.sync_discards == ref.crc_failures + ref.framing_errors
+    assert c.frames == len(want) and c.sensor_mismatch == sum(1 for n, _s, f in items if f != 1 and n != n_stream)

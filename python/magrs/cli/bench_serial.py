@@ -7,6 +7,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
+import time
 from typing import Callable
 
 import numpy as np
@@ -19,9 +20,10 @@ from ..rig import Rig
 def serial_latency(
     seconds: float, rate_hz: float = 200.0, protocol: str = "binary", busy_poll: bool = False
 ) -> dict[str, float]:
-    """Packet-to-pose latency statistics (us: ``mean``, ``p50``, ``p99``, ``max``) and
-    ``lost`` frames of ``seconds`` of emulated frames at ``rate_hz`` through a pseudo-terminal
-    (``busy_poll``: the reader waits for bytes without sleeping)."""
+    """Packet-to-pose latency statistics (us: ``mean``, ``p50``, ``p99``, ``max``), ``lost``
+    frames and ``cpu`` (this process's CPU time over the wall time while tracking, % of one
+    core) of ``seconds`` of emulated frames at ``rate_hz`` through a pseudo-terminal
+    (``busy_poll``: how the reader waits for bytes, :class:`magrs.hardware.SerialReader`)."""
     n = max(1, round(seconds * rate_hz))
     exe = shutil.which("magrs")
     cmd = [exe] if exe else [sys.executable, "-m", "magrs.cli"]
@@ -32,13 +34,16 @@ def serial_latency(
         line = emu.stdout.readline()
         if not line.startswith("PORT "):
             raise MagrsError(f"--serial: the emulator did not start ({line.strip() or 'no output'})")
+        wall, cpu = time.perf_counter(), time.process_time()
         res = track(line.split()[1], Rig.default(), frames=n, protocol=protocol, busy_poll=busy_poll)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     finally:
         emu.terminate()
         emu.wait(timeout=10)
     stats = {k: float(v) for k, v in latency_stats(res.latency_us).items()}
     stats["lost"] = float(res.counters.lost_frames)
     stats["over_1ms"] = float(np.sum(np.asarray(res.latency_us) > 1000))
+    stats["cpu"] = 100.0 * cpu / max(wall, 1e-9)
     return stats
 
 

@@ -359,16 +359,21 @@ def _pirnet_rows(rig: Rig, truth: np.ndarray, pirnet: Any, seed: int) -> list[di
 
 
 def _serial_rows(stats: dict[str, float], rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The serial packet-to-pose latency beside Tracker.step of the same run."""
+    """The serial packet-to-pose latency beside Tracker.step of the same run: the default
+    reader (sleeps until bytes come), then (where measured) the busy-polling one; each with
+    the CPU it used (% of one core)."""
     step = next(r["us"] for r in rows if r["name"].startswith("Tracker.step, dipole"))
-    return [
-        _row("serial packet-to-pose (pty, 200 Hz), mean (vs Tracker.step)", stats["mean"], step, "<= 200 us"),
-        _row("serial packet-to-pose, p99 (vs Tracker.step)", stats["p99"], step, "<= 500 us"),
-    ] + [
-        _row(f"serial packet-to-pose, busy poll, {k} (vs Tracker.step)", stats[f"busy_{k}"], step, t)
-        for k, t in (("mean", "<= 200 us"), ("p99", "<= 500 us"))
-        if f"busy_{k}" in stats
-    ]
+    out = []
+    for pre, what in (("", "default reader"), ("busy_", "busy poll")):
+        if f"{pre}mean" not in stats:
+            continue
+        cpu = f", {stats[pre + 'cpu']:.0f} % CPU" if f"{pre}cpu" in stats else ""
+        mean = f"serial packet-to-pose (pty, 200 Hz), {what}{cpu}, mean (vs Tracker.step)"
+        out += [
+            _row(mean, stats[f"{pre}mean"], step, "<= 200 us"),
+            _row(f"serial packet-to-pose, {what}, p99 (vs Tracker.step)", stats[f"{pre}p99"], step, "<= 500 us"),
+        ]
+    return out
 
 
 def _print_rows(rows: list[dict[str, Any]], say: Callable[[str], None], no_pirnet: bool) -> None:

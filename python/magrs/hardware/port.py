@@ -23,7 +23,6 @@ from typing import Any, Optional, Union
 
 import numpy as np
 
-from .. import _core
 from ..errors import MagrsError
 from ..rig import Rig
 from .protocol import (
@@ -32,12 +31,12 @@ from .protocol import (
     PROTOCOLS,
     AutoDecoder,
     BinaryDecoder,
+    Conversion,
     Counters,
     Packet,
     StopFlag,
     convert_counts,
     make_decoder,
-    range_for,
     sleep_unless_stopped,
 )
 
@@ -72,31 +71,34 @@ class ClockSync:
     def update(self, t_mcu: float, t_host: float) -> None:
         """Add one (MCU time, host time) pair, both in s."""
         o = t_host - t_mcu
-        if self._cur is not None and (t_mcu - self._cur_start >= self.window_s or t_mcu < self._cur_start):
-            self._mins.append(self._cur)
-            self._cur = None
+        cur = self._cur
+        if cur is not None and self._cur_start <= t_mcu < self._cur_start + self.window_s:
+            if o < cur[1]:  # the common case: inside the current window
+                self._cur = cur = (t_mcu, o)
+                if not self._mins:
+                    self._t_ref, self.offset_s = cur
+            return
+        if cur is not None:  # the window is complete (or the clock went back)
+            self._mins.append(cur)
             self._fit()
-        if self._cur is None:
-            self._cur = (t_mcu, o)
-            self._cur_start = t_mcu
-        elif o < self._cur[1]:
-            self._cur = (t_mcu, o)
+        self._cur = cur = (t_mcu, o)
+        self._cur_start = t_mcu
         if not self._mins:  # no full window yet: the running minimum, no drift
-            self._t_ref, self.offset_s = self._cur
+            self._t_ref, self.offset_s = cur
 
     def _fit(self) -> None:
-        pts = list(self._mins)
-        if len(pts) == 1:
-            self._t_ref, self.offset_s = pts[0]
+        """The straight line through the windows' minima (least squares, about their mean time)."""
+        if len(self._mins) == 1:
+            self._t_ref, self.offset_s = self._mins[0]
             self.drift = 0.0
             return
-        t = np.array([p[0] for p in pts])
-        o = np.array([p[1] for p in pts])
-        tr = float(t.mean())
-        slope, icpt = np.polyfit(t - tr, o, 1)
-        self.drift = float(slope)
-        self._t_ref = tr
-        self.offset_s = float(icpt)
+        to = np.array(self._mins)  # (W, 2): MCU time, offset
+        t = to[:, 0] - to[:, 0].mean()
+        o = to[:, 1]
+        tt = float(t @ t)
+        self.drift = float(t @ (o - o.mean())) / tt if tt > 0.0 else 0.0
+        self._t_ref = float(to[:, 0].mean())
+        self.offset_s = float(o.mean())
 
     def host_time(self, t_mcu: float) -> float:
         """Estimated delay-free host time (s) of an MCU time (s)."""
@@ -189,8 +191,8 @@ class Acquisition:
         self.mismatch_n: Optional[int] = None
         """Sensor count of the last packet dropped for another sensor count."""
         self.clock = ClockSync()
-        self._ranges: dict[int, Union[float, np.ndarray]] = {}  # range_for(range_uT) per packet sensor count
-        self._ranges_of: Any = self.range_uT  # the range_uT they were resolved from
+        self._range: Union[float, np.ndarray] = math.inf  # range_uT as the stream converter takes it
+        self._ranges_of: Any = None  # the range_uT it was resolved from
         self._last_seq: Optional[int] = None
         self._last_raw_t: Optional[int] = None
         self._t_unwrapped = 0
@@ -222,7 +224,26 @@ class Acquisition:
                 raise MagrsError(f"data: expected bytes, got a buffer of {view.itemsize}-byte items")
             data = view.tobytes()
         self.counters.bytes += len(data)
-        return [self._frame(p) for p in self.decoder.feed(data, ta) if self._fits(p)]
+        d = self.decoder
+        if isinstance(d, AutoDecoder) and d.chosen is not None:
+            d = d.chosen
+        if isinstance(d, BinaryDecoder):  # decoded and converted in one core call
+            return [self._framed(p, conv) for p, conv in d.feed_converted(data, ta, self._range_arg()) if self._fits(p)]
+        return [self._frame(p) for p in d.feed(data, ta) if self._fits(p)]
+
+    def _range_arg(self) -> Union[float, np.ndarray]:
+        """``range_uT`` as the core's stream converter takes it: a float, or a float64 (N, 3)
+        array (else +inf: saturated only at ±32767 counts, as :func:`range_for`)."""
+        if self._ranges_of is not self.range_uT:  # range_uT was replaced: resolve it again
+            r = self.range_uT
+            if np.ndim(r) == 0:
+                self._range = float(r)  # type: ignore[arg-type]
+            elif np.ndim(r) == 2 and np.shape(r)[1] == 3:
+                self._range = np.ascontiguousarray(r, dtype=np.float64)
+            else:
+                self._range = math.inf
+            self._ranges_of = r
+        return self._range
 
     def _fits(self, p: Packet) -> bool:
         """Whether a decoded packet fits the stream (its sensor count, a usable LSB); else it is counted."""
@@ -239,40 +260,44 @@ class Acquisition:
         return True
 
     def _frame(self, p: Packet) -> Frame:
+        """A packet of another decoder than the binary stream's, converted here."""
+        return self._framed(p, convert_counts(p.counts, p.status, p.lsb_uT, self.range_uT))
+
+    def _framed(self, p: Packet, conv: Conversion) -> Frame:
+        """The frame of a packet that fits and its conversion: sequence, clock and status counts."""
         c = self.counters
         c.frames += 1
+        seq, t_us = p.seq, p.t_us
         if self._last_seq is not None:
-            d = (p.seq - self._last_seq) % _U32
-            if d == 0 or d >= _HALF:
-                c.seq_resets += 1
-                self.clock = ClockSync()  # a restarted device restarts its clock too
-            elif d > 1:
-                c.lost_frames += d - 1
-                c.sequence_gaps += 1
-        self._last_seq = p.seq
+            d = (seq - self._last_seq) % _U32
+            if d != 1:
+                self._gap(d)
+        self._last_seq = seq
         if self._last_raw_t is None:
-            self._t_unwrapped = p.t_us
+            self._t_unwrapped = t_us
         else:
-            dt = (p.t_us - self._last_raw_t) % _U32
+            dt = (t_us - self._last_raw_t) % _U32
             self._t_unwrapped += dt if dt < _HALF else dt - _U32
-        self._last_raw_t = p.t_us
+        self._last_raw_t = t_us
         t = self._t_unwrapped * 1e-6
-        self.clock.update(t, p.t_arrival + self._wall_minus_perf)
-        if p.counts.dtype == np.int16 and p.status.dtype == np.uint8:  # binary packets: straight to the core
-            if self._ranges_of is not self.range_uT:  # range_uT was replaced: resolve it again
-                self._ranges, self._ranges_of = {}, self.range_uT
-            rng = self._ranges.get(len(p.status))
-            if rng is None:
-                rng = self._ranges[len(p.status)] = range_for(self.range_uT, p.counts.shape)
-            conv = _core.counts_to_uT(p.counts, p.status, p.lsb_uT, rng, integer=True)
-        else:
-            conv = convert_counts(p.counts, p.status, p.lsb_uT, self.range_uT)
+        clock = self.clock
+        clock.update(t, p.t_arrival + self._wall_minus_perf)
         b, sat, skipped, not_ready, saturated = conv
-        c.skipped += skipped
-        c.not_ready += not_ready
-        c.saturated += saturated
-        return Frame(seq=p.seq, t=t, B=b, saturated=sat, t_arrival=p.t_arrival, t_host=self.clock.host_time(t),
-                     packet=p, n_saturated=saturated)  # fmt: skip
+        if skipped or not_ready or saturated:
+            c.skipped += skipped
+            c.not_ready += not_ready
+            c.saturated += saturated
+        return Frame(p.seq, t, b, sat, p.t_arrival, clock.host_time(t), p, saturated)
+
+    def _gap(self, d: int) -> None:
+        """A step of ``d`` (mod 2^32, not 1) in ``seq``: a device restart, or lost frames."""
+        c = self.counters
+        if d == 0 or d >= _HALF:
+            c.seq_resets += 1
+            self.clock = ClockSync()  # a restarted device restarts its clock too
+        else:
+            c.lost_frames += d - 1
+            c.sequence_gaps += 1
 
 
 # --------------------------------------------------------------------- reader

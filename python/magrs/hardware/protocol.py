@@ -190,6 +190,12 @@ class Packet:
         return int(self.counts.shape[0])
 
 
+Conversion = tuple[np.ndarray, np.ndarray, int, int, int]
+"""What :func:`convert_counts` returns: ``(B, saturated, skipped, not_ready, saturated sensors)``."""
+Converted = tuple[Packet, Conversion]
+"""A packet with its conversion (:meth:`BinaryDecoder.feed_converted`)."""
+
+
 def encode_packet(seq: int, t_us: int, lsb_uT: float, counts: Any, status: Any = None) -> bytes:
     """Encode one binary v1 packet, COBS-framed and ``0x00``-terminated.
 
@@ -324,14 +330,12 @@ class Counters:
 
 
 class _Decoder:
-    """Shared state of the two stream decoders."""
+    """Shared state of the stream decoders."""
 
     def __init__(self, counters: Counters) -> None:
         self.counters = counters
         self._lenient = True  # first segment after (re)open: failures are sync discards
         self.locked = False  # produced a frame or a header (used by auto-detection)
-        self._buf = bytearray()
-        self._discarding = False
 
     def _fail(self, kind: str) -> None:
         if self._lenient:
@@ -344,12 +348,112 @@ class _Decoder:
 
     def resync(self) -> None:
         """Forget any partial segment (after a reconnect): the next one may be joined mid-way."""
-        self._buf.clear()
-        self._discarding = False
         self._lenient = True
 
     def feed(self, data: bytes, t_arrival: float) -> list[Packet]:
         raise NotImplementedError
+
+
+class BinaryDecoder(_Decoder):
+    """Binary v1 stream decoder with a bounded buffer (the core's ``BinaryStream``).
+
+    Parameters
+    ----------
+    counters : Counters
+        Updated in place (``crc_failures``, ``framing_errors``, ``sync_discards``).
+    max_segment : int
+        Longest run of bytes without ``0x00`` kept (bytes); a longer one is
+        one framing error and is discarded up to the next ``0x00``.
+    """
+
+    def __init__(self, counters: Counters, max_segment: int = MAX_SEGMENT) -> None:
+        super().__init__(counters)
+        if max_segment < packet_size(1) + 1:
+            raise MagrsError(f"max_segment: must be >= {packet_size(1) + 1} bytes, got {max_segment}")
+        self.max_segment = int(max_segment)
+        self._stream = _core.BinaryStream(self.max_segment)
+
+    @property
+    def buffered(self) -> int:
+        """Bytes of a partial segment held (at most ``max_segment``)."""
+        return int(self._stream.buffered)
+
+    def resync(self) -> None:
+        self._stream.resync()
+
+    def _count(self, sync_discards: int, crc_failures: int, framing_errors: int) -> None:
+        if not self.locked:
+            self.locked = bool(self._stream.locked)
+        if sync_discards or crc_failures or framing_errors:
+            c = self.counters
+            c.sync_discards += sync_discards
+            c.crc_failures += crc_failures
+            c.framing_errors += framing_errors
+
+    def feed(self, data: bytes, t_arrival: float = 0.0) -> list[Packet]:
+        """Consume bytes; return the packets completed by them (never raises on bad data)."""
+        got, sync, crc, framing = self._stream.feed(data if type(data) is bytes else bytes(data))
+        self._count(sync, crc, framing)
+        return [Packet(q, t, lsb, c, st, t_arrival) for q, t, lsb, c, st in got]
+
+    def feed_converted(self, data: bytes, t_arrival: float, range_uT: Union[float, np.ndarray]) -> list[Converted]:
+        """:meth:`feed` with each packet's counts converted as :func:`convert_counts` does, in the
+        same core call: ``(packet, (B, saturated, skipped, not_ready, saturated sensors))`` per packet.
+        ``range_uT``: a float, or a float64 (N, 3) array (applied to packets of N sensors only)."""
+        got, sync, crc, framing = self._stream.feed(data if type(data) is bytes else bytes(data), range_uT)
+        self._count(sync, crc, framing)
+        return [(Packet(r[0], r[1], r[2], r[3], r[4], t_arrival), r[5:]) for r in got]
+
+
+class TextDecoder(_Decoder):
+    """Text v1 line decoder (see ``docs/serial.md``).
+
+    Parameters
+    ----------
+    counters : Counters
+    lsb_uT : float
+        Microtesla per count of data lines until a header says otherwise.
+    n_sensors : int, optional
+        Expected sensors per line until a header says otherwise (default: the
+        first valid line decides).
+    max_line : int
+        Longest line kept (bytes); a longer one is one framing error.
+    """
+
+    def __init__(
+        self,
+        counters: Counters,
+        lsb_uT: float = 100.0 / 3000.0,
+        n_sensors: Optional[int] = None,
+        max_line: int = MAX_LINE,
+    ) -> None:
+        super().__init__(counters)
+        self._buf = bytearray()
+        self._discarding = False
+        if not (math.isfinite(lsb_uT) and lsb_uT > 0):
+            raise MagrsError(f"lsb_uT: must be finite and > 0, got {lsb_uT!r}")
+        self.lsb_uT = float(lsb_uT)
+        self.units_uT = False
+        self.n_sensors = n_sensors
+        self.checksum_required = False
+        self.max_line = int(max_line)
+
+    def feed(self, data: bytes, t_arrival: float = 0.0) -> list[Packet]:
+        """Consume bytes; return the frames completed by them (never raises on bad data)."""
+        out: list[Packet] = []
+
+        def segment(line: bytes) -> None:
+            pkt = self._line(line, t_arrival)
+            if pkt is not None:
+                out.append(pkt)
+
+        self._split(data, b"\n", self.max_line, segment)
+        return out
+
+    def resync(self) -> None:
+        self._buf.clear()
+        self._discarding = False
+        self._lenient = True
 
     def _split(self, data: bytes, delim: bytes, limit: int, on_segment: Callable[[bytes], None]) -> None:
         """Hand each complete segment of the stream (between delimiters) to
@@ -376,86 +480,6 @@ class _Decoder:
                 self._buf.clear()
                 on_segment(seg)
             start = z + 1
-
-
-class BinaryDecoder(_Decoder):
-    """Binary v1 stream decoder with a bounded buffer.
-
-    Parameters
-    ----------
-    counters : Counters
-        Updated in place (``crc_failures``, ``framing_errors``, ``sync_discards``).
-    max_segment : int
-        Longest run of bytes without ``0x00`` kept (bytes); a longer one is
-        one framing error and is discarded up to the next ``0x00``.
-    """
-
-    def __init__(self, counters: Counters, max_segment: int = MAX_SEGMENT) -> None:
-        super().__init__(counters)
-        if max_segment < packet_size(1) + 1:
-            raise MagrsError(f"max_segment: must be >= {packet_size(1) + 1} bytes, got {max_segment}")
-        self.max_segment = int(max_segment)
-
-    def feed(self, data: bytes, t_arrival: float = 0.0) -> list[Packet]:
-        """Consume bytes; return the packets completed by them (never raises on bad data)."""
-        out: list[Packet] = []
-
-        def segment(seg: bytes) -> None:
-            if not seg:
-                return  # consecutive delimiters
-            try:
-                out.append(decode_packet(seg, t_arrival))
-                self._lenient = False
-                self.locked = True
-            except PacketError as e:
-                self._fail(e.kind)
-
-        self._split(data, b"\x00", self.max_segment, segment)
-        return out
-
-
-class TextDecoder(_Decoder):
-    """Text v1 line decoder (see ``docs/serial.md``).
-
-    Parameters
-    ----------
-    counters : Counters
-    lsb_uT : float
-        Microtesla per count of data lines until a header says otherwise.
-    n_sensors : int, optional
-        Expected sensors per line until a header says otherwise (default: the
-        first valid line decides).
-    max_line : int
-        Longest line kept (bytes); a longer one is one framing error.
-    """
-
-    def __init__(
-        self,
-        counters: Counters,
-        lsb_uT: float = 100.0 / 3000.0,
-        n_sensors: Optional[int] = None,
-        max_line: int = MAX_LINE,
-    ) -> None:
-        super().__init__(counters)
-        if not (math.isfinite(lsb_uT) and lsb_uT > 0):
-            raise MagrsError(f"lsb_uT: must be finite and > 0, got {lsb_uT!r}")
-        self.lsb_uT = float(lsb_uT)
-        self.units_uT = False
-        self.n_sensors = n_sensors
-        self.checksum_required = False
-        self.max_line = int(max_line)
-
-    def feed(self, data: bytes, t_arrival: float = 0.0) -> list[Packet]:
-        """Consume bytes; return the frames completed by them (never raises on bad data)."""
-        out: list[Packet] = []
-
-        def segment(line: bytes) -> None:
-            pkt = self._line(line, t_arrival)
-            if pkt is not None:
-                out.append(pkt)
-
-        self._split(data, b"\n", self.max_line, segment)
-        return out
 
     def _header(self, text: str) -> None:
         tok = text[1:].split()

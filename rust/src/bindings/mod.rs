@@ -210,6 +210,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(wire::decode_packet, m)?)?;
     m.add_function(wrap_pyfunction!(wire::cobs_decode, m)?)?;
     m.add_function(wrap_pyfunction!(wire::counts_to_uT, m)?)?;
+    m.add_class::<wire::BinaryStream>()?;
     m.add_class::<frame::FrameSolver>()?;
     m.add_class::<frame::ModelSolver>()?;
     m.add_class::<step::StepResult>()?;

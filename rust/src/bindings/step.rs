@@ -284,7 +284,7 @@ pub(super) fn frame_vectors(frame: &Bound<'_, PyArray2<f64>>, n: usize) -> PyRes
 /// memory when it is C-contiguous, else element by element (`to_vec` alone
 /// would give a Fortran-ordered array in memory order). None: misaligned
 /// (its elements cannot be read as `f64` references).
-fn c_order<D: Dimension>(a: &Bound<'_, PyArray<f64, D>>) -> Option<Vec<f64>> {
+pub(super) fn c_order<D: Dimension>(a: &Bound<'_, PyArray<f64, D>>) -> Option<Vec<f64>> {
     if a.as_raw_array().as_ptr() as usize % std::mem::align_of::<f64>() != 0 {
         return None;
     }
