@@ -557,7 +557,10 @@ def score(sc: Scenario, rep: dict[str, Any], blind: bool) -> dict[str, Any]:
     pairs = [set(p) for p in rep.get("confounded", [])]
     # an effect held but too weak to observe (sc.weak) is not expected, and a claim of it counts neither way
     scored = claimed - set(sc.weak)
-    tp = {c for c in scored if c in truth or _partner_in(pairs, c, truth - claimed)}
+    # blind: a frame effect held is not expected (the poses may absorb it), but a claim of it is right (a
+    # magnetisation tilted against a magnet body stays visible in the body's near field)
+    held = sc.truth
+    tp = {c for c in scored if c in held or _partner_in(pairs, c, truth - claimed)}
     # a reported confounded group counts for whichever member is true: a held effect confounded with a
     # claimed one is found (offsets and a gradient both held: static readings cannot tell them apart)
     found = {t for t in truth if t in claimed or _partner_in(pairs, t, claimed)}

@@ -238,7 +238,14 @@ def test_the_candidates_are_the_catalogue_minus_what_the_data_cannot_show(tmp_pa
     short = dataclasses.replace(data, time_span_s=0.5)
     assert {c.name for c in candidate_pool(rig, "dipole", short, blind=False)} == static - {"offset_drift"}
     blind = {c.name for c in candidate_pool(rig, "dipole", data, blind=True)}
-    assert blind == static - {"array_pose", "marker_offset", "magnetization_tilt"}
+    # blind: the poses absorb the frame effects; a tilt against a body stays in its near field
+    assert rig.magnet.shape in ("ring", "cylinder")
+    assert blind == static - {"array_pose", "marker_offset"}
+    for shape in ("sphere", "dipole"):
+        kw = {"moment_Am2": 1.0} if shape == "dipole" else {}
+        point = dataclasses.replace(rig, magnet=magrs.Magnet(shape=shape, outer_radius_mm=5.0, **kw))
+        pool = {c.name for c in candidate_pool(point, "dipole", data, blind=True)}
+        assert "magnetization_tilt" not in pool and "array_pose" not in pool, shape
     moving = {c.name for c in candidate_pool(rig, "dipole", dataclasses.replace(data, dynamic=True), blind=False)}
     assert moving == fitted
     assert "finite_magnet_size" not in {c.name for c in candidate_pool(rig, "exact", data, blind=False)}

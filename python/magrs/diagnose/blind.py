@@ -9,8 +9,10 @@ pose blocks (Schur complement, ``_core.calibrate(..., fit_poses=True)``);
 χ²/dof counts the 5 pose unknowns per configuration. Effects that only move
 the magnet against the reference frame
 (:attr:`~magrs.effects.Effect.needs_reference`: array pose, marker offset,
-magnetisation tilt, time lag) are what the poses absorb and are not tested;
-the report's ``gauge`` says what the data cannot fix.
+time lag, sensor time skew) are what the poses absorb and are not tested,
+except a magnetisation tilted against a magnet body (its near field shows
+it, :func:`.select.blind_observable`); the report's ``gauge`` says what the
+data cannot fix.
 """
 
 from __future__ import annotations
@@ -81,12 +83,20 @@ def resolve_poses(model: Model, terms: list[Term], chi2: float) -> tuple[Optiona
     return (poses, moved) if moved < chi2 else (None, chi2)
 
 
+TILT_GAUGE = (
+    "magnetization_tilt without reference poses: seen only through the magnet body's near field (the poses "
+    "turn the moment onto the fitted axes); its axis is in the magnet frame of the fitted axes (the "
+    "shortest-arc frame, FORMAT 1a)"
+)
+"""The note of a tilt fitted blind (:func:`.select.blind_observable`)."""
+
+
 def gauge_notes(accepted: list[Term]) -> list[str]:
     """What blind data cannot fix: the frame, then each accepted term's note
-    (:meth:`~magrs.effects.Effect.blind_note`), each said once."""
+    (:meth:`~magrs.effects.Effect.blind_note`; a tilt's, :data:`TILT_GAUGE`), each said once."""
     notes = [FRAME_GAUGE]
     for t in accepted:
-        note = t.effect.blind_note(t.params)
+        note = TILT_GAUGE if t.name == "magnetization_tilt" else t.effect.blind_note(t.params)
         if note and note not in notes:
             notes.append(note)
     return notes

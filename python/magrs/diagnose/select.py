@@ -39,12 +39,21 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from ..errors import MagrsError
-from ..physics.effects import CATALOGUE, Effect, FaultySensor, LocalIron, Saturation, SensorOrientation
+from ..physics.effects import (
+    CATALOGUE,
+    Effect,
+    FaultySensor,
+    LocalIron,
+    MagnetizationTilt,
+    Saturation,
+    SensorOrientation,
+)
 from ..rig import Rig
 from .blind import resolve_poses
 from .data import Data
 from .locate import find_faults, find_turns
 from .model import Model, Term, copy_terms, new_term, param_at, set_params, set_uncertainties
+from .outcome import concentrated_sensors
 
 SIMPLER: tuple[tuple[tuple[str, ...], str], ...] = tuple(
     (cheap, c.name) for c in CATALOGUE.values() for cheap in c.simpler
@@ -199,10 +208,25 @@ def is_candidate(
     if effect.start_params(rig, nominal) is None:
         return False
     return (
-        (reference or not effect.needs_reference)
+        (reference or not effect.needs_reference or blind_observable(effect, rig))
         and (dynamic or not effect.needs_motion)
         and (time_span_s >= 1.0 or not effect.needs_time)
     )
+
+
+def blind_observable(effect: type[Effect], rig: Rig) -> bool:
+    """Whether a term that moves the magnet against the reference frame is
+    still seen without reference poses: a magnetisation tilted against the
+    body of a magnet that has one. Free poses absorb the tilt of a point
+    dipole (only the moment's direction is seen) but not of a body: they turn
+    the moment back onto the fitted axis and leave the body turned by the tilt
+    against it, whose near field differs by some 0.1-1 uT at a 2-6 deg tilt
+    (independent blind seeds 7, 8, 20: chi2/dof 10.3, 4.3, 1.6 left, taken up by
+    false sensor terms). The tilt's azimuth is then in the magnet frame of
+    the fitted axes (FORMAT 1a: the shortest-arc frame, no orientation given).
+    A uniformly magnetised sphere's field is a dipole's outside it: its tilt
+    is absorbed too."""
+    return effect is MagnetizationTilt and rig.magnet.shape not in ("dipole", "sphere")
 
 
 def candidate_pool(rig: Rig, nominal: str, data: Data, blind: bool) -> list[type[Effect]]:
@@ -341,24 +365,58 @@ def _gn_screen(st: State, trial: list[Term]) -> tuple[float, np.ndarray]:
     d = gn_step(r, j)
     res = r + j @ d
     # the start itself may already change the model (a grid start): count from the model so far
-    return st.chi2 - float(res @ res), d
+    return max(st.chi2 - float(res @ res), _joint_gain(st, r, j)), d
+
+
+def _joint_gain(st: State, r: np.ndarray, j_new: np.ndarray) -> float:
+    """Screening gain of new columns ``j_new`` with the accepted terms refit
+    too (one Gauss-Newton step in all of them, from the Jacobian of the fit
+    that made ``st``), less what that refit gains alone; -inf without that
+    Jacobian. A term the accepted ones have absorbed in part is seen here
+    and not by its own columns: a sensor position per sensor, with free poses,
+    takes up most of a moment scale of -2.7 % (blind seed 5: 0.007 alone,
+    628 with the terms refit; the joint fit gains 628)."""
+    if st.jac is None:
+        return -math.inf
+    j_old = st.jac[1]
+    if j_old.shape[0] != len(r) or not j_old.shape[1]:
+        return -math.inf
+    both = np.hstack([j_old, j_new])
+    res = r + both @ gn_step(r, both)
+    res_old = r + j_old @ gn_step(r, j_old)
+    return float(res_old @ res_old) - float(res @ res)
 
 
 def _stepped(st: State, trial: list[Term], d: np.ndarray) -> tuple[float, list[Term]]:
     """``trial`` with its last term moved by the Gauss-Newton step ``d`` and
     made plausible (:meth:`~magrs.effects.Effect.clamp`), when that lowers
     chi2, else ``trial``; with the chi2 it reaches, evaluated, not predicted."""
-    c2_start = st.model.chi2(trial)
+    c2_start = _start_chi2(st, trial)
     moved = copy_terms(trial)
     term = moved[-1]
     paths, _ = st.model.paths(moved, only=len(moved) - 1)
     set_params(moved, paths, np.array([param_at(term.params, p) for p in paths]) + d)
     term.params.update(term.effect.clamp({k: v for k, v in term.params.items() if not k.startswith("_")}))
     try:
-        c2 = st.model.chi2(moved)
+        c2 = _start_chi2(st, moved)
     except MagrsError:
         return c2_start, trial
     return (c2, moved) if c2 < c2_start else (c2_start, trial)
+
+
+def _start_chi2(st: State, trial: list[Term]) -> float:
+    """chi2 of ``trial`` as screening compares it: at the model's poses, or
+    (blind) with the poses re-solved for it (:func:`.blind.resolve_poses`, one
+    localisation per configuration). At the fixed poses of the model so far a
+    start or a step of a term the poses absorb in part (a 3 deg tilt turns the
+    moment) looks far worse than no term, and the grid never ranks it; the
+    first-order profiled residual is no better there (blind seed 8: a tilt
+    step to its optimum, chi2 182,943 profiled, 7,222 re-solved, against
+    48,620 without it)."""
+    c2 = st.model.chi2(trial)
+    if st.model.free_poses:
+        _poses, c2 = resolve_poses(st.model, trial, c2)
+    return c2
 
 
 #: Starts screened at most per candidate when its grid is ranked by its amplitude (:attr:`Effect.amplitude`).
@@ -627,7 +685,10 @@ def _drop_checks(ctx: Context, st: State, *, final: bool = False) -> list[_DropC
         col += k
         if not t.effect.candidate or (i == len(st.accepted) - 1 and not final):
             continue  # discrete terms stay; the term just added is what is being judged
-        res = st.model.wres(st.accepted[:i] + st.accepted[i + 1 :]).ravel()
+        try:
+            res = st.model.wres(st.accepted[:i] + st.accepted[i + 1 :]).ravel()
+        except MagrsError:
+            continue  # without it the model is not defined there (a sensor inside the magnet body): it stays
         if len(cols):
             jr = j[:, cols]
             res = res + jr @ _gn_solve(a[np.ix_(cols, cols)], jr.T @ res)
@@ -692,7 +753,10 @@ def _child(ctx: Context, st: State, cand: _Screened, *, local_pair: bool = True)
         return None
     child = drop_redundant(ctx, child)
     # a faulty axis hides behind a poor prediction: look again with the model as fitted so far
+    n_terms = len(child.accepted)
     add_faults(ctx, child, child.model.predict(child.accepted), again=True)
+    if len(child.accepted) != n_terms:
+        child.jac = None  # its residuals are those before the new faulty axes
     return child
 
 
@@ -755,17 +819,20 @@ def _expand(ctx: Context, st: State, pool: list[type[Effect]]) -> list[State]:
         return []
     cands = [c for c in pool if c.name not in st.tried and c.name not in {t.name for t in st.accepted}]
     ctx.say(f"  expanding [{', '.join(_key(st)) or 'nominal'}]: chi2/dof {st.chi2 / ctx.dof(st.n_par):.2f}")
+    if st.jac is None and st.model.paths(st.accepted)[0]:
+        st.jac = st.model.jacobian(st.accepted)  # for the joint screening gain (:func:`_joint_gain`)
     scores = screen(ctx, st, cands)
     ctx.say("  screening dBIC: " + ", ".join(f"{s.term.name} {s.score:.3g}" for s in scores[:20]))
     kids: list[State] = []
     base, done = _fixed_first(ctx, st, scores, kids)
-    if kids and kids[-1].chi2 / ctx.dof(kids[-1].n_par) <= ctx.settings.chi2_target:
+    if kids and at_noise(ctx, kids[-1]):
         return kids
     n_fixed = len(kids)
     done |= {t.name for t in base.accepted}
     scores = [s for s in scores if s.term.name not in done]
+    tie = -math.inf  # once a child is at the noise: the screening score a sibling must reach
     for n_fit, cand in enumerate(scores[: ctx.settings.fits_when_stuck]):
-        if cand.score < ctx.settings.bic_min or len(kids) - n_fixed >= ctx.settings.branch:
+        if cand.score < max(ctx.settings.bic_min, tie) or len(kids) - n_fixed >= ctx.settings.branch:
             break
         if n_fit >= ctx.settings.fits_per_model and len(kids) > n_fixed:
             break  # further down the screening list only while no candidate has passed
@@ -777,9 +844,15 @@ def _expand(ctx: Context, st: State, pool: list[type[Effect]]) -> list[State]:
         if child is None:
             continue
         kids.append(child)
-        if child.chi2 / ctx.dof(child.n_par) <= ctx.settings.chi2_target:
-            break  # consistent with noise: no sibling is needed
+        if at_noise(ctx, child):
+            # consistent with noise: a sibling only if it screened nearly as well (a near tie: the first
+            # may be a stand-in, blind seed 17: a common gain 463, the steel part it stood in for 382)
+            tie = NEAR_TIE * cand.score
     return kids
+
+
+#: A child at the noise still gets a sibling that screened at least this share of its own score.
+NEAR_TIE = 0.5
 
 
 def search(ctx: Context, st: State, pool: list[type[Effect]]) -> State:
@@ -819,9 +892,23 @@ def search(ctx: Context, st: State, pool: list[type[Effect]]) -> State:
     return best
 
 
+def at_noise(ctx: Context, st: State) -> bool:
+    """Whether a model is consistent with noise: chi2/dof at most
+    ``chi2_target`` and no sensor beyond its noise band
+    (:func:`.outcome.concentrated_sensors`, what the report's ``unexplained``
+    flags). chi2/dof alone averages a small local residual away: a steel part
+    120 mm off the array left sensor 9 of 25 at 2.2 times its noise at chi2/dof
+    1.10 (blind seed 3), the search stopped there and the report called the
+    rest unexplained."""
+    if st.chi2 / ctx.dof(st.n_par) > ctx.settings.chi2_target:
+        return False
+    z = st.model.wres(st.accepted)
+    return not bool(concentrated_sensors(st.model.data, z, st.n_par + ctx.n_nuis).any())
+
+
 def _stop_reason(ctx: Context, best: State, frontier: list[State], stale: int) -> str:
     """Why the search stops before its next expansion ("" to go on)."""
-    if best.chi2 / ctx.dof(best.n_par) <= ctx.settings.chi2_target:
+    if at_noise(ctx, best):
         return "chi2_target reached"
     if not frontier:
         return "no model left to expand"
@@ -833,9 +920,42 @@ def _stop_reason(ctx: Context, best: State, frontier: list[State], stale: int) -
     return budget or ""
 
 
+#: Expansions of the selected model at most once the search reached the noise (:func:`polish`).
+POLISH_EXPANSIONS = 2
+
+
+def polish(ctx: Context, st: State, pool: list[type[Effect]]) -> State:
+    """Expand the selected model again once it reached ``chi2_target``: the
+    search stops at the first model there, and a term that passes every test
+    on it (ΔBIC above ``bic_min``, held-out, plausible) is still evidence.
+    Without this a near-noise model keeps a stand-in or misses a small
+    term: a common sensor gain taken up where a steel part 70 mm off the
+    array was (blind seed 17, local_iron screened second, never fitted), a
+    moment scale of -2.7 % left out at chi2/dof 1.06 (seed 5: dBIC +619 when
+    fitted). Each child's backward moves then drop what the new term explains
+    better. Up to :data:`POLISH_EXPANSIONS` rounds, each kept only when it
+    lowers BIC by more than ``bic_min``; the search's budget applies."""
+    for _round in range(POLISH_EXPANSIONS):
+        if ctx.over_budget():
+            break
+        kids = _expand(ctx, st, pool)
+        if not kids:
+            break
+        kid = min(kids, key=lambda s: bic(ctx, s))
+        if bic(ctx, kid) >= bic(ctx, st) - ctx.settings.bic_min:
+            break
+        ctx.say(f"  polish: [{', '.join(_key(kid))}], chi2/dof {kid.chi2 / ctx.dof(kid.n_par):.3f}")
+        st = kid
+    return st
+
+
 def forward_selection(ctx: Context, st: State, pool: list[type[Effect]]) -> State:
-    """The selection (:func:`search`); the selected model."""
-    return search(ctx, st, pool)
+    """The selection (:func:`search`), then (once it reached ``chi2_target``)
+    :func:`polish`; the selected model."""
+    best = search(ctx, st, pool)
+    if ctx.search["stopped"] == "chi2_target reached":
+        best = polish(ctx, best, pool)
+    return best
 
 
 # ------------------------------------------------------------------ simplification
