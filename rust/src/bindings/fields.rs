@@ -16,12 +16,9 @@ fn fields_of<S: Source>(source: &S, s: &[Vector3<f64>], p: &[PoseState]) -> Resu
     use rayon::prelude::*;
     let n = s.len();
     let mut out = vec![0.0; p.len() * n * 3];
-    out.par_chunks_mut(n * 3).zip(p.par_iter()).for_each(|(o, ps)| {
-        for (i, sp) in s.iter().enumerate() {
-            let b = source.field(&(sp - ps.position), &ps.axis, ps.strength);
-            o[3 * i..3 * i + 3].copy_from_slice(b.as_slice());
-        }
-    });
+    out.par_chunks_mut(n * 3)
+        .zip(p.par_iter())
+        .for_each(|(o, ps)| source.fields_at(s, &ps.position, &ps.axis, ps.strength, o));
     if let Some(bad) = out.iter().position(|v| !v.is_finite()) {
         let i = (bad / 3) % n;
         return Err(Error::InsideMagnet {

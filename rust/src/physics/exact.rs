@@ -228,6 +228,7 @@ impl Zr for f64 {
     fn sqrt(self) -> f64 {
         f64::sqrt(self)
     }
+
     #[inline]
     fn hypot_of(self, rho: f64) -> f64 {
         fast_hypot(rho, self)
@@ -347,6 +348,7 @@ impl Zr for Dz {
             d: self.d / (2.0 * s),
         }
     }
+
     #[inline]
     fn hypot_of(self, rho: f64) -> Dz {
         let h = fast_hypot(rho, self.v);
@@ -929,6 +931,35 @@ pub fn ring_field(
     let (a1, a2, b) = (inner_radius_mm, outer_radius_mm, 0.5 * length_mm);
     let rho = checked(&r_mm, a1, a2, length_mm, &polarization_uT)?;
     Ok(ring_resp(a1, a2, b, rho, r_mm.z).apply(r_mm.x, r_mm.y, rho, &polarization_uT))
+}
+
+/// Whether `(inner_radius_mm, outer_radius_mm, length_mm)` is a ring (or,
+/// with a zero bore, a cylinder) that [`ring_field`] accepts.
+pub fn ring_geometry_ok(inner_radius_mm: f64, outer_radius_mm: f64, length_mm: f64) -> bool {
+    check_ring(inner_radius_mm, outer_radius_mm, length_mm).is_ok()
+}
+
+/// [`ring_field`] for a geometry known to be valid ([`ring_geometry_ok`]) and a
+/// finite polarisation: the per-point checks only (a non-finite point, or one in
+/// the material or on its surface, gives `None`), for batches of points.
+#[inline]
+pub fn ring_field_valid(
+    r_mm: &Vector3<f64>,
+    inner_radius_mm: f64,
+    outer_radius_mm: f64,
+    length_mm: f64,
+    polarization_uT: &Vector3<f64>,
+) -> Option<Vector3<f64>> {
+    debug_assert!(ring_geometry_ok(inner_radius_mm, outer_radius_mm, length_mm));
+    if !(r_mm.x.is_finite() && r_mm.y.is_finite() && r_mm.z.is_finite()) {
+        return None;
+    }
+    let (a1, a2, b) = (inner_radius_mm, outer_radius_mm, 0.5 * length_mm);
+    let rho = rho_of(r_mm.x, r_mm.y);
+    if in_material(a1, a2, b, rho, r_mm.z) {
+        return None;
+    }
+    Some(ring_resp(a1, a2, b, rho, r_mm.z).apply(r_mm.x, r_mm.y, rho, polarization_uT))
 }
 
 /// Raw fourth-order central-difference gradient `G[i][j] = ∂B_i/∂r_j`

@@ -32,6 +32,15 @@ pub trait Source: Sync {
     fn field(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> Vector3<f64>;
     /// Field and derivatives.
     fn eval(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> FieldEval;
+    /// The field (uT) at each of `points` of the magnet at `centre` with axis
+    /// `u` and strength `k`, three values per point into `out`: [`Source::field`]
+    /// at each offset, unless a model shares per-pose work between the points.
+    #[inline]
+    fn fields_at(&self, points: &[Vector3<f64>], centre: &Vector3<f64>, u: &Vector3<f64>, k: f64, out: &mut [f64]) {
+        for (o, p) in out.chunks_exact_mut(3).zip(points) {
+            o.copy_from_slice(self.field(&(p - centre), u, k).as_slice());
+        }
+    }
     /// Field and the columns of the pose Jacobian the solver uses, for the
     /// tangent basis `(e1, e2)` of the axis: `[dB/dp_x, dB/dp_y, dB/dp_z, dB/dt1,
     /// dB/dt2, dB/dk]`, with `p` the magnet centre (`dB/dp = −dB/dr`) and `t1`,
@@ -437,6 +446,35 @@ impl Source for BodySource {
         self.field_rotated(r, &Self::frame(u), k)
     }
 
+    /// The body frame and the polarisation once per pose; the exact ring's
+    /// geometry checked once (`exact::ring_field_valid` at each point).
+    fn fields_at(&self, points: &[Vector3<f64>], centre: &Vector3<f64>, u: &Vector3<f64>, k: f64, out: &mut [f64]) {
+        let rot = Self::frame(u);
+        let rt = rot.transpose();
+        let lean = match self.body {
+            Body::Ring {
+                inner_radius_mm: a1,
+                outer_radius_mm: a2,
+                length_mm: l,
+            } if super::exact::ring_geometry_ok(a1, a2, l) => Some((
+                a1,
+                a2,
+                l,
+                self.magnetization * (4.0 * std::f64::consts::PI / self.body.volume_mm3()),
+            )),
+            _ => None,
+        };
+        for (o, p) in out.chunks_exact_mut(3).zip(points) {
+            let rb = rt * (p - centre);
+            let b = match &lean {
+                Some((a1, a2, l, j)) => super::exact::ring_field_valid(&rb, *a1, *a2, *l, j),
+                None => self.body_eval(&rb, false).map(|(b, _)| b),
+            };
+            let b = b.map_or(Vector3::repeat(f64::NAN), |b| rot * b * k);
+            o.copy_from_slice(b.as_slice());
+        }
+    }
+
     fn eval(&self, r: &Vector3<f64>, u: &Vector3<f64>, k: f64) -> FieldEval {
         let rot = Self::frame(u);
         match self.body_eval(&(rot.transpose() * r), true) {
@@ -615,6 +653,58 @@ mod body_tests {
         let s = BodySource::axial(Body::Sphere { radius_mm: 6.0 });
         let r = Vector3::new(3.0, 4.0, -7.0);
         assert!((s.field(&r, &u, k) - dipole_field(&r, &u, k)).norm() < 1e-12 * dipole_field(&r, &u, k).norm());
+    }
+
+    #[test]
+    fn fields_at_equals_the_field_point_by_point() {
+        // the batch path (frame and polarisation once per pose, the ring's lean
+        // per-point checks) against `field` at each offset, NaN in the material included
+        let u = Vector3::new(0.3, -0.5, -0.81).normalize();
+        let centre = Vector3::new(4.0, -7.0, 60.0);
+        let mut pts: Vec<Vector3<f64>> = (0..40)
+            .map(|i| {
+                let f = i as f64;
+                centre + Vector3::new((1.7 * f).sin(), (0.9 * f).cos(), (0.37 * f).sin()) * (2.0 + 3.0 * f)
+            })
+            .collect();
+        pts.push(centre + u * 0.5 + tangent_basis(&u).0 * 7.0); // in the material: NaN
+        pts.push(centre); // in the bore of a ring, in the material of a cylinder
+        pts.push(Vector3::new(f64::NAN, 0.0, 0.0));
+        let sources = [
+            ring(),
+            BodySource::axial(Body::Ring {
+                inner_radius_mm: 0.0,
+                outer_radius_mm: 4.0,
+                length_mm: 12.0,
+            }),
+            BodySource::axial(Body::Sphere { radius_mm: 3.0 }),
+            BodySource::axial(Body::Octupole {
+                inner_radius_mm: 5.0,
+                outer_radius_mm: 10.0,
+                length_mm: 10.0,
+            }),
+        ];
+        for src in sources {
+            let mut out = vec![0.0; 3 * pts.len()];
+            src.fields_at(&pts, &centre, &u, 2.5e8, &mut out);
+            for (i, p) in pts.iter().enumerate() {
+                let b = src.field(&(p - centre), &u, 2.5e8);
+                for c in 0..3 {
+                    let (x, y) = (out[3 * i + c], b[c]);
+                    let same = (x.is_nan() && y.is_nan()) || (x - y).abs() <= 1e-13 * b.norm();
+                    assert!(same, "{src:?} point {i}: {x} vs {y}");
+                }
+            }
+            let bore = matches!(src.body, Body::Ring { inner_radius_mm, .. } if inner_radius_mm > 0.0);
+            if bore {
+                assert!(
+                    out[3 * 40].is_nan() && out[3 * 41].is_finite(),
+                    "{src:?}: the material, the bore"
+                );
+            } else {
+                assert!(out[3 * 41].is_nan(), "{src:?}: the centre is in the material");
+            }
+        }
     }
 
     #[test]
