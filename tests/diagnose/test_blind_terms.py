@@ -16,6 +16,8 @@ from magrs.diagnose.model import Model, copy_terms, new_term
 from magrs.physics import effects as fx
 from magrs.physics.datasets import measured_like
 
+from .test_moving import RATE_HZ, smooth_path
+
 SENSOR_TERMS = {"sensor_gain", "sensor_misalignment", "sensor_offset", "sensor_position", "background_field"}
 
 
@@ -100,3 +102,21 @@ def test_blind_screening_refits_the_accepted_terms_a_candidate_was_absorbed_by()
     assert fitted > 200.0  # the data hold it
     assert alone < 0.1 * fitted  # its own column does not see it
     assert screened > 0.5 * fitted  # with the accepted terms refit, screening does
+
+
+def test_blind_a_time_skew_between_the_sensors_of_a_moving_recording_is_found():
+    # blind seed 14: a bus read over 27 ms (3 ms per sensor) left chi2/dof 1380 and four false sensor terms
+    rig = magrs.Rig.mlx_board()
+    t = np.arange(1200) / RATE_HZ
+    skew_s = np.arange(rig.n_sensors) * 0.003
+    b = np.empty((len(t), rig.n_sensors, 3))
+    for i, dt in enumerate(skew_s):  # each sensor sees the magnet where it is at its own instant
+        b[:, i] = magrs.simulate(rig, smooth_path(rig, t + dt), noise=True, seed=i)[:, i]
+    d = diagnose(magrs.Recording(rig=rig, t=t, B=b, source="simulated"), blind=True)
+    names = {e["name"] for e in d.effects}
+    assert "sensor_time_skew" in names, names
+    got = np.asarray(next(e for e in d.effects if e["name"] == "sensor_time_skew")["params"]["skew_s"])
+    # only the differences are seen blind (a common skew is a lag the poses absorb)
+    np.testing.assert_allclose(got - got.mean(), skew_s - skew_s.mean(), atol=0.001)
+    assert d.after["chi2_per_dof"] < 0.05 * d.before["chi2_per_dof"]
+    assert any("sensor_time_skew" in g for g in d.gauge)

@@ -9,10 +9,10 @@ pose blocks (Schur complement, ``_core.calibrate(..., fit_poses=True)``);
 χ²/dof counts the 5 pose unknowns per configuration. Effects that only move
 the magnet against the reference frame
 (:attr:`~magrs.effects.Effect.needs_reference`: array pose, marker offset,
-time lag, sensor time skew) are what the poses absorb and are not tested,
-except a magnetisation tilted against a magnet body (its near field shows
-it, :func:`.select.blind_observable`); the report's ``gauge`` says what the
-data cannot fix.
+time lag) are what the poses absorb and are not tested; a magnetisation
+tilted against a magnet body (its near field shows it) and the skews between
+the sensors of a moving recording are (:func:`.select.blind_observable`);
+the report's ``gauge`` says what the data cannot fix.
 """
 
 from __future__ import annotations
@@ -90,13 +90,22 @@ TILT_GAUGE = (
 )
 """The note of a tilt fitted blind (:func:`.select.blind_observable`)."""
 
+SKEW_GAUGE = (
+    "sensor_time_skew without reference poses: only the differences between the sensors' skews are seen (a skew "
+    "common to every sensor is a lag of the whole frame, which the poses absorb); its fit takes each frame's "
+    "residual as depending on that frame's pose alone, so it is approximate"
+)
+"""The note of a time skew fitted blind."""
+
+_BLIND_NOTES = {"magnetization_tilt": TILT_GAUGE, "sensor_time_skew": SKEW_GAUGE}
+
 
 def gauge_notes(accepted: list[Term]) -> list[str]:
     """What blind data cannot fix: the frame, then each accepted term's note
     (:meth:`~magrs.effects.Effect.blind_note`; a tilt's, :data:`TILT_GAUGE`), each said once."""
     notes = [FRAME_GAUGE]
     for t in accepted:
-        note = TILT_GAUGE if t.name == "magnetization_tilt" else t.effect.blind_note(t.params)
+        note = _BLIND_NOTES.get(t.name) or t.effect.blind_note(t.params)
         if note and note not in notes:
             notes.append(note)
     return notes

@@ -47,6 +47,7 @@ from ..physics.effects import (
     MagnetizationTilt,
     Saturation,
     SensorOrientation,
+    SensorTimeSkew,
 )
 from ..rig import Rig
 from .blind import resolve_poses
@@ -225,7 +226,16 @@ def blind_observable(effect: type[Effect], rig: Rig) -> bool:
     false sensor terms). The tilt's azimuth is then in the magnet frame of
     the fitted axes (FORMAT 1a: the shortest-arc frame, no orientation given).
     A uniformly magnetised sphere's field is a dipole's outside it: its tilt
-    is absorbed too."""
+    is absorbed too. And a time skew between the sensors of a moving
+    recording (:attr:`~magrs.effects.Effect.needs_motion` still applies): the
+    poses absorb its common part (a lag of the whole frame) but not each
+    sensor's own (blind seed 14, 3 ms per sensor over 10: chi2/dof 1380 and
+    four false sensor terms without it, 50 with it, its steps fitted at 2.9 ms).
+    Its fit is approximate: the blind joint step takes each frame's residual
+    as depending on that frame's pose alone, while a skewed sensor sees the
+    pose interpolated towards a neighbour."""
+    if effect is SensorTimeSkew:
+        return True
     return effect is MagnetizationTilt and rig.magnet.shape not in ("dipole", "sphere")
 
 
