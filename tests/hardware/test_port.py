@@ -1,6 +1,7 @@
 """Acquisition and the port reader (magrs.hardware.port): sequence and clock tracking, protocol
 detection, real pseudo-terminals, loop:// and socket:// URLs."""
 
+import math
 import os
 import socket
 import struct
@@ -107,6 +108,64 @@ def test_clock_sync_tracks_a_linear_relation():
         cs.update(t, 50.0 + t * (1 + 30e-6) + 1e-4 * (k % 7))
     assert cs.drift_ppm == pytest.approx(30.0, abs=1.0)
     assert cs.host_time(20.0) == pytest.approx(50.0 + 20.0 * (1 + 30e-6), abs=1e-5)
+
+
+def test_clock_sync_window_end_rounds_as_the_window_test():
+    # a 200 Hz sample one window after the window's first, where t - start rounds to
+    # just under 1 s but t >= start + 1 s: it is the current window's (t - start < window)
+    start, t = 4095015000 * 1e-6, 4096015000 * 1e-6
+    assert t - start < 1.0 and t >= start + 1.0
+    cs = ClockSync(window_s=1.0)
+    cs.update(start, start + 10.0)
+    cs.update(t, t + 9.0)  # a lower offset in the same window: the running minimum
+    assert cs.offset_s == pytest.approx(9.0, abs=1e-9)
+
+
+class _ReferenceClock:
+    """The windowed-minimum clock fit written plainly (np.polyfit), the oracle of ClockSync."""
+
+    def __init__(self, window_s, n_windows):
+        self.w, self.n, self.mins, self.cur, self.start = window_s, n_windows, [], None, 0.0
+        self.offset_s, self.drift, self.t_ref = math.nan, 0.0, 0.0
+
+    def update(self, t, th):
+        o = th - t
+        if self.cur is not None and (t - self.start >= self.w or t < self.start):
+            self.mins = (self.mins + [self.cur])[-self.n :]
+            self.cur = None
+            if len(self.mins) == 1:
+                (self.t_ref, self.offset_s), self.drift = self.mins[0], 0.0
+            else:
+                tm = np.array([m[0] for m in self.mins])
+                self.t_ref = float(tm.mean())
+                self.drift, self.offset_s = np.polyfit(tm - self.t_ref, [m[1] for m in self.mins], 1)
+        if self.cur is None:
+            self.cur, self.start = (t, o), t
+        elif o < self.cur[1]:
+            self.cur = (t, o)
+        if not self.mins:
+            self.t_ref, self.offset_s = self.cur
+
+    def host_time(self, t):
+        return t + self.offset_s + self.drift * (t - self.t_ref)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_clock_sync_equals_the_reference_fit(seed):
+    # drift, jitter, 200 Hz ticks on window ends, MCU times near 2^32 us, the clock going back
+    rng = np.random.default_rng(seed)
+    w, n = [(1.0, 120), (0.05, 3), (0.1, 10)][seed % 3]
+    cs, ref = ClockSync(window_s=w, n_windows=n), _ReferenceClock(w, n)
+    tu, drift, off = 4_094_000_000 + int(rng.integers(0, 10**6)), rng.normal(0, 1e-4), rng.normal(0, 1e3)
+    for _ in range(3000):
+        tu += int(rng.choice([5000, 4999, 5001, 100_000])) if rng.random() > 0.01 else -int(rng.integers(0, 3 * 10**6))
+        t = tu * 1e-6
+        th = off + (1 + drift) * t + rng.exponential(2e-4)
+        cs.update(t, th)
+        ref.update(t, th)
+        assert cs.host_time(t) == pytest.approx(ref.host_time(t), rel=0, abs=1e-6)
+        assert cs.offset_s == pytest.approx(ref.offset_s, rel=1e-9, abs=1e-9)
+        assert cs.drift == pytest.approx(ref.drift, rel=1e-6, abs=1e-9)  # 0.001 ppm
 
 
 def test_auto_detects_either_protocol():

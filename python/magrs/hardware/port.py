@@ -72,8 +72,10 @@ class ClockSync:
         """Add one (MCU time, host time) pair, both in s."""
         o = t_host - t_mcu
         cur = self._cur
-        if cur is not None and self._cur_start <= t_mcu < self._cur_start + self.window_s:
-            if o < cur[1]:  # the common case: inside the current window
+        # inside the current window (written as the window test, so that a time at the
+        # window's end rounds the same way: t - start < window, not t < start + window)
+        if cur is not None and not (t_mcu - self._cur_start >= self.window_s or t_mcu < self._cur_start):
+            if o < cur[1]:  # the common case: a new minimum of the current window
                 self._cur = cur = (t_mcu, o)
                 if not self._mins:
                     self._t_ref, self.offset_s = cur
