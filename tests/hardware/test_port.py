@@ -295,6 +295,29 @@ def test_a_replaced_range_applies_to_the_next_binary_packet():
     assert f.B[0].tolist() == [200.0, 200.0, 200.0] and f.saturated.all()
 
 
+@pytest.mark.parametrize("protocol", ["binary", "auto"])
+def test_a_replaced_per_axis_range_applies_whatever_its_memory(protocol):
+    # a misaligned float64 (N, 3) range (a view into a byte buffer) is read like an aligned
+    # copy, not refused per read (a TypeError escaped feed); after auto-detection chose binary
+    # a range never resolved before is resolved (a None sentinel matched range_uT = None)
+    from magrs.hardware import protocol as P
+
+    packet = lambda seq: P.encode_packet(seq, seq, 0.125, np.full((2, 3), 3000), [1, 1])  # noqa: E731
+    raw = np.zeros(6 * 8 + 1, np.uint8)
+    mis = np.frombuffer(raw.data, dtype=np.float64, count=6, offset=1).reshape(2, 3)
+    mis[...] = [[100.0, 200.0, 400.0], [300.0, 1000.0, 50.0]]
+    assert not mis.flags.aligned
+    acq = Acquisition(protocol, range_uT=800.0)
+    assert acq.feed(packet(0))[0].B[0].tolist() == [375.0, 375.0, 375.0]
+    acq.range_uT = mis
+    f = acq.feed(packet(1))[0]
+    assert f.B.tolist() == [[100.0, 200.0, 375.0], [300.0, 375.0, 50.0]]
+    assert f.saturated.tolist() == [[True, True, False], [True, False, True]]
+    acq.range_uT = None  # type: ignore[assignment]
+    with pytest.raises(TypeError):
+        acq.feed(packet(2))
+
+
 def test_busy_poll_reads_every_frame_and_times_out_like_the_sleeping_wait():
     """``busy_poll``: bytes waited for by polling (no sleep) give the same frames through a real
     pty, and an idle port still returns after ``timeout``."""

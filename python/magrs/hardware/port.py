@@ -40,6 +40,8 @@ from .protocol import (
     sleep_unless_stopped,
 )
 
+_UNRESOLVED = object()  # Acquisition._ranges_of before range_uT was first resolved
+
 
 # ---------------------------------------------------------------- clock sync
 class ClockSync:
@@ -194,7 +196,7 @@ class Acquisition:
         """Sensor count of the last packet dropped for another sensor count."""
         self.clock = ClockSync()
         self._range: Union[float, np.ndarray] = math.inf  # range_uT as the stream converter takes it
-        self._ranges_of: Any = None  # the range_uT it was resolved from
+        self._ranges_of: Any = _UNRESOLVED  # the range_uT it was resolved from (none yet: not None, a value)
         self._last_seq: Optional[int] = None
         self._last_raw_t: Optional[int] = None
         self._t_unwrapped = 0
@@ -241,7 +243,7 @@ class Acquisition:
             if np.ndim(r) == 0:
                 self._range = float(r)  # type: ignore[arg-type]
             elif np.ndim(r) == 2 and np.shape(r)[1] == 3:
-                self._range = np.ascontiguousarray(r, dtype=np.float64)
+                self._range = np.require(r, np.float64, ["C", "A"])  # C order and aligned: the core reads it so
             else:
                 self._range = math.inf
             self._ranges_of = r
