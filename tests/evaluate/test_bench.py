@@ -40,5 +40,7 @@ def test_serial_row_through_a_pseudo_terminal(tmp_path):
     assert main([*argv, "--serial", "0.3", "--json", str(out)]) == 0
     rows = {r["name"]: r for r in json.loads(out.read_text())["rows"]}
     assert any(n.startswith("serial packet-to-pose") for n in rows)
-    busy = [r for n, r in rows.items() if n.startswith("serial packet-to-pose") and "busy poll" in n]
+    busy = [r for n, r in rows.items() if n.startswith("serial packet-to-pose, busy poll")]
     assert len(busy) == 2 and all(r["us"] > 0 for r in busy)  # the busy-polling reader beside the default one
+    cpu = [r["cpu_percent"] for n, r in rows.items() if "cpu_percent" in r]  # each reader's CPU, on its mean row
+    assert len(cpu) == 2 and all(0 < c < 250 for c in cpu)

@@ -360,19 +360,20 @@ def _pirnet_rows(rig: Rig, truth: np.ndarray, pirnet: Any, seed: int) -> list[di
 
 def _serial_rows(stats: dict[str, float], rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The serial packet-to-pose latency beside Tracker.step of the same run: the default
-    reader (sleeps until bytes come), then (where measured) the busy-polling one; each with
-    the CPU it used (% of one core)."""
+    reader (sleeps until bytes come), then (where measured) the busy-polling one; the mean
+    rows carry the CPU each reader used (``cpu_percent``, of one core)."""
     step = next(r["us"] for r in rows if r["name"].startswith("Tracker.step, dipole"))
     out = []
-    for pre, what in (("", "default reader"), ("busy_", "busy poll")):
+    for pre, what in (("", ""), ("busy_", ", busy poll")):
         if f"{pre}mean" not in stats:
             continue
-        cpu = f", {stats[pre + 'cpu']:.0f} % CPU" if f"{pre}cpu" in stats else ""
-        mean = f"serial packet-to-pose (pty, 200 Hz), {what}{cpu}, mean (vs Tracker.step)"
+        mean = "serial packet-to-pose (pty, 200 Hz), mean" if not pre else "serial packet-to-pose, busy poll, mean"
         out += [
-            _row(mean, stats[f"{pre}mean"], step, "<= 200 us"),
-            _row(f"serial packet-to-pose, {what}, p99 (vs Tracker.step)", stats[f"{pre}p99"], step, "<= 500 us"),
+            _row(f"{mean} (vs Tracker.step)", stats[f"{pre}mean"], step, "<= 200 us"),
+            _row(f"serial packet-to-pose{what}, p99 (vs Tracker.step)", stats[f"{pre}p99"], step, "<= 500 us"),
         ]
+        if f"{pre}cpu" in stats:
+            out[-2]["cpu_percent"] = stats[f"{pre}cpu"]
     return out
 
 
@@ -383,5 +384,8 @@ def _print_rows(rows: list[dict[str, Any]], say: Callable[[str], None], no_pirne
     say(f"|{'-' * 64}|{'-' * 11}|{'-' * 11}|{'-' * 8}|--------|")
     for r in rows:
         say(f"| {r['name']:<62} | {r['us']:9.1f} | {r['dipole_us']:9.1f} | {r['ratio']:5.2f}x | {r['target']} |")
+    cpu = [f"{r['name'].split(', mean')[0]}: {r['cpu_percent']:.0f} %" for r in rows if "cpu_percent" in r]
+    if cpu:
+        say("CPU used while tracking (% of one core): " + "; ".join(cpu))
     if no_pirnet:
         say("PIRNet direct: skipped (no trained model given: magrs bench --pirnet MODEL.pt)")
