@@ -251,6 +251,20 @@ impl BinaryStream {
         self.buf.len()
     }
 
+    /// What the stream holds between calls: the partial segment, whether a runaway
+    /// is being skipped, whether the next failure is a sync discard (for pickling).
+    pub fn state(&self) -> (&[u8], bool, bool) {
+        (&self.buf, self.discarding, self.lenient)
+    }
+
+    /// The stream as [`BinaryStream::state`] described it.
+    pub fn restore(&mut self, buf: &[u8], discarding: bool, lenient: bool) {
+        self.buf.clear();
+        self.buf.extend_from_slice(buf);
+        self.discarding = discarding;
+        self.lenient = lenient;
+    }
+
     /// Forget any partial segment: the next one may be joined mid-way.
     pub fn resync(&mut self) {
         self.buf.clear();

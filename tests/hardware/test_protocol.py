@@ -122,6 +122,64 @@ def test_runaway_stream_is_bounded_and_resynchronises():
     assert [p.seq for p in pk] == [7]
 
 
+def test_max_segment_set_after_construction_bounds_the_next_bytes():
+    # the bound lives in the core's stream: an attribute set on the decoder was ignored
+    c = Counters()
+    dec = BinaryDecoder(c)
+    assert dec.max_segment == 2048
+    assert [p.seq for p in dec.feed(encode_packet(1, 1, 0.5, np.zeros((1, 3), np.int16)))] == [1]
+    dec.max_segment = 64
+    assert dec.feed(b"\x07" * 100) == [] and dec.buffered <= 64
+    assert c.framing_errors == 1
+    with pytest.raises(magrs.MagrsError, match="max_segment"):
+        dec.max_segment = 10
+    assert dec.max_segment == 64
+
+
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_a_decoder_mid_packet_pickles_and_copies_with_its_stream(how):
+    # the stream state lives in the core (partial segment, runaway skip, sync leniency,
+    # locked): a copy taken mid-packet finishes the packet, and is independent
+    import copy
+    import pickle
+
+    from magrs.hardware.port import Acquisition
+
+    wire = encode_packet(9, 1, 0.5, np.ones((2, 3), np.int16))
+    dec = BinaryDecoder(Counters(), max_segment=300)
+    assert dec.feed(b"\x01\x02\x00" + wire) and dec.feed(wire[:7]) == []
+    clone = pickle.loads(pickle.dumps(dec)) if how == "pickle" else copy.deepcopy(dec)
+    assert (clone.buffered, clone.max_segment, clone.locked) == (7, 300, True)
+    assert [p.seq for p in clone.feed(wire[7:])] == [9] and dec.buffered == 7
+    assert clone.feed(b"\x05\x00") == [] and clone.counters.framing_errors == 1  # not lenient any more
+    assert [p.seq for p in dec.feed(wire[7:])] == [9] and dec.counters.framing_errors == 0
+    acq = Acquisition("auto")
+    acq.feed(wire[:5])
+    twin = pickle.loads(pickle.dumps(acq)) if how == "pickle" else copy.deepcopy(acq)
+    assert [f.seq for f in twin.feed(wire[5:])] == [9] and twin.protocol == "binary"
+
+
+def test_binary_decoder_takes_bytes_like_data_only():
+    dec = BinaryDecoder(Counters())
+    wire = encode_packet(3, 1, 0.5, np.ones((2, 3), np.int16))
+    for data in (wire, bytearray(wire), memoryview(wire)):
+        assert [p.seq for p in dec.feed(data)] == [3]
+    with pytest.raises(TypeError):
+        dec.feed(5)  # type: ignore[arg-type]  # bytes(5) would be five 0x00 delimiters
+    assert dec.counters.as_dict() == Counters().as_dict()
+
+
+def test_feed_converted_takes_a_range_of_any_real_type():
+    # an int is a float to a type checker (and to convert_counts): the core refused it
+    dec = BinaryDecoder(Counters())
+    wire = encode_packet(3, 1, 0.125, np.full((2, 3), 3000, np.int16))
+    for r in (200, np.float32(200.0), np.int64(200), np.array(200.0), 200.0):
+        ((_p, (b, sat, _sk, _nr, n_sat)),) = dec.feed_converted(wire, 0.0, r)  # type: ignore[arg-type]
+        assert b.tolist() == [[200.0] * 3] * 2 and sat.all() and n_sat == 2, type(r)
+    with pytest.raises(TypeError, match="range_uT"):
+        dec.feed_converted(wire, 0.0, np.ones(3))
+
+
 def _reframe(payload: bytes, fix_crc: bool = True) -> bytes:
     if fix_crc:
         payload = payload[:-2] + struct.pack("<H", crc16_ccitt_false(payload[:-2]))

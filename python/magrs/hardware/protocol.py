@@ -354,6 +354,12 @@ class _Decoder:
         raise NotImplementedError
 
 
+def _as_bytes(data: Any) -> bytes:
+    """``data`` (bytes, bytearray, a memoryview of bytes) as bytes; else TypeError (``bytes(5)``
+    would be five zero bytes)."""
+    return data if type(data) is bytes else memoryview(data).tobytes()
+
+
 class BinaryDecoder(_Decoder):
     """Binary v1 stream decoder with a bounded buffer (the core's ``BinaryStream``).
 
@@ -368,10 +374,19 @@ class BinaryDecoder(_Decoder):
 
     def __init__(self, counters: Counters, max_segment: int = MAX_SEGMENT) -> None:
         super().__init__(counters)
-        if max_segment < packet_size(1) + 1:
+        self._stream = _core.BinaryStream(packet_size(1) + 1)
+        self.max_segment = max_segment
+
+    @property
+    def max_segment(self) -> int:
+        """Longest run without ``0x00`` kept (bytes); set, it applies from the next byte fed."""
+        return int(self._stream.max_segment)
+
+    @max_segment.setter
+    def max_segment(self, max_segment: int) -> None:
+        if not max_segment >= packet_size(1) + 1:
             raise MagrsError(f"max_segment: must be >= {packet_size(1) + 1} bytes, got {max_segment}")
-        self.max_segment = int(max_segment)
-        self._stream = _core.BinaryStream(self.max_segment)
+        self._stream.max_segment = int(max_segment)
 
     @property
     def buffered(self) -> int:
@@ -392,7 +407,7 @@ class BinaryDecoder(_Decoder):
 
     def feed(self, data: bytes, t_arrival: float = 0.0) -> list[Packet]:
         """Consume bytes; return the packets completed by them (never raises on bad data)."""
-        got, sync, crc, framing = self._stream.feed(data if type(data) is bytes else bytes(data))
+        got, sync, crc, framing = self._stream.feed(_as_bytes(data))
         self._count(sync, crc, framing)
         return [Packet(q, t, lsb, c, st, t_arrival) for q, t, lsb, c, st in got]
 
@@ -400,7 +415,7 @@ class BinaryDecoder(_Decoder):
         """:meth:`feed` with each packet's counts converted as :func:`convert_counts` does, in the
         same core call: ``(packet, (B, saturated, skipped, not_ready, saturated sensors))`` per packet.
         ``range_uT``: a float, or a float64 (N, 3) array (applied to packets of N sensors only)."""
-        got, sync, crc, framing = self._stream.feed(data if type(data) is bytes else bytes(data), range_uT)
+        got, sync, crc, framing = self._stream.feed(_as_bytes(data), range_uT)
         self._count(sync, crc, framing)
         return [(Packet(r[0], r[1], r[2], r[3], r[4], t_arrival), r[5:]) for r in got]
 

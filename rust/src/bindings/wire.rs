@@ -4,7 +4,7 @@
 //! `BinaryStream` (the stream decoder, converting in the same call).
 
 use numpy::ndarray::{Array1, Array2, ArrayView2};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyUntypedArrayMethods, ToPyArray};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods, ToPyArray};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyFloat, PyList};
@@ -155,6 +155,12 @@ impl StreamRange {
                 return Ok(StreamRange::Axes(v));
             }
         }
+        // any other real number (an int, a NumPy scalar, a 0-d array) is a float to the caller
+        if ob.downcast::<PyUntypedArray>().map_or(true, |a| a.ndim() == 0) {
+            if let Ok(v) = ob.extract::<f64>() {
+                return Ok(StreamRange::Scalar(v));
+            }
+        }
         Err(PyTypeError::new_err(
             "range_uT: expected a float or a float64 (N, 3) array",
         ))
@@ -279,6 +285,23 @@ impl BinaryStream {
         self.inner.resync();
     }
 
+    fn __getnewargs__(&self) -> (usize,) {
+        (self.inner.max_segment,)
+    }
+
+    /// `(partial segment, skipping a runaway, next failure a sync discard, locked)`:
+    /// a decoder pickles and copies with its stream.
+    fn __getstate__<'py>(&self, py: Python<'py>) -> (Bound<'py, PyBytes>, bool, bool, bool) {
+        let (buf, discarding, lenient) = self.inner.state();
+        (PyBytes::new(py, buf), discarding, lenient, self.inner.locked)
+    }
+
+    fn __setstate__(&mut self, state: (Vec<u8>, bool, bool, bool)) {
+        let (buf, discarding, lenient, locked) = state;
+        self.inner.restore(&buf, discarding, lenient);
+        self.inner.locked = locked;
+    }
+
     /// A packet has been decoded.
     #[getter]
     fn locked(&self) -> bool {
@@ -291,8 +314,14 @@ impl BinaryStream {
         self.inner.buffered()
     }
 
+    /// Longest run without `0x00` kept (bytes); settable, applies from the next byte fed.
     #[getter]
     fn max_segment(&self) -> usize {
         self.inner.max_segment
+    }
+
+    #[setter]
+    fn set_max_segment(&mut self, max_segment: usize) {
+        self.inner.max_segment = max_segment;
     }
 }

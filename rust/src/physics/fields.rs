@@ -708,6 +708,103 @@ mod body_tests {
     }
 
     #[test]
+    fn fields_at_is_bitwise_the_field_on_random_geometries_and_points() {
+        // the batch path against `field` at each offset (what `field_batch` evaluated before):
+        // rings, cylinders, spheres, the octupole model, an invalid ring (the checked path),
+        // a tilted magnetisation; axes near ±z (the tangent basis flip); points in the
+        // material, on and a hair off every surface, in the bore, far, tiny, non-finite
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(14);
+        for case in 0..300 {
+            let a2 = 10f64.powf(rng.gen_range(-1.0..2.0));
+            let a1 = if case % 3 == 0 {
+                0.0
+            } else {
+                a2 * rng.gen_range(0.0..0.95)
+            };
+            let l = a2 * 10f64.powf(rng.gen_range(-1.0..1.0));
+            let body = match case % 5 {
+                0 | 1 => Body::Ring {
+                    inner_radius_mm: a1,
+                    outer_radius_mm: a2,
+                    length_mm: l,
+                },
+                2 => Body::Sphere { radius_mm: a2 },
+                3 => Body::Octupole {
+                    inner_radius_mm: a1,
+                    outer_radius_mm: a2,
+                    length_mm: l,
+                },
+                _ => Body::Ring {
+                    inner_radius_mm: a2,
+                    outer_radius_mm: a1,
+                    length_mm: l,
+                }, // invalid
+            };
+            let mut src = BodySource::axial(body);
+            if case % 7 == 0 {
+                src.magnetization = Vector3::new(0.1, -0.05, 0.99).normalize();
+            }
+            let u = match case % 4 {
+                0 => Vector3::new(rng.gen_range(-1e-9..1e-9), rng.gen_range(-1e-9..1e-9), -1.0).normalize(),
+                1 => -Vector3::z(),
+                2 => Vector3::z(),
+                _ => Vector3::new(
+                    rng.gen_range(-1.0..1.0),
+                    rng.gen_range(-1.0..1.0),
+                    rng.gen_range(-1.0..1.0),
+                )
+                .normalize(),
+            };
+            let (e1, e2) = tangent_basis(&u);
+            let centre = Vector3::new(
+                rng.gen_range(-50.0..50.0),
+                rng.gen_range(-50.0..50.0),
+                rng.gen_range(0.0..80.0),
+            );
+            let at = |rho: f64, phi: f64, z: f64| centre + (e1 * phi.cos() + e2 * phi.sin()) * rho + u * z;
+            let mut pts = Vec::new();
+            for _ in 0..12 {
+                let phi = rng.gen_range(0.0..std::f64::consts::TAU);
+                let hair = 1.0 + rng.gen_range(-2e-9..2e-9);
+                pts.extend([
+                    at(
+                        rng.gen_range(a1..a2.max(a1 + 1e-9)),
+                        phi,
+                        rng.gen_range(-0.5 * l..0.5 * l),
+                    ), // material
+                    at(a2 * hair, phi, rng.gen_range(-0.5 * l..0.5 * l)), // outer surface
+                    at(a1 * hair, phi, rng.gen_range(-0.5 * l..0.5 * l)), // inner surface
+                    at(rng.gen_range(0.0..a2), phi, 0.5 * l * hair),      // end faces
+                    at(rng.gen_range(0.0..a2), phi, -0.5 * l * hair),
+                    at(0.5 * a1, phi, rng.gen_range(-l..l)), // bore
+                    at(rng.gen_range(0.0..3.0 * a2), phi, rng.gen_range(-3.0 * l..3.0 * l)),
+                    centre + Vector3::new(1e6, -2e6, 3e5),
+                    centre + Vector3::new(1e-300, 0.0, 0.0),
+                ]);
+            }
+            pts.extend([
+                centre,
+                Vector3::new(f64::NAN, 0.0, 0.0),
+                Vector3::new(0.0, f64::INFINITY, 0.0),
+            ]);
+            let k = rng.gen_range(-1e9..1e9);
+            let mut out = vec![0.0; 3 * pts.len()];
+            src.fields_at(&pts, &centre, &u, k, &mut out);
+            for (i, p) in pts.iter().enumerate() {
+                let b = src.field(&(p - centre), &u, k);
+                for c in 0..3 {
+                    let (x, y) = (out[3 * i + c], b[c]);
+                    assert!(
+                        x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan()),
+                        "case {case} {src:?} u {u:?} point {i} {p:?}: {x} vs {y}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
     fn rotated_exact_field_matches_the_body_frame_on_the_axis() {
         // on the axis of a ring pointing along u, the field is along u with the closed form
         let u = Vector3::new(1.0, 2.0, 2.0) / 3.0;
