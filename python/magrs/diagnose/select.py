@@ -855,14 +855,17 @@ def _expand(ctx: Context, st: State, pool: list[type[Effect]]) -> list[State]:
             continue
         kids.append(child)
         if at_noise(ctx, child):
-            # consistent with noise: a sibling only if it screened nearly as well (a near tie: the first
-            # may be a stand-in, blind seed 17: a common gain 463, the steel part it stood in for 382)
-            tie = NEAR_TIE * cand.score
+            # consistent with noise: a sibling only if it screened nearly as well or clearly (the first may be
+            # a stand-in, blind seed 17: a common gain 1519 (its screening refits the accepted terms), the
+            # steel part it stood in for 382 from its grid, which wins by BIC once fitted)
+            tie = min(NEAR_TIE * cand.score, SIBLING_SCORE * ctx.settings.bic_min)
     return kids
 
 
-#: A child at the noise still gets a sibling that screened at least this share of its own score.
+#: A child at the noise still gets a sibling that screened at least this share of its own score,
+#: or at least :data:`SIBLING_SCORE` times ``bic_min``.
 NEAR_TIE = 0.5
+SIBLING_SCORE = 10.0
 
 
 def search(ctx: Context, st: State, pool: list[type[Effect]]) -> State:
