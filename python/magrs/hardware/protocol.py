@@ -334,21 +334,11 @@ class _Decoder:
 
     def __init__(self, counters: Counters) -> None:
         self.counters = counters
-        self._lenient = True  # first segment after (re)open: failures are sync discards
         self.locked = False  # produced a frame or a header (used by auto-detection)
-
-    def _fail(self, kind: str) -> None:
-        if self._lenient:
-            self.counters.sync_discards += 1
-        elif kind == "crc":
-            self.counters.crc_failures += 1
-        else:
-            self.counters.framing_errors += 1
-        self._lenient = False
 
     def resync(self) -> None:
         """Forget any partial segment (after a reconnect): the next one may be joined mid-way."""
-        self._lenient = True
+        raise NotImplementedError
 
     def feed(self, data: bytes, t_arrival: float) -> list[Packet]:
         raise NotImplementedError
@@ -443,6 +433,7 @@ class TextDecoder(_Decoder):
         max_line: int = MAX_LINE,
     ) -> None:
         super().__init__(counters)
+        self._lenient = True  # first segment after (re)open: failures are sync discards
         self._buf = bytearray()
         self._discarding = False
         if not (math.isfinite(lsb_uT) and lsb_uT > 0):
@@ -469,6 +460,15 @@ class TextDecoder(_Decoder):
         self._buf.clear()
         self._discarding = False
         self._lenient = True
+
+    def _fail(self, kind: str) -> None:
+        if self._lenient:
+            self.counters.sync_discards += 1
+        elif kind == "crc":
+            self.counters.crc_failures += 1
+        else:
+            self.counters.framing_errors += 1
+        self._lenient = False
 
     def _split(self, data: bytes, delim: bytes, limit: int, on_segment: Callable[[bytes], None]) -> None:
         """Hand each complete segment of the stream (between delimiters) to
